@@ -1,0 +1,198 @@
+"""The ShapeNet-ViPC tree: paths, `.dat` pickles (safe reading), list files, metadata files.
+
+Layout under a dataset root (docs/FORMAT.md has dtypes, shapes and frames)::
+
+    ShapeNetViPC-Partial/<synset>/<model>/<VV>.dat          partial seen from view VV
+    ShapeNetViPC-GT/<synset>/<model>/<VV>.dat               complete cloud in view VV's frame
+    ShapeNetViPC-View/<synset>/<model>/rendering/<VV>.png   + rendering_metadata.txt, renderings.txt
+    train_list.txt, test_list.txt                           one ``synset;model;VV`` per line
+
+Extras written by ``vipc generate`` that the reference loaders ignore are listed in
+:data:`EXTRA_FILES`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+PARTIAL_DIR = "ShapeNetViPC-Partial"
+GT_DIR = "ShapeNetViPC-GT"
+VIEW_DIR = "ShapeNetViPC-View"
+TREES = (PARTIAL_DIR, GT_DIR, VIEW_DIR)
+TRAIN_LIST = "train_list.txt"
+TEST_LIST = "test_list.txt"
+
+EXTRA_FILES = {
+    "cameras": "cameras.json",            # in ShapeNetViPC-View/<syn>/<model>/
+    "silhouette": "silhouette/{view}.png",
+    "depth": "depth/{view}.png",
+    "complete": "complete.npy",           # in ShapeNetViPC-GT/<syn>/<model>/, canonical frame
+    "partials": "partials.npy",           # in ShapeNetViPC-Partial/<syn>/<model>/, canonical frame
+}
+
+# The ViPC synsets and the names used on the command line.
+SYNSETS = {
+    "airplane": "02691156", "cabinet": "02933112", "car": "02958343", "chair": "03001627",
+    "lamp": "03636649", "sofa": "04256520", "table": "04379243", "watercraft": "04530566",
+    "bench": "02828884", "monitor": "03211117", "speaker": "03691459", "firearm": "04090263",
+    "cellphone": "04401088",
+}
+CATEGORY_NAMES = {v: k for k, v in SYNSETS.items()}
+BENCHMARK_CATEGORIES = ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table",
+                        "watercraft")
+
+
+def view_name(view: int) -> str:
+    return f"{view:02d}"
+
+
+@dataclass(frozen=True, order=True)
+class ObjectKey:
+    synset: str
+    model: str
+
+    def dir(self, root: Path, tree: str) -> Path:
+        return Path(root) / tree / self.synset / self.model
+
+
+def partial_path(root, key: ObjectKey, view: int) -> Path:
+    return key.dir(root, PARTIAL_DIR) / f"{view_name(view)}.dat"
+
+
+def gt_path(root, key: ObjectKey, view: int) -> Path:
+    return key.dir(root, GT_DIR) / f"{view_name(view)}.dat"
+
+
+def rendering_dir(root, key: ObjectKey) -> Path:
+    return key.dir(root, VIEW_DIR) / "rendering"
+
+
+def image_path(root, key: ObjectKey, view: int) -> Path:
+    return rendering_dir(root, key) / f"{view_name(view)}.png"
+
+
+class UnsafePickleError(ValueError):
+    """A `.dat` file asked the unpickler for something other than a numpy array."""
+
+
+_ALLOWED_GLOBALS = {
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
+    # Protocol-2 pickles store bytes as _codecs.encode(str, "latin1"): a pure conversion.
+    ("_codecs", "encode"),
+}
+
+
+class _ArrayOnlyUnpickler(pickle.Unpickler):
+    """Admits the globals a pickled numpy array needs and refuses every other one."""
+
+    def find_class(self, module, name):
+        if (module, name) in _ALLOWED_GLOBALS:
+            return super().find_class(module, name)
+        raise UnsafePickleError(f"refused to load global {module}.{name}")
+
+    def persistent_load(self, pid):
+        raise UnsafePickleError("refused a persistent id")
+
+
+def read_dat(path) -> np.ndarray:
+    """Read a ShapeNet-ViPC `.dat` cloud without executing anything it might contain.
+
+    Returns:
+        (N, 3) float32 array.
+    Raises:
+        UnsafePickleError: the file references anything but numpy array construction.
+        ValueError: the file is not a finite (N, 3) float array (message names the file).
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        arr = _ArrayOnlyUnpickler(io.BytesIO(data), encoding="latin1").load()
+    except UnsafePickleError as e:
+        raise UnsafePickleError(f"{path}: {e}; not a plain numpy array pickle") from None
+    except Exception as e:  # truncated or corrupt pickle
+        raise ValueError(f"{path}: unreadable pickle ({type(e).__name__}: {e})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu" or arr.ndim != 2 \
+            or arr.shape[1] != 3:
+        desc = f"{type(arr).__name__} {getattr(arr, 'dtype', '')} {getattr(arr, 'shape', '')}"
+        raise ValueError(f"{path}: expected an (N, 3) float array, got {desc}")
+    arr = arr.astype(np.float32, copy=False)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{path}: contains NaN or infinite coordinates")
+    return arr
+
+
+def dat_bytes(points: np.ndarray) -> bytes:
+    """Pickle an (N, 3) float32 cloud the way the public release stores it (protocol 2)."""
+    return pickle.dumps(np.ascontiguousarray(points, dtype=np.float32), protocol=2)
+
+
+def parse_list_line(line: str) -> tuple[ObjectKey, int] | None:
+    """Parse ``synset;model;VV`` or ``synset/model/VV``; None for a blank line."""
+    line = line.strip()
+    if not line:
+        return None
+    parts = line.split(";") if ";" in line else line.split("/")
+    if len(parts) != 3:
+        raise ValueError(f"expected synset;model;view, got {line!r}")
+    syn, model, view = (p.strip() for p in parts)
+    view = view.removesuffix(".dat").removesuffix(".png")
+    if not view.isdigit():
+        raise ValueError(f"view must be a number, got {line!r}")
+    return ObjectKey(syn, model), int(view)
+
+
+def read_list(path) -> list[tuple[ObjectKey, int]]:
+    """Read a list file (either separator, final newline optional)."""
+    out = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        try:
+            item = parse_list_line(line)
+        except ValueError as e:
+            raise ValueError(f"{path}:{n}: {e}") from None
+        if item is not None:
+            out.append(item)
+    return out
+
+
+def list_text(items) -> str:
+    """List file text for (ObjectKey, view) pairs, ``;``-separated, one per line."""
+    return "".join(f"{k.synset};{k.model};{view_name(v)}\n" for k, v in items)
+
+
+def read_rendering_metadata(path) -> list[tuple[float, ...]]:
+    """(V, 5) rows of ``rendering_metadata.txt``: az, el, inplane, distance ratio, fov."""
+    from .cameras import parse_metadata_line
+
+    rows = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(parse_metadata_line(line))
+            except ValueError as e:
+                raise ValueError(f"{path}:{n}: {e}") from None
+    return rows
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write to a temporary sibling then rename, so a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def complete_objects(root) -> list[ObjectKey]:
+    """Objects whose View folder exists (the generator moves it into place last)."""
+    view_root = Path(root) / VIEW_DIR
+    if not view_root.is_dir():
+        return []
+    return sorted(ObjectKey(s.name, m.name) for s in view_root.iterdir() if s.is_dir()
+                  for m in s.iterdir() if m.is_dir() and (m / EXTRA_FILES["cameras"]).is_file())

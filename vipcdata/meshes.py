@@ -1,0 +1,197 @@
+"""Mesh inputs: find them (ShapeNetCore v1/v2 trees, folders, globs, list files), load, check,
+normalise to the unit sphere."""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from .layout import SYNSETS
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+MAX_EXTENT = 1e6   # bounding-box diagonal limits, in the file's own units
+MIN_EXTENT = 1e-9
+
+
+class MeshError(ValueError):
+    """A mesh that cannot be used; the message says why."""
+
+
+@dataclass(frozen=True)
+class MeshSource:
+    """One input mesh and where it goes in the output tree."""
+
+    path: Path
+    synset: str
+    model: str
+
+
+@dataclass
+class Object3D:
+    """A normalised object ready for rendering and sampling.
+
+    Attributes:
+        vertices: (V, 3) float64, merged geometry of all parts, inside the unit sphere.
+        faces: (F, 3) int64 into ``vertices``; zero-area faces removed.
+        parts: trimesh parts with their own visuals (colours, textures) in the same frame, for
+            the renderer.
+        center: (3,) float64 and ``scale``: normalised = (original - center) / scale.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    parts: list
+    center: np.ndarray
+    scale: float
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """(F, 3, 3) float64 triangle corners."""
+        return self.vertices[self.faces]
+
+
+def category_synset(name: str) -> str:
+    """Synset folder for a category name, a synset id, or any other folder name."""
+    name = name.strip()
+    return SYNSETS.get(name.lower(), name)
+
+
+_SAFE_ID = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def _is_synset(name: str) -> bool:
+    return name in SYNSETS.values() or bool(re.fullmatch(r"\d{8}", name))
+
+
+def _source_for(path: Path, category: str | None) -> MeshSource:
+    # ShapeNetCore v1: <syn>/<model>/model.obj; v2: <syn>/<model>/models/model_normalized.obj
+    if path.name == "model.obj" and _is_synset(path.parent.parent.name):
+        return MeshSource(path, category_synset(category) if category else
+                          path.parent.parent.name, path.parent.name)
+    if path.name == "model_normalized.obj" and path.parent.name == "models":
+        model_dir = path.parent.parent
+        return MeshSource(path, category_synset(category) if category else
+                          model_dir.parent.name, model_dir.name)
+    if category:
+        synset = category_synset(category)
+    elif _is_synset(path.parent.name) or path.parent.name.lower() in SYNSETS:
+        synset = category_synset(path.parent.name)
+    else:
+        raise MeshError(f"{path}: cannot tell its category (not in a synset folder); "
+                        f"pass --category NAME")
+    return MeshSource(path, synset, _SAFE_ID.sub("_", path.stem))
+
+
+def find_meshes(spec: str, category: str | None = None) -> list[MeshSource]:
+    """Resolve ``--meshes``: a folder (ShapeNetCore v1/v2 or any tree of mesh files), a glob, or
+    a text file with one path per line (relative paths are relative to the list file).
+
+    Model ids that collide (same file stem in two folders) get a short hash of the path.
+    """
+    p = Path(spec)
+    if p.is_file() and p.suffix.lower() not in MESH_SUFFIXES:
+        base = p.parent
+        paths = []
+        for line in p.read_text().splitlines():
+            line = line.strip()
+            if line and not line.startswith("#"):
+                q = Path(line)
+                paths.append(q if q.is_absolute() else base / q)
+    elif p.is_file():
+        paths = [p]
+    elif p.is_dir():
+        paths = [q for q in p.rglob("*") if q.suffix.lower() in MESH_SUFFIXES and q.is_file()]
+    else:
+        paths = [Path(q) for q in glob.glob(spec, recursive=True)
+                 if Path(q).suffix.lower() in MESH_SUFFIXES]
+        if not paths:
+            raise FileNotFoundError(f"--meshes {spec}: no such file or folder, and no mesh "
+                                    f"files match it as a glob")
+    # A ShapeNet v2 model folder also holds model_normalized.obj's .mtl; keep only meshes, and
+    # from a v1/v2 tree only the canonical file of each model.
+    sources = [_source_for(q, category) for q in sorted(set(paths))]
+    counts: dict[tuple[str, str], int] = {}
+    for s in sources:
+        counts[(s.synset, s.model)] = counts.get((s.synset, s.model), 0) + 1
+    out = []
+    for s in sources:
+        if counts[(s.synset, s.model)] > 1:
+            digest = hashlib.sha1(str(s.path).encode()).hexdigest()[:8]
+            s = MeshSource(s.path, s.synset, f"{s.model}_{digest}")
+        out.append(s)
+    return out
+
+
+def load_parts(path: Path) -> list[trimesh.Trimesh]:
+    """Load any supported file as a list of triangle meshes in one frame (scene graph
+    transforms applied), each keeping its own visual."""
+    try:
+        loaded = trimesh.load(str(path), force="scene", process=False)
+    except Exception as e:  # trimesh raises many types for bad files
+        raise MeshError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+    geometry = loaded.dump(concatenate=False)
+    parts = [g for g in geometry if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not parts:
+        if geometry:
+            raise MeshError(f"{path}: no faces (only points or lines)")
+        raise MeshError(f"{path}: empty (no geometry)")
+    return parts
+
+
+def prepare_object(parts: list[trimesh.Trimesh], name: str) -> Object3D:
+    """Merge parts, check them, and normalise to the unit sphere.
+
+    Normalisation: centre = the centre of the axis-aligned bounding box of the used vertices,
+    scale = the largest distance from that centre to a vertex, so every vertex ends inside the
+    unit sphere and at least one lies on it.
+    """
+    verts, faces, offset = [], [], 0
+    for part in parts:
+        v = np.asarray(part.vertices, dtype=np.float64)
+        f = np.asarray(part.faces, dtype=np.int64).reshape(-1, 3)
+        verts.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    vertices = np.concatenate(verts) if verts else np.zeros((0, 3))
+    faces = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
+    if len(vertices) == 0:
+        raise MeshError(f"{name}: empty (no vertices)")
+    if not np.isfinite(vertices).all():
+        raise MeshError(f"{name}: NaN or infinite vertex coordinates")
+    if len(faces) == 0:
+        raise MeshError(f"{name}: no faces")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(f"{name}: face indices out of range")
+    used = vertices[np.unique(faces)]
+    lo, hi = used.min(0), used.max(0)
+    extent = float(np.linalg.norm(hi - lo))
+    if not MIN_EXTENT <= extent <= MAX_EXTENT:
+        raise MeshError(f"{name}: absurd size (bounding-box diagonal {extent:.3g}, allowed "
+                        f"{MIN_EXTENT:g}..{MAX_EXTENT:g})")
+    center = (lo + hi) / 2.0
+    scale = float(np.linalg.norm(used - center, axis=1).max())
+    vertices = (vertices - center) / scale
+    tri = vertices[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / 2
+    if not area.sum() > 0:
+        raise MeshError(f"{name}: zero surface area")
+    # Degenerate faces carry no surface; dropping them keeps sampling and ray casting clean.
+    faces = faces[area > 1e-14]
+    normalised_parts = []
+    for part in parts:
+        part = part.copy()
+        part.vertices = (np.asarray(part.vertices, dtype=np.float64) - center) / scale
+        normalised_parts.append(part)
+    return Object3D(vertices=vertices, faces=faces, parts=normalised_parts, center=center,
+                    scale=scale)
+
+
+def load_object(path: Path) -> Object3D:
+    """Load, check and normalise one mesh file; raises :class:`MeshError` naming the file."""
+    return prepare_object(load_parts(path), str(path))
