@@ -59,7 +59,7 @@ class GenerateConfig:
     complete_points: int = 0
     seed: int = 0
     partial_method: str = "samples"
-    dense_factor: int = 8
+    dense_factor: int = 4
     background: str = "transparent"
     train_fraction: float = 0.8
     save_meshes: bool = False
@@ -211,6 +211,8 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
     if cfg.partial_method == "samples":
         partial_dense, _ = sample_surface(tri, cfg.points * cfg.dense_factor, rng, areas)
     caster = RayCaster(obj.vertices, obj.faces)
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    face_normals /= np.linalg.norm(face_normals, axis=1, keepdims=True)
     t = tick("sampling", t)
     renderer = _renderer(cfg.size)
     renderer.set_object(obj)
@@ -221,9 +223,10 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
     for v, view in enumerate(views):
         name = layout.view_name(v)
         t = time.perf_counter()
-        rgba = renderer.rgba(view)
+        depth, hit_face = raycast_depth(caster, view, obj.vertices)
+        t = tick("visibility", t)
+        rgba = renderer.rgba(view, hit_face, face_normals)
         t = tick("render", t)
-        depth, _ = raycast_depth(caster, view, obj.vertices)
         if cfg.partial_method == "samples":
             part = partial_from_samples(caster, view, tri, areas, partial_dense, cfg.points, rng)
         else:

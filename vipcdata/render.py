@@ -5,10 +5,12 @@ makes its depth buffer disagree with the pixel-centre geometry at silhouettes. D
 silhouettes are therefore cast with Embree through the pixel centres (exact), while pyrender
 draws the colour image.
 
-Shading: two unlit ("flat") GL passes, one for the albedo (material colours and textures), one for
-the face normals encoded as colours; the image is ``albedo * (ambient + diffuse * |n . l|)`` with a
-light fixed relative to the camera (above left of it), two-sided because ShapeNet normals are not
-consistently oriented. Unlit passes are ~4x cheaper than pyrender's PBR shader on a software GL.
+Shading: one unlit ("flat") GL pass gives the albedo (material colours and textures, anti-aliased);
+the light comes from the ray-cast face normal at each pixel centre:
+``albedo * (ambient + diffuse * |n . l|)`` with a light fixed relative to the camera (above left of
+it), two-sided because ShapeNet normals are not consistently oriented. Outline pixels whose centre
+misses the object take the shading of a neighbour. An unlit pass is ~4x cheaper than pyrender's
+PBR shader on a software GL.
 
 A GL context must be created inside the process that uses it (one made before a fork hangs the
 children), so :class:`Renderer` is built lazily, per process.
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import os
 
+import cv2
 import numpy as np
 
 from .cameras import View, pixel_rays, project
@@ -51,56 +54,56 @@ class Renderer:
                 f"could not create an offscreen GL context with PYOPENGL_PLATFORM="
                 f"{os.environ.get('PYOPENGL_PLATFORM')!r} ({type(e).__name__}: {e}); "
                 f"try PYOPENGL_PLATFORM=osmesa (apt-get install libosmesa6)") from None
-        self._albedo_scene = None
-        self._normal_scene = None
+        self._scene = None
 
     def set_object(self, obj: Object3D) -> None:
-        pyrender = self._pyrender
-        albedo = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0])
-        albedo.add(pyrender.Mesh.from_trimesh(obj.parts, smooth=False))
-        tri = obj.triangles
-        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        colors = np.concatenate([(normals + 1.0) / 2.0, np.ones((len(normals), 1))], axis=1)
-        prim = pyrender.Primitive(positions=tri.reshape(-1, 3).astype(np.float32),
-                                  color_0=np.repeat(colors, 3, axis=0).astype(np.float32),
-                                  mode=pyrender.constants.GLTF.TRIANGLES)
-        normal = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0])
-        normal.add(pyrender.Mesh([prim]))
-        self._albedo_scene, self._normal_scene = albedo, normal
+        scene = self._pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0])
+        scene.add(self._pyrender.Mesh.from_trimesh(obj.parts, smooth=False))
+        self._scene = scene
 
-    def _render_flat(self, scene, view: View) -> np.ndarray:
+    def albedo(self, view: View) -> np.ndarray:
+        """(H, W, 4) uint8 unlit colours, alpha = coverage (premultiplied by the GL resolve)."""
         pyrender = self._pyrender
         K = view.K
         cam = pyrender.IntrinsicsCamera(
             fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=view.height - K[1, 2] - 0.5,
             znear=max(view.distance - 1.05, 1e-3), zfar=view.distance + 1.05)
-        R_gl = _GL_TO_CV @ view.R
         pose = np.eye(4)
-        pose[:3, :3] = R_gl.T
+        pose[:3, :3] = (_GL_TO_CV @ view.R).T
         pose[:3, 3] = view.center
-        node = scene.add(cam, pose=pose)
+        cam_node = self._scene.add(cam, pose=pose)
         try:
             flags = pyrender.RenderFlags.RGBA | pyrender.RenderFlags.FLAT
-            color, _ = self._gl.render(scene, flags=flags)
+            color, _ = self._gl.render(self._scene, flags=flags)
         finally:
-            scene.remove_node(node)
-        return color.astype(np.float32) / 255.0
+            self._scene.remove_node(cam_node)
+        return color
 
-    def rgba(self, view: View) -> np.ndarray:
-        """(H, W, 4) uint8 shaded image with a transparent background (straight alpha)."""
-        albedo = self._render_flat(self._albedo_scene, view)
-        normal = self._render_flat(self._normal_scene, view)
-        alpha = albedo[..., 3:]
-        # Edge pixels hold coverage-weighted averages with the (zero) background: un-premultiply.
-        safe = np.maximum(alpha, 1e-6)
-        n = 2.0 * normal[..., :3] / np.maximum(normal[..., 3:], 1e-6) - 1.0
+    def rgba(self, view: View, hit_face: np.ndarray, face_normals: np.ndarray) -> np.ndarray:
+        """(H, W, 4) uint8 shaded image with a transparent background (straight alpha).
+
+        Args:
+            hit_face: (H, W) int64 face hit through each pixel centre, -1 for none
+                (from :func:`raycast_depth`).
+            face_normals: (F, 3) float unit normals of the object's faces.
+        """
+        albedo = self.albedo(view)
         light_world = view.R.T @ LIGHT_CAMERA
-        shade = AMBIENT + DIFFUSE * np.abs(n @ light_world) / np.maximum(
-            np.linalg.norm(n, axis=-1), 1e-6)
-        rgb = np.clip(albedo[..., :3] / safe * shade[..., None], 0.0, 1.0)
-        out = np.concatenate([rgb, alpha], axis=-1)
-        return np.round(out * 255.0).astype(np.uint8)
+        shade = np.zeros(hit_face.shape, np.float32)
+        hit = hit_face >= 0
+        shade[hit] = AMBIENT + DIFFUSE * np.abs(face_normals[hit_face[hit]] @ light_world)
+        covered = albedo[..., 3] > 0
+        fringe = covered & ~hit
+        if fringe.any():
+            shade[fringe] = cv2.dilate(shade, np.ones((3, 3), np.uint8))[fringe]
+            shade[fringe & (shade == 0)] = AMBIENT + DIFFUSE / 2
+        out = np.zeros_like(albedo)
+        alpha = albedo[covered, 3:].astype(np.float32)
+        # Edge pixels hold coverage-weighted averages with the (zero) background: un-premultiply.
+        rgb = albedo[covered, :3] / alpha * shade[covered][:, None]
+        out[covered, :3] = np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+        out[covered, 3] = albedo[covered, 3]
+        return out
 
     def close(self) -> None:
         self._gl.delete()

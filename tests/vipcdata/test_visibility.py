@@ -109,9 +109,16 @@ def test_partial_points_lie_on_the_surface_and_are_visible(tmp_path, method):
             assert 0 < rec["distinct_points"] <= 300
 
 
-def test_partial_differs_from_view_to_view_and_is_a_subset_of_the_surface_seen(small_tree):
-    key = layout.complete_objects(small_tree)[0]
-    partials = np.load(key.dir(small_tree, layout.PARTIAL_DIR) / "partials.npy")
-    centroids = partials.mean(axis=1)
-    # Different cameras see different sides: the partials' centroids move.
-    assert np.linalg.norm(centroids[0] - centroids[1:], axis=1).max() > 0.05
+def test_partials_leave_out_the_hidden_side(small_tree):
+    """Each partial misses a real share of the complete surface, and different views miss
+    different parts."""
+    for key in layout.complete_objects(small_tree):
+        partials = np.load(key.dir(small_tree, layout.PARTIAL_DIR) / "partials.npy")
+        complete = np.load(key.dir(small_tree, layout.GT_DIR) / "complete.npy")
+        covered = []
+        for p in partials:
+            d = np.linalg.norm(complete[:, None] - p[None], axis=2).min(axis=1)
+            covered.append(d < 0.05)
+            assert 0.05 < (~covered[-1]).mean() < 0.95
+        union = np.any(covered, axis=0).mean()
+        assert union > max(c.mean() for c in covered)
