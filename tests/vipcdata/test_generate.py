@@ -75,7 +75,7 @@ def test_same_output_whatever_the_worker_count(tmp_path):
 
 
 def test_resume_after_a_kill_gives_the_uninterrupted_tree(tmp_path):
-    spec = "chair:6"
+    spec = "chair:10"
     cmd = [sys.executable, "-m", "vipcdata.cli", "generate", "--procedural", spec,
            "--out", str(tmp_path / "killed"), *TINY_ARGS]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -88,7 +88,7 @@ def test_resume_after_a_kill_gives_the_uninterrupted_tree(tmp_path):
     proc.kill()
     proc.wait()
     done_before = len(list(view_root.iterdir()))
-    assert 2 <= done_before < 6, "the run finished before it could be killed"
+    assert 2 <= done_before < 10, "the run finished before it could be killed"
     result = CliRunner().invoke(vipc, ["generate", "--procedural", spec, "--out",
                                        str(tmp_path / "killed"), *TINY_ARGS])
     assert result.exit_code == 0, result.output
