@@ -1,0 +1,123 @@
+import math
+
+import pytest
+import torch
+
+from xmfnet.losses import (
+    chamfer_l1,
+    density_aware_chamfer,
+    log_kernel,
+    rendering_loss,
+    silhouette_edge_band,
+    weighted_chamfer,
+)
+from xmfnet.metrics import completion_metrics
+
+# pred P = {p0=(0,0,0), p1=(1,0,0)}, target T = {t0=(0,0,0), t1=(0,2,0)}
+#   P -> T: d(p0)=0 (t0), d(p1)=1 (t0, vs sqrt 5)          mean 0.5
+#   T -> P: d(t0)=0 (p0), d(t1)=2 (p0, vs sqrt 5)          mean 1.0
+#   query counts: t0 is the NN of both p0, p1 -> 2; p0 is the NN of both t0, t1 -> 2
+P = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+T = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 2.0, 0.0]]])
+
+
+def test_chamfer_l1_hand_value():
+    assert chamfer_l1(P, T).item() == pytest.approx((0.5 + 1.0) / 2)
+
+
+def test_weighted_chamfer_hand_value():
+    assert weighted_chamfer(P, T, beta=0.25).item() == pytest.approx(0.25 * 0.5 + 0.75 * 1.0)
+    assert weighted_chamfer(P, T, beta=1.0).item() == pytest.approx(0.5)
+    assert weighted_chamfer(P, T, beta=0.5).item() == pytest.approx(chamfer_l1(P, T).item())
+
+
+def test_dcd_hand_value():
+    alpha = 1.0
+    term_p = ((1 - math.exp(0) / 2) + (1 - math.exp(-alpha * 1.0) / 2)) / 2
+    term_t = ((1 - math.exp(0) / 2) + (1 - math.exp(-alpha * 2.0) / 2)) / 2
+    assert density_aware_chamfer(P, T, alpha=alpha).item() == pytest.approx((term_p + term_t) / 2, rel=1e-6)
+    # squared distances inside the exponential: d^2 = 1 and 4
+    term_t_sq = ((1 - 1 / 2) + (1 - math.exp(-alpha * 4.0) / 2)) / 2
+    got = density_aware_chamfer(P, T, alpha=alpha, squared=True).item()
+    assert got == pytest.approx((term_p + term_t_sq) / 2, rel=1e-6)
+
+
+def test_dcd_is_zero_for_matching_clouds_and_batch_mean():
+    x = torch.rand(2, 16, 3)
+    assert density_aware_chamfer(x, x.clone(), alpha=40).item() == pytest.approx(0.0, abs=1e-6)
+    batch = torch.cat([P, P]), torch.cat([T, x[:1, :2]])
+    per = [density_aware_chamfer(batch[0][i : i + 1], batch[1][i : i + 1]).item() for i in range(2)]
+    assert density_aware_chamfer(*batch).item() == pytest.approx(sum(per) / 2)
+
+
+def test_losses_have_gradients():
+    pred = torch.rand(2, 20, 3, requires_grad=True)
+    target = torch.rand(2, 15, 3)
+    for fn in (chamfer_l1, weighted_chamfer, density_aware_chamfer):
+        pred.grad = None
+        fn(pred, target).backward()
+        assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
+def test_eval_metrics_hand_values():
+    # pred -> gt squared distances: 0.01^2 = 1e-4 (< 1e-3) and 0.1^2 = 1e-2; gt -> pred: 1e-4 and 0.
+    pred = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.1, 0.0]]])
+    gt = torch.tensor([[[0.01, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    m = completion_metrics(pred, gt)
+    d1 = [1e-4, 1e-2]  # pred p1 -> gt (1, 0, 0): 0.01
+    d2 = [1e-4, 1e-2]  # gt (1,0,0) -> pred p1: 0.01
+    assert m["cd"].item() == pytest.approx((sum(d1) / 2 + sum(d2) / 2) * 1e3, rel=1e-4)
+    assert m["precision"].item() == pytest.approx(0.5) and m["recall"].item() == pytest.approx(0.5)
+    assert m["fscore"].item() == pytest.approx(0.5)
+    far = completion_metrics(pred, gt + 5.0)
+    assert far["fscore"].item() == 0.0
+
+
+def test_log_kernel_is_zero_sum_with_negative_centre():
+    k = log_kernel(1.0)
+    assert k.shape == (7, 7)
+    assert abs(k.sum().item()) < 1e-5
+    assert k[3, 3] < 0 and k[3, 3] == k.min()
+
+
+def test_edge_band_on_vertical_edge():
+    sil = torch.zeros(1, 1, 16, 16)
+    sil[..., :8] = 1.0  # inside: columns 0..7; the contour lies between columns 7 and 8
+    band = silhouette_edge_band(sil, sigma=1.0, band=2)[0]
+    cols = band.any(0).nonzero().flatten().tolist()
+    assert cols == [5, 6, 7, 8, 9, 10]
+    assert band[:, 5:11].all()  # whole columns: no spurious edges at the image border
+    assert not silhouette_edge_band(torch.zeros(1, 16, 16)).any()
+    assert silhouette_edge_band(sil, band=0)[0].any(0).nonzero().flatten().tolist() == [7, 8]
+
+
+def test_rendering_loss_weights():
+    sil = torch.zeros(1, 1, 16, 16)
+    sil[..., 4:12, 4:12] = 1.0
+    band = silhouette_edge_band(sil)[0]
+    inside = sil[0, 0] > 0
+    empty = torch.zeros(1, 16, 16)
+    expected = (0.4 * (band & inside).sum() + 1.0 * (~band & inside).sum()).item() / 256
+    assert rendering_loss(empty, sil, eps=0.4).item() == pytest.approx(expected)
+    assert rendering_loss(sil[:, 0], sil).item() == 0.0
+    # soft target values are binarised at 0.5
+    assert rendering_loss(sil[:, 0], 0.6 * sil).item() == 0.0
+    # no contour -> weight 1 everywhere: plain mean absolute error
+    assert rendering_loss(torch.ones(1, 16, 16), torch.zeros(1, 16, 16)).item() == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        rendering_loss(torch.zeros(1, 8, 8), sil)
+
+
+def test_edge_band_follows_a_curved_contour():
+    yy, xx = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
+    inside = ((xx - 23.3) ** 2 + (yy - 24.1) ** 2) <= 14.0**2
+    band = silhouette_edge_band(inside.float()[None], sigma=1.0, band=2)[0]
+    # contour pixels: inside with an outside 4-neighbour
+    pad = torch.nn.functional.pad(inside[None, None].float(), (1, 1, 1, 1), value=0)[0, 0] > 0
+    nb_out = ~pad[:-2, 1:-1] | ~pad[2:, 1:-1] | ~pad[1:-1, :-2] | ~pad[1:-1, 2:]
+    contour = inside & nb_out
+    assert band[contour].all()
+    cy, cx = contour.nonzero(as_tuple=True)
+    dist = ((yy[..., None] - cy) ** 2 + (xx[..., None] - cx) ** 2).sqrt().amin(-1)
+    assert not band[dist > 4.5].any()  # nothing far from the contour
+    assert band[dist <= 1.0].all()

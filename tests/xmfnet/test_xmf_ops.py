@@ -1,0 +1,144 @@
+import numpy as np
+import pytest
+import torch
+
+from xmfnet import ops
+
+
+def brute_sqdist(x, y):
+    """(B, N, M) squared distances by explicit differences."""
+    return ((x[:, :, None, :] - y[:, None, :, :]) ** 2).sum(-1)
+
+
+def brute_fps(points: np.ndarray, k: int, start: int) -> list[int]:
+    """Textbook farthest point sampling for one cloud, Python loops."""
+    n = len(points)
+    chosen = [start]
+    dist = [float("inf")] * n
+    for _ in range(k - 1):
+        last = points[chosen[-1]]
+        for i in range(n):
+            d = float(((points[i] - last) ** 2).sum())
+            dist[i] = min(dist[i], d)
+        chosen.append(int(np.argmax(dist)))
+    return chosen
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 37, 10_000])
+def test_knn_points_matches_brute_force(chunk):
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(2, 50, 3, generator=g), torch.rand(2, 40, 3, generator=g)
+    dists, idx = ops.knn_points(x, y, K=5, chunk_elements=chunk)
+    ref_d, ref_i = brute_sqdist(x, y).topk(5, dim=2, largest=False)
+    assert dists.shape == (2, 50, 5) and idx.shape == (2, 50, 5)
+    assert torch.equal(idx, ref_i)
+    torch.testing.assert_close(dists, ref_d, rtol=1e-5, atol=1e-6)
+
+
+def test_knn_on_features_and_self():
+    g = torch.Generator().manual_seed(1)
+    f = torch.randn(3, 30, 16, generator=g)
+    idx = ops.knn_indices(f, f, 4, chunk_elements=50)
+    assert torch.equal(idx[..., 0], torch.arange(30).expand(3, 30))  # self first
+    assert torch.equal(idx, brute_sqdist(f, f).topk(4, dim=2, largest=False).indices)
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 100])
+def test_nearest_neighbours_both_directions(chunk):
+    g = torch.Generator().manual_seed(2)
+    x, y = torch.rand(3, 33, 3, generator=g), torch.rand(3, 21, 3, generator=g)
+    nn = ops.nearest_neighbours(x, y, chunk_elements=chunk)
+    full = brute_sqdist(x, y)
+    d_xy, i_xy = full.min(2)
+    d_yx, i_yx = full.min(1)
+    assert torch.equal(nn.idx_xy, i_xy) and torch.equal(nn.idx_yx, i_yx)
+    torch.testing.assert_close(nn.dist_xy, d_xy, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(nn.dist_yx, d_yx, rtol=1e-5, atol=1e-7)
+
+
+def test_chamfer_values_and_gradients_match_full_matrix():
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 17, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(2, 11, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    for norm in (1, 2):
+        full = brute_sqdist(x, y)
+        a, b = full.min(2).values, full.min(1).values
+        ref = (0.5 * (a.sqrt().mean(1) + b.sqrt().mean(1)) if norm == 1 else a.mean(1) + b.mean(1)).mean()
+        gx_ref, gy_ref = torch.autograd.grad(ref, (x, y))
+        got = ops.chamfer_distance(x, y, norm=norm, chunk_elements=5)
+        gx, gy = torch.autograd.grad(got, (x, y))
+        torch.testing.assert_close(got, ref)
+        torch.testing.assert_close(gx, gx_ref)
+        torch.testing.assert_close(gy, gy_ref)
+    per = ops.chamfer_distance(x, y, norm=2, reduction="none")
+    assert per.shape == (2,)
+
+
+def test_chamfer_gradcheck():
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(2, 5, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: ops.chamfer_distance(a, b, norm=1), (x, y))
+    assert torch.autograd.gradcheck(lambda a, b: ops.chamfer_distance(a, b, norm=2, chunk_elements=1), (x, y))
+    assert torch.autograd.gradcheck(lambda a, b: ops.knn_points(a, b, 3)[0], (x, y))
+
+
+def test_chamfer_identical_clouds_has_finite_zero_gradient():
+    x = torch.rand(1, 8, 3, requires_grad=True)
+    loss = ops.chamfer_distance(x, x.detach().clone(), norm=1)
+    loss.backward()
+    assert loss.item() < 1e-5
+    assert torch.isfinite(x.grad).all()
+
+
+def test_chamfer_memory_is_bounded_by_blocks(monkeypatch):
+    """B=32, N=2048: no distance block above the CPU budget (a full matrix is 134M floats)."""
+    sizes = []
+    real_bmm = torch.bmm
+
+    def recording_bmm(a, b):
+        out = real_bmm(a, b)
+        sizes.append(out.numel())
+        return out
+
+    monkeypatch.setattr(torch, "bmm", recording_bmm)
+    x = torch.rand(32, 2048, 3, requires_grad=True)
+    y = torch.rand(32, 2048, 3)
+    ops.chamfer_distance(x, y).backward()
+    assert sizes and max(sizes) <= ops.DEFAULT_CHUNK_ELEMENTS["cpu"] < 32 * 2048 * 2048
+    assert torch.isfinite(x.grad).all()
+
+
+def test_fps_matches_reference_and_is_prefix_stable():
+    g = torch.Generator().manual_seed(5)
+    pts = torch.rand(3, 64, 3, generator=g)
+    sampled, idx = ops.sample_farthest_points(pts, 16)
+    for b in range(3):
+        assert idx[b].tolist() == brute_fps(pts[b].numpy(), 16, start=0)
+    torch.testing.assert_close(sampled, ops.gather_points(pts, idx))
+    _, idx8 = ops.sample_farthest_points(pts, 8)
+    assert torch.equal(idx8, idx[:, :8])
+
+
+def test_fps_random_start_uses_generator():
+    pts = torch.rand(4, 40, 3, generator=torch.Generator().manual_seed(6))
+    _, a = ops.sample_farthest_points(pts, 10, random_start=True, generator=torch.Generator().manual_seed(1))
+    _, b = ops.sample_farthest_points(pts, 10, random_start=True, generator=torch.Generator().manual_seed(1))
+    starts = torch.randint(40, (4,), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+    assert torch.equal(a[:, 0], starts)
+    for i in range(4):
+        assert a[i].tolist() == brute_fps(pts[i].numpy(), 10, start=int(starts[i]))
+    with pytest.raises(ValueError):
+        ops.sample_farthest_points(pts, 41)
+
+
+def test_gather_points_shapes_and_values():
+    pts = torch.arange(2 * 5 * 2, dtype=torch.float32).view(2, 5, 2)
+    idx = torch.tensor([[[0, 4], [1, 1]], [[3, 2], [0, 0]]])
+    out = ops.gather_points(pts, idx)
+    assert out.shape == (2, 2, 2, 2)
+    for b in range(2):
+        for i in range(2):
+            for j in range(2):
+                assert torch.equal(out[b, i, j], pts[b, idx[b, i, j]])

@@ -1,0 +1,181 @@
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from xmfnet import TrainConfig, Trainer, get_config, run_training
+
+from xmf_helpers import make_batch, simple_mixup, simple_resample
+
+SMALL = get_config("small")
+# All 512 output points come from the decoder, so the rendering term has something to move.
+SMALL_NO_KEEP = get_config("small", keep_points=0, decoder_points=128)
+
+
+def weak_config(**kw):
+    base = dict(mode="weak", render_radius=0.08, render_lambda=1.0, epochs=1000)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def read_jsonl(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_lr_schedule_reaches_the_optimizer():
+    batch = make_batch(2)
+    tr = Trainer(SMALL, TrainConfig(milestones=(1, 2), epochs=3), progress=False)
+    assert tr.scheduler.optimizer is tr.optimizer
+    seen = [tr.lr]
+    for epoch in (1, 2, 3):
+        tr.fit([batch], epochs=epoch)
+        seen.append(tr.optimizer.param_groups[0]["lr"])
+    assert seen == pytest.approx([1e-3, 1e-4, 1e-5, 1e-5])  # two milestones, two decays
+    assert tr.step == 3 and tr.epoch == 3
+
+
+def test_supervised_run_overfits_and_writes_outputs(tmp_path):
+    batch = make_batch(4, seed=3)
+    tr = Trainer(SMALL, TrainConfig(epochs=1), tmp_path, progress=False)
+    tr.fit([batch] * 40, val_data=[batch])
+    steps = [r for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "step"]
+    assert [r["step"] for r in steps] == list(range(1, 41)) and {r["epoch"] for r in steps} == {1}
+    assert all(r["phase"] == "supervised" and r["samples_per_s"] > 0 and "lr" in r for r in steps)
+    first, last = steps[0]["cd_l1"], np.mean([r["cd_l1"] for r in steps[-3:]])
+    assert last < 0.5 * first
+    epochs = [r for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert len(epochs) == 1 and epochs[0]["epoch"] == 1
+    assert epochs[0]["val_cd"] > 0 and 0 <= epochs[0]["val_fscore"] <= 1
+    png = cv2.imread(str(tmp_path / "curves.png"))
+    assert png is not None and png.shape == (480, 1920, 3) and png.std() > 0
+    assert (tmp_path / "checkpoints" / "last.pt").exists()
+    assert (tmp_path / "checkpoints" / "epoch_0001.pt").exists()
+    assert not list((tmp_path / "checkpoints").glob(".*tmp*"))
+
+
+def test_weak_run_alternates_and_rendering_loss_falls():
+    batch = make_batch(4, seed=0)
+    batch["gt"] = torch.full_like(batch["gt"], float("nan"))  # weak mode must never read it
+    tr = Trainer(SMALL_NO_KEEP, weak_config(), resample=simple_resample, mixup=simple_mixup, progress=False)
+    logs = [tr.train_step(batch) for _ in range(60)]
+    assert all("wcd" in r for r in logs[0::2]) and all("dcd" in r and "render" in r for r in logs[1::2])
+    assert all(math.isfinite(r["loss"]) for r in logs)
+    render = [r["render"] for r in logs[1::2]]
+    # lambda = 1 gives ratios of 0.37-0.53 over seeds; without the rendering term (lambda = 0) the
+    # Chamfer terms alone reach only 0.75-0.78, so this bound needs the rendering gradient.
+    assert np.mean(render[-4:]) < 0.65 * np.mean(render[:4])
+
+
+def test_rendering_term_contributes_gradients():
+    """Same state, batch and RNG: an image step with lambda > 0 moves the weights differently."""
+    batch = make_batch(4, seed=1)
+    grads = []
+    for lam in (0.0, 1.0):
+        tr = Trainer(SMALL_NO_KEEP, weak_config(render_lambda=lam), resample=simple_resample, mixup=simple_mixup,
+                     progress=False)
+        tr.step = 1  # odd step: the L_I phase
+        loss, logs = tr._image_loss(batch)
+        loss.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in tr.model.parameters() if p.grad is not None]))
+        assert logs["render"] > 0
+    assert not torch.allclose(grads[0], grads[1])
+
+
+def test_render_size_rescales_camera_and_silhouette(monkeypatch):
+    import xmfnet.train as train_module
+    from xmfnet.render import scale_intrinsics
+
+    seen = {}
+    real_render, real_loss = train_module.render_silhouette, train_module.rendering_loss
+
+    def spy_render(points, K, R, t, size, radius):
+        seen.update(K=K, size=size, n=points.shape[0])
+        return real_render(points, K, R, t, size, radius)
+
+    def spy_loss(rendered, sil, *args):
+        seen.update(rendered=rendered.shape, sil=sil)
+        return real_loss(rendered, sil, *args)
+
+    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(train_module, "rendering_loss", spy_loss)
+    batch = make_batch(4, seed=2, image_size=64)
+    tr = Trainer(SMALL_NO_KEEP, weak_config(render_size=32), resample=simple_resample, mixup=simple_mixup,
+                 progress=False)
+    tr.step = 1
+    _, logs = tr._image_loss(batch)
+    assert seen["n"] == 2 and seen["size"] == (32, 32) and seen["rendered"] == (2, 32, 32)
+    torch.testing.assert_close(seen["K"], scale_intrinsics(batch["K"][2:], (64, 64), (32, 32)))
+    expect = (torch.nn.functional.avg_pool2d(batch["silhouette"][2:], 2) >= 0.5).float()
+    torch.testing.assert_close(seen["sil"], expect)
+    assert 0 < logs["render"] < 1
+
+
+def _params(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path):
+    data = [make_batch(2, seed=s, image_size=64) for s in range(3)]
+    cfg = weak_config(render_size=32, milestones=(1,), epochs=2, seed=7)
+    kw = dict(resample=simple_resample, mixup=simple_mixup, progress=False)
+
+    straight = Trainer(SMALL, cfg, tmp_path / "a", **kw)
+    straight.fit(data)
+    assert straight.step == 6
+    # epoch means average each term over the steps that have it (L_PC on steps 1, 3; L_I on 2)
+    recs = read_jsonl(tmp_path / "a" / "metrics.jsonl")
+    steps = {r["step"]: r for r in recs if r["kind"] == "step"}
+    epoch1 = next(r for r in recs if r["kind"] == "epoch" and r["epoch"] == 1)
+    assert epoch1["wcd"] == pytest.approx((steps[1]["wcd"] + steps[3]["wcd"]) / 2)
+    assert epoch1["dcd"] == pytest.approx(steps[2]["dcd"]) and epoch1["render"] == pytest.approx(steps[2]["render"])
+
+    first = Trainer(SMALL, cfg, tmp_path / "b", **kw)
+    first.fit(data, max_steps=4)  # stops mid-epoch 2, after the LR milestone
+    assert (first.epoch, first.step, first.batch_in_epoch) == (1, 4, 1)
+    ckpt_path = tmp_path / "b" / "checkpoints" / "last.pt"
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    assert ckpt["model_config"] == SMALL.to_dict() and ckpt["train_config"]["mode"] == "weak"
+    assert isinstance(ckpt["rng"]["augment"][0], torch.Tensor)
+    del first
+
+    resumed = Trainer.from_checkpoint(ckpt_path, tmp_path / "b", **kw)
+    assert resumed.lr == pytest.approx(1e-4)
+    resumed.fit(data)
+    assert resumed.step == 6
+    a, b = _params(straight.model), _params(resumed.model)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # the resumed log continues where the checkpoint left off, without duplicates
+    steps = [r["step"] for r in read_jsonl(tmp_path / "b" / "metrics.jsonl") if r["kind"] == "step"]
+    assert steps == list(range(1, 7))
+    # sanity: the weights did move during the last two steps
+    assert any(not torch.equal(a[k], ckpt["model"][k]) for k in a)
+
+
+def test_load_rejects_a_different_architecture(tmp_path):
+    tr = Trainer(SMALL, TrainConfig(), progress=False)
+    path = tr.save_checkpoint(tmp_path / "c.pt")
+    other = Trainer(get_config("small", unimodal=True), TrainConfig(), progress=False)
+    with pytest.raises(ValueError):
+        other.load_checkpoint(path)
+
+
+def test_run_training_resumes_from_last(tmp_path):
+    data = [make_batch(2, seed=s) for s in range(2)]
+    tr = run_training(SMALL, TrainConfig(epochs=1), data, tmp_path, progress=False)
+    assert (tr.epoch, tr.step) == (1, 2)
+    tr = run_training(SMALL, TrainConfig(epochs=2), data, tmp_path, progress=False)
+    assert (tr.epoch, tr.step) == (2, 4)
+    epochs = [r["epoch"] for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert epochs == [1, 2]
+
+
+def test_unimodal_training_step_without_images():
+    batch = make_batch(2)
+    del batch["image"]
+    tr = Trainer(get_config("small", unimodal=True), TrainConfig(), progress=False)
+    assert math.isfinite(tr.train_step(batch)["loss"])

@@ -1,0 +1,31 @@
+"""Worker for test_xmf_ddp.py, run by torchrun: trains the small model on a rank-specific
+synthetic shard and saves this rank's final parameters to OUT/ranks/rank<R>.pt."""
+
+import sys
+from pathlib import Path
+
+import torch
+
+from xmf_helpers import make_batch
+from xmfnet import TrainConfig, Trainer, get_config
+from xmfnet.distributed import shutdown_distributed
+
+
+def main(out: str) -> None:
+    trainer = Trainer(get_config("small"), TrainConfig(epochs=2, milestones=(1,)), out, progress=False)
+    rank, world = trainer.ctx.rank, trainer.ctx.world_size
+    init = {k: v.clone() for k, v in trainer.model.named_parameters()}
+
+    def shard(epoch: int):  # different data on every rank and epoch
+        return [make_batch(2, seed=1000 * epoch + 10 * rank + i) for i in range(2)]
+
+    trainer.fit(shard)
+    ranks = Path(out) / "ranks"
+    ranks.mkdir(parents=True, exist_ok=True)
+    torch.save({"rank": rank, "world": world, "init": init, "lr": trainer.lr,
+                "params": dict(trainer.model.named_parameters())}, ranks / f"rank{rank}.pt")
+    shutdown_distributed()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

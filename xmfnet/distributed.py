@@ -1,0 +1,84 @@
+"""Process-group setup for single-process and ``torchrun`` runs.
+
+Under torchrun (``WORLD_SIZE`` > 1 in the environment) the process group is created
+with NCCL when CUDA is available and gloo otherwise; each rank uses
+``cuda:LOCAL_RANK`` or the CPU. Without torchrun everything degrades to one process.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """rank / world_size / local_rank of this process and the device it trains on."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0, the only process that writes files."""
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def init_distributed(device: str | torch.device | None = None) -> DistContext:
+    """Read the torchrun environment and create the process group if needed.
+
+    Args:
+        device: force a device ("cpu", "cuda", "cuda:1"); default: ``cuda:LOCAL_RANK``
+            if CUDA is available, else CPU. A bare "cuda" also means ``cuda:LOCAL_RANK``.
+
+    Returns:
+        :class:`DistContext`. Safe to call again once the group exists.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device is None:
+        dev = torch.device(f"cuda:{local}") if torch.cuda.is_available() else torch.device("cpu")
+    else:
+        dev = torch.device(device)
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device(f"cuda:{local}")
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    if dist.is_initialized():
+        rank, world = dist.get_rank(), dist.get_world_size()
+    return DistContext(rank=rank, world_size=world, local_rank=local, device=dev)
+
+
+def shutdown_distributed() -> None:
+    """Destroy the process group if this process created one."""
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def barrier(ctx: DistContext) -> None:
+    if ctx.distributed:
+        dist.barrier()
+
+
+def all_reduce_mean(values: dict[str, float], ctx: DistContext) -> dict[str, float]:
+    """Mean of scalar metrics over ranks (identity when not distributed)."""
+    if not ctx.distributed or not values:
+        return dict(values)
+    keys = sorted(values)
+    backend_device = ctx.device if dist.get_backend() == "nccl" else torch.device("cpu")
+    buf = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=backend_device)
+    dist.all_reduce(buf)
+    buf /= ctx.world_size
+    return dict(zip(keys, buf.tolist()))

@@ -1,0 +1,159 @@
+"""Evaluation: per-sample metrics, per-category / per-view summaries, Markdown + JSON reports.
+
+The numbers follow ``xmfnet.metrics`` (CD x 10^3 on squared distances, F-score@0.001).
+The headline "mean" is the mean over categories of the per-category means, which is
+how ViPC / XMFnet tables are averaged; the mean over all samples is reported too.
+Results do not depend on batch order: samples are sorted before aggregation and the
+model runs in eval mode with deterministic FPS.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from .metrics import FSCORE_THRESHOLD, completion_metrics
+
+SYNSET_NAMES = {
+    "02691156": "airplane", "02933112": "cabinet", "02958343": "car", "03001627": "chair",
+    "03636649": "lamp", "04256520": "sofa", "04379243": "table", "04530566": "watercraft",
+    "02828884": "bench", "03211117": "monitor", "03691459": "speaker", "04090263": "firearm",
+    "04401088": "cellphone",
+}
+
+
+def _mean(values: Iterable[float]) -> float:
+    values = list(values)
+    return math.fsum(values) / len(values) if values else float("nan")
+
+
+@dataclass
+class EvalReport:
+    """Per-sample results; summaries are computed on demand.
+
+    samples: one dict per evaluated pair with keys category, model, view_partial,
+        view_image, cd (x 10^3), fscore.
+    """
+
+    samples: list[dict[str, Any]] = field(default_factory=list)
+    threshold: float = FSCORE_THRESHOLD
+
+    def sorted_samples(self) -> list[dict[str, Any]]:
+        return sorted(self.samples, key=lambda s: (s["category"], s["model"], s["view_partial"], s["view_image"]))
+
+    def summary(self) -> dict[str, Any]:
+        """Aggregates as plain JSON-able data.
+
+        Returns a dict with
+            "per_category": {synset: {"name", "n", "cd", "fscore"}},
+            "mean": {"cd", "fscore"} over categories, "overall": {"cd", "fscore", "n"} over samples,
+            "per_view": {synset: {"views": {view: {"n", "cd", "fscore"}}, "mean_cd",
+                "best_view", "best_cd", "worst_view", "worst_cd"}} grouped by the partial's view
+                index (mean_cd: mean over views of the per-view means),
+            "threshold".
+        """
+        samples = self.sorted_samples()
+        by_cat: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for s in samples:
+            by_cat[s["category"]].append(s)
+        per_category, per_view = {}, {}
+        for cat, rows in by_cat.items():
+            per_category[cat] = {"name": SYNSET_NAMES.get(cat, cat), "n": len(rows),
+                                 "cd": _mean(r["cd"] for r in rows), "fscore": _mean(r["fscore"] for r in rows)}
+            views: dict[int, list[dict[str, Any]]] = defaultdict(list)
+            for r in rows:
+                views[int(r["view_partial"])].append(r)
+            table = {v: {"n": len(vr), "cd": _mean(r["cd"] for r in vr), "fscore": _mean(r["fscore"] for r in vr)}
+                     for v, vr in sorted(views.items())}
+            best = min(table, key=lambda v: (table[v]["cd"], v))
+            worst = max(table, key=lambda v: (table[v]["cd"], -v))
+            per_view[cat] = {"views": {str(v): m for v, m in table.items()},
+                             "mean_cd": _mean(m["cd"] for m in table.values()),
+                             "best_view": best, "best_cd": table[best]["cd"],
+                             "worst_view": worst, "worst_cd": table[worst]["cd"]}
+        return {
+            "per_category": per_category,
+            "mean": {"cd": _mean(c["cd"] for c in per_category.values()),
+                     "fscore": _mean(c["fscore"] for c in per_category.values())},
+            "overall": {"n": len(samples), "cd": _mean(s["cd"] for s in samples),
+                        "fscore": _mean(s["fscore"] for s in samples)},
+            "per_view": per_view,
+            "threshold": self.threshold,
+        }
+
+    def to_markdown(self) -> str:
+        """Table per category (CD x 10^3, F-score, best / worst view) plus the means."""
+        s = self.summary()
+        lines = [f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | best view (CD) | worst view (CD) |",
+                 "|---|---|---:|---:|---:|---:|---:|"]
+        for cat, m in s["per_category"].items():
+            v = s["per_view"][cat]
+            lines.append(f"| {m['name']} | {cat} | {m['n']} | {m['cd']:.3f} | {m['fscore']:.3f} | "
+                         f"{v['best_view']:02d} ({v['best_cd']:.3f}) | {v['worst_view']:02d} ({v['worst_cd']:.3f}) |")
+        lines.append(f"| **mean (over categories)** | | {s['overall']['n']} | **{s['mean']['cd']:.3f}** | "
+                     f"**{s['mean']['fscore']:.3f}** | | |")
+        lines.append(f"| mean (over samples) | | {s['overall']['n']} | {s['overall']['cd']:.3f} | "
+                     f"{s['overall']['fscore']:.3f} | | |")
+        return "\n".join(lines) + "\n"
+
+    def save(self, out_dir: str | os.PathLike) -> dict[str, Path]:
+        """Write ``metrics.json`` (summary), ``metrics.md`` (table), ``samples.jsonl`` (per sample)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {"json": out / "metrics.json", "markdown": out / "metrics.md", "samples": out / "samples.jsonl"}
+        paths["json"].write_text(json.dumps(self.summary(), indent=2, sort_keys=True) + "\n")
+        paths["markdown"].write_text(self.to_markdown())
+        paths["samples"].write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in self.sorted_samples()))
+        return paths
+
+
+@torch.no_grad()
+def evaluate_model(
+    model: torch.nn.Module,
+    data: Iterable[dict[str, Any]],
+    device: str | torch.device | None = None,
+    threshold: float = FSCORE_THRESHOLD,
+    progress: bool = False,
+) -> EvalReport:
+    """Run ``model`` over batches (the training batch contract) and score against "gt".
+
+    Args:
+        model: an :class:`xmfnet.nn.XMFnet` (or DDP-unwrapped equivalent); put in eval
+            mode for the call and restored afterwards.
+        data: iterable of batch dicts with "partial", "image", "gt", "category", "model",
+            "view_partial", "view_image".
+        device: where to run (default: the model's device).
+        threshold: F-score threshold on squared distance.
+
+    Returns:
+        :class:`EvalReport`.
+    """
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    unimodal = getattr(getattr(model, "config", None), "unimodal", False)
+    report = EvalReport(threshold=threshold)
+    try:
+        for batch in tqdm(data, desc="eval", disable=not progress, leave=False):
+            image = None if unimodal else batch["image"].to(device)
+            pred = model(batch["partial"].to(device), image)
+            m = completion_metrics(pred, batch["gt"].to(device), threshold)
+            cd, fs = m["cd"].cpu().tolist(), m["fscore"].cpu().tolist()
+            for i in range(len(cd)):
+                report.samples.append({
+                    "category": str(batch["category"][i]), "model": str(batch["model"][i]),
+                    "view_partial": int(batch["view_partial"][i]), "view_image": int(batch["view_image"][i]),
+                    "cd": cd[i], "fscore": fs[i],
+                })
+    finally:
+        model.train(was_training)
+    return report

@@ -1,0 +1,286 @@
+"""Point cloud operations in pure PyTorch: nearest neighbours, Chamfer distance,
+farthest point sampling and gather helpers.
+
+Conventions (as in PyTorch3D): clouds are batch-first, channels-last tensors,
+``(B, N, D)`` with ``D = 3`` for coordinates or ``D = C`` for features. Every
+distance returned here is a *squared* Euclidean distance unless stated otherwise.
+
+Nearest-neighbour searches never keep a full ``(B, N, M)`` distance matrix alive:
+indices are found block by block without autograd, and the distances that are
+returned are recomputed from the gathered neighbours, so gradients flow through
+``(B, N, K, D)`` differences only.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+# Upper bound on the entries of one distance block. On CPU small, cache-friendly blocks
+# are fastest (2**22 floats = 16 MB: 64 query rows at B=32, M=2048); on GPU larger
+# blocks (256 MB) mean fewer kernel launches.
+DEFAULT_CHUNK_ELEMENTS = {"cpu": 1 << 22, "cuda": 1 << 26}
+
+
+def _as_float(x: torch.Tensor) -> torch.Tensor:
+    """Half-precision inputs are promoted: nearest-neighbour ranking in fp16/bf16 is too coarse."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
+def _rows_per_block(batch: int, cols: int, chunk_elements: int | None, device: torch.device) -> int:
+    if chunk_elements is None:
+        chunk_elements = DEFAULT_CHUNK_ELEMENTS.get(device.type, DEFAULT_CHUNK_ELEMENTS["cpu"])
+    budget = int(chunk_elements)
+    return max(1, budget // max(1, batch * cols))
+
+
+def _check_clouds(x: torch.Tensor, y: torch.Tensor) -> None:
+    if x.dim() != 3 or y.dim() != 3:
+        raise ValueError(f"expected (B, N, D) and (B, M, D) tensors, got {tuple(x.shape)} and {tuple(y.shape)}")
+    if x.shape[0] != y.shape[0] or x.shape[2] != y.shape[2]:
+        raise ValueError(f"batch size or dimension mismatch: {tuple(x.shape)} vs {tuple(y.shape)}")
+
+
+def _augment(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lift clouds so that one batched matmul yields squared distances.
+
+    ``[x, 1, |x|^2] . [-2 y, |y|^2, 1] = |x - y|^2``: a single GEMM per block, with no
+    extra elementwise passes over the (B, c, M) block.
+
+    Args:
+        x: (B, N, D) float, y: (B, M, D) float.
+    Returns:
+        (B, N, D + 2) and (B, D + 2, M) float.
+    """
+    x_aug = torch.cat([x, torch.ones_like(x[..., :1]), (x * x).sum(-1, keepdim=True)], dim=-1)
+    y_aug = torch.cat([-2.0 * y, (y * y).sum(-1, keepdim=True), torch.ones_like(y[..., :1])], dim=-1)
+    return x_aug, y_aug.transpose(1, 2).contiguous()
+
+
+def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather rows of a batched cloud.
+
+    Args:
+        points: (B, N, C) float.
+        idx: (B, *S) int64 indices into N (any trailing shape S, e.g. (B, K) or (B, N, K)).
+
+    Returns:
+        (B, *S, C) with ``out[b, s] = points[b, idx[b, s]]``; differentiable w.r.t. ``points``.
+    """
+    B, _, C = points.shape
+    flat = idx.reshape(B, -1)
+    out = points.gather(1, flat.unsqueeze(-1).expand(-1, -1, C))
+    return out.view(*idx.shape, C)
+
+
+def knn_indices(
+    x: torch.Tensor, y: torch.Tensor, K: int, chunk_elements: int | None = None
+) -> torch.Tensor:
+    """Indices of the K nearest references of every query (no autograd).
+
+    Args:
+        x: (B, N, D) float queries.
+        y: (B, M, D) float references, M >= K.
+        K: number of neighbours.
+        chunk_elements: max entries of one distance block (default per device type:
+            ``DEFAULT_CHUNK_ELEMENTS``).
+
+    Returns:
+        (B, N, K) int64, sorted by increasing distance. When x is y every point is its
+        own first neighbour.
+    """
+    _check_clouds(x, y)
+    B, N, _ = x.shape
+    M = y.shape[1]
+    if not 1 <= K <= M:
+        raise ValueError(f"K={K} must be in [1, M={M}]")
+    with torch.no_grad(), torch.autocast(x.device.type, enabled=False):
+        x, y = _as_float(x.detach()), _as_float(y.detach())
+        x_aug, y_aug = _augment(x, y)
+        rows = _rows_per_block(B, M, chunk_elements, x.device)
+        out = torch.empty((B, N, K), dtype=torch.long, device=x.device)
+        for s in range(0, N, rows):
+            d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
+            if K == 1:
+                out[:, s : s + rows, 0] = d.argmin(2)
+            else:
+                out[:, s : s + rows] = d.topk(K, dim=2, largest=False, sorted=True).indices
+    return out
+
+
+def knn_points(
+    x: torch.Tensor, y: torch.Tensor, K: int, chunk_elements: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """K nearest neighbours with differentiable squared distances.
+
+    Args:
+        x: (B, N, D) float queries.
+        y: (B, M, D) float references.
+        K: number of neighbours.
+        chunk_elements: see :func:`knn_indices`.
+
+    Returns:
+        dists: (B, N, K) float squared distances, differentiable w.r.t. x and y.
+        idx: (B, N, K) int64 indices into y, nearest first.
+    """
+    idx = knn_indices(x, y, K, chunk_elements)
+    with torch.autocast(x.device.type, enabled=False):
+        x, y = _as_float(x), _as_float(y)
+        diff = x.unsqueeze(2) - gather_points(y, idx)
+        return (diff * diff).sum(-1), idx
+
+
+class NearestNeighbours(NamedTuple):
+    """Nearest neighbours in both directions between clouds x (B, N, D) and y (B, M, D).
+
+    dist_xy: (B, N) float squared distance from each x to its nearest y.
+    idx_xy: (B, N) int64 index of that y.
+    dist_yx: (B, M) float squared distance from each y to its nearest x.
+    idx_yx: (B, M) int64 index of that x.
+    """
+
+    dist_xy: torch.Tensor
+    idx_xy: torch.Tensor
+    dist_yx: torch.Tensor
+    idx_yx: torch.Tensor
+
+
+def nearest_neighbours(
+    x: torch.Tensor, y: torch.Tensor, chunk_elements: int | None = None
+) -> NearestNeighbours:
+    """Nearest neighbours x -> y and y -> x from a single blocked pass.
+
+    Each block of queries yields its row minima (x -> y) and updates running column
+    minima (y -> x), so both directions cost one sweep over the distance matrix and
+    memory stays at one block. Ties resolve to the lowest index, like ``argmin`` on the
+    full matrix. Distances are recomputed from gathered points and are differentiable.
+
+    Args:
+        x: (B, N, D) float.
+        y: (B, M, D) float.
+        chunk_elements: see :func:`knn_indices`.
+
+    Returns:
+        :class:`NearestNeighbours` with (B, N) and (B, M) fields.
+    """
+    _check_clouds(x, y)
+    B, N, _ = x.shape
+    M = y.shape[1]
+    with torch.no_grad(), torch.autocast(x.device.type, enabled=False):
+        xd, yd = _as_float(x.detach()), _as_float(y.detach())
+        x_aug, y_aug = _augment(xd, yd)
+        rows = _rows_per_block(B, M, chunk_elements, x.device)
+        idx_xy = torch.empty((B, N), dtype=torch.long, device=x.device)
+        best_yx = torch.full((B, M), float("inf"), dtype=xd.dtype, device=x.device)
+        idx_yx = torch.zeros((B, M), dtype=torch.long, device=x.device)
+        for s in range(0, N, rows):
+            d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M), may dip below 0 by rounding
+            idx_xy[:, s : s + rows] = d.argmin(2)
+            col_min, col_arg = d.min(1)
+            better = col_min < best_yx
+            best_yx = torch.where(better, col_min, best_yx)
+            idx_yx = torch.where(better, col_arg + s, idx_yx)
+    with torch.autocast(x.device.type, enabled=False):
+        x, y = _as_float(x), _as_float(y)
+        dxy = x - gather_points(y, idx_xy)
+        dyx = y - gather_points(x, idx_yx)
+        return NearestNeighbours((dxy * dxy).sum(-1), idx_xy, (dyx * dyx).sum(-1), idx_yx)
+
+
+def safe_sqrt(d: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """sqrt with finite gradients: exact above ``eps``, the linear ramp d / sqrt(eps) below
+    (continuous at eps, 0 at 0), instead of sqrt's infinite slope at 0.
+
+    Args:
+        d: any shape, non-negative float (squared distances).
+    """
+    root = torch.sqrt(d.clamp_min(eps))
+    return torch.where(d > eps, root, d / eps**0.5)
+
+
+def chamfer_distance(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    norm: int = 1,
+    reduction: str = "mean",
+    chunk_elements: int | None = None,
+) -> torch.Tensor:
+    """Chamfer distance between two batched clouds.
+
+    ``norm=1`` (paper eq. 5, the training loss):
+        CD = ( mean_i ||x_i - NN_y(x_i)|| + mean_j ||y_j - NN_x(y_j)|| ) / 2
+    ``norm=2`` (squared, the field's evaluation convention, *not* halved):
+        CD = mean_i ||x_i - NN_y(x_i)||^2 + mean_j ||y_j - NN_x(y_j)||^2
+
+    Args:
+        x: (B, N, D) float.
+        y: (B, M, D) float.
+        norm: 1 (Euclidean) or 2 (squared).
+        reduction: "mean" over the batch (scalar) or "none" ((B,) per cloud).
+        chunk_elements: see :func:`knn_indices`.
+
+    Returns:
+        () or (B,) float, differentiable w.r.t. both clouds.
+    """
+    nn = nearest_neighbours(x, y, chunk_elements)
+    if norm == 1:
+        per_cloud = 0.5 * (safe_sqrt(nn.dist_xy).mean(1) + safe_sqrt(nn.dist_yx).mean(1))
+    elif norm == 2:
+        per_cloud = nn.dist_xy.mean(1) + nn.dist_yx.mean(1)
+    else:
+        raise ValueError(f"norm must be 1 or 2, got {norm}")
+    if reduction == "mean":
+        return per_cloud.mean()
+    if reduction == "none":
+        return per_cloud
+    raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+
+
+def sample_farthest_points(
+    points: torch.Tensor,
+    K: int,
+    random_start: bool = False,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched farthest point sampling (no autograd through the selection).
+
+    The greedy choice is sequential by nature, so the loop runs over the K selected
+    samples; each iteration is vectorised over the batch and all N points. The result
+    is a prefix-stable ordering: the first k indices of a K-sample run equal a k-sample
+    run with the same start.
+
+    Args:
+        points: (B, N, D) float.
+        K: number of samples, 1 <= K <= N.
+        random_start: start at a uniformly random index per cloud (drawn from
+            ``generator``) instead of index 0.
+        generator: torch.Generator used when ``random_start``; its device decides where
+            the start indices are drawn.
+
+    Returns:
+        sampled: (B, K, D) float, ``gather_points(points, idx)`` (differentiable gather).
+        idx: (B, K) int64 indices into N, in selection order.
+    """
+    if points.dim() != 3:
+        raise ValueError(f"expected (B, N, D) points, got {tuple(points.shape)}")
+    B, N, _ = points.shape
+    if not 1 <= K <= N:
+        raise ValueError(f"K={K} must be in [1, N={N}]")
+    device = points.device
+    with torch.no_grad(), torch.autocast(device.type, enabled=False):
+        p = _as_float(points.detach())
+        if random_start:
+            gen_device = generator.device if generator is not None else device
+            cur = torch.randint(N, (B,), generator=generator, device=gen_device).to(device)
+        else:
+            cur = torch.zeros(B, dtype=torch.long, device=device)
+        idx = torch.empty((B, K), dtype=torch.long, device=device)
+        min_d = torch.full((B, N), float("inf"), dtype=p.dtype, device=device)
+        rows = torch.arange(B, device=device)
+        for i in range(K):
+            idx[:, i] = cur
+            diff = p - p[rows, cur].unsqueeze(1)
+            min_d = torch.minimum(min_d, (diff * diff).sum(-1))
+            cur = min_d.argmax(1)
+    return gather_points(points, idx), idx

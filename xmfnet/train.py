@@ -1,0 +1,445 @@
+"""Training loop: supervised and weakly supervised XMFnet, single process or DDP.
+
+Data contract: the trainer iterates over batch dicts as produced by the project's
+loaders (tensors on the CPU; the trainer moves what it needs to its device)::
+
+    "partial" (B, N, 3) float32      "gt" (B, 2048, 3) float32
+    "image" (B, 3, 224, 224) float32 in [0, 1]
+    "silhouette" (B, 1, 224, 224) float32 in {0, 1}
+    "K" (B, 3, 3), "R" (B, 3, 3), "t" (B, 3) float32: camera of the image view, in the
+        frame of the clouds (OpenCV convention, see ``xmfnet.render``)
+    "category", "model": list[str]; "view_partial", "view_image": (B,) int64
+
+Supervised mode uses partial, image, gt. Weak mode never reads gt: it uses partial,
+image and, for the rendering term, silhouette and K, R, t.
+
+Augmentations of the weak mode are injected callables (the project's implementations
+live in ``vipcdata.augment``), both driven by the trainer's CPU ``torch.Generator``
+(seeded, per rank, saved in checkpoints); they get the batch tensors wherever the loader
+put them, so they should draw random numbers on the CPU and move them if needed:
+
+    resample(partial (B, N, 3), generator) -> (input (B, N', 3), pseudo_gt (B, M, 3))
+    mixup(batch: dict, generator) -> dict   # same keys and shapes; mixes "partial", "gt", "image"
+
+Under ``torchrun`` every rank must build a :class:`Trainer` and iterate over its own
+shard with the same number of batches; only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from .config import TrainConfig, XMFnetConfig
+from .distributed import DistContext, all_reduce_mean, barrier, init_distributed
+from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, weighted_chamfer
+from .nn import XMFnet
+from .plot import plot_training_curves
+from .render import render_silhouette, scale_intrinsics
+
+Batch = dict[str, Any]
+Resample = Callable[[torch.Tensor, torch.Generator], tuple[torch.Tensor, torch.Tensor]]
+Mixup = Callable[[Batch, torch.Generator], Batch]
+DataSource = Iterable[Batch] | Callable[[int], Iterable[Batch]]
+
+CHECKPOINT_VERSION = 1
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to ``path`` via a temporary file in the same folder and ``os.replace``,
+    so a crash never leaves a truncated checkpoint behind."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _slice_batch(batch: Batch, sl: slice) -> Batch:
+    """Rows ``sl`` of every tensor / list entry of a batch."""
+    return {k: (v[sl] if isinstance(v, (torch.Tensor, list, tuple)) else v) for k, v in batch.items()}
+
+
+class Trainer:
+    """Owns model, optimizer, LR schedule, AMP scaler, augmentation RNG and counters.
+
+    Args:
+        model_config: architecture (``xmfnet.config.get_config(...)``).
+        train_config: hyper-parameters; ``mode="weak"`` needs ``resample`` and ``mixup``.
+        out_dir: where rank 0 writes ``metrics.jsonl``, ``curves.png`` and
+            ``checkpoints/``; None writes nothing.
+        resample, mixup: weak-mode augmentations (see the module docstring).
+        device: override the device (default: ``cuda:LOCAL_RANK`` if available, else CPU).
+        progress: show a tqdm bar on rank 0.
+
+    Attributes:
+        model: the bare :class:`XMFnet` (unwrapped; what checkpoints store).
+        epoch: completed epochs; step: optimizer steps taken; batch_in_epoch: batches of
+            the current epoch already consumed (non-zero only after a mid-epoch stop).
+    """
+
+    def __init__(
+        self,
+        model_config: XMFnetConfig,
+        train_config: TrainConfig,
+        out_dir: str | os.PathLike | None = None,
+        *,
+        resample: Resample | None = None,
+        mixup: Mixup | None = None,
+        device: str | torch.device | None = None,
+        progress: bool = True,
+    ):
+        if train_config.mode == "weak" and (resample is None or mixup is None):
+            raise ValueError("weak mode needs the resample and mixup augmentations")
+        self.model_config = model_config
+        self.config = train_config
+        self.ctx: DistContext = init_distributed(device)
+        self.device = self.ctx.device
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.resample = resample
+        self.mixup = mixup
+        self.progress = progress
+
+        # Same initial weights on every rank, without touching the global RNG.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(train_config.seed)
+            self.model = XMFnet(model_config).to(self.device)
+        self.net: torch.nn.Module = self.model
+        if self.ctx.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = DistributedDataParallel(self.model, device_ids=ids)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=list(train_config.milestones), gamma=train_config.gamma
+        )
+        on_cuda = self.device.type == "cuda"
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(train_config.amp) if on_cuda else None
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.generator = torch.Generator().manual_seed(train_config.seed + 1_000_003 * (self.ctx.rank + 1))
+        self.epoch = 0
+        self.step = 0
+        self.batch_in_epoch = 0
+
+    # ------------------------------------------------------------------ helpers
+
+    @property
+    def lr(self) -> float:
+        return self.optimizer.param_groups[0]["lr"]
+
+    def _autocast(self):
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast("cuda", dtype=self.amp_dtype)
+
+    def _to(self, x: torch.Tensor) -> torch.Tensor:
+        return x.to(self.device, non_blocking=True)
+
+    def _predict(self, partial: torch.Tensor, image: torch.Tensor | None) -> torch.Tensor:
+        img = None if self.model_config.unimodal else self._to(image)
+        with self._autocast():
+            pred = self.net(self._to(partial), img)
+        return pred.float()
+
+    # ------------------------------------------------------------------ losses
+
+    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        pred = self._predict(batch["partial"], batch.get("image"))
+        loss = chamfer_l1(pred, self._to(batch["gt"]))
+        return loss, {"cd_l1": loss.item()}
+
+    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """L_PC: weighted Chamfer to the pseudo-GT, resampling + mixup on the whole batch."""
+        inp, pseudo = self.resample(batch["partial"], self.generator)
+        mixed = self.mixup(dict(batch, partial=inp, gt=pseudo), self.generator)
+        pred = self._predict(mixed["partial"], mixed.get("image"))
+        loss = weighted_chamfer(pred, self._to(mixed["gt"]), self.config.beta)
+        return loss, {"wcd": loss.item()}
+
+    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """L_I: DCD on the whole batch (first half mixed, second half original) plus
+        lambda * rendering loss on the original half."""
+        cfg = self.config
+        partial = batch["partial"]
+        if cfg.resample_in_image_step:
+            inp, pseudo = self.resample(partial, self.generator)
+        else:
+            inp, pseudo = partial, partial
+        h = partial.shape[0] // 2
+        first = _slice_batch(batch, slice(0, h))
+        mixed = self.mixup(dict(first, partial=inp[:h], gt=pseudo[:h]), self.generator) if h else None
+        if mixed is not None:
+            inp = torch.cat([mixed["partial"], inp[h:]])
+            pseudo = torch.cat([mixed["gt"], pseudo[h:]])
+            image = torch.cat([mixed["image"], batch["image"][h:]]) if "image" in batch else None
+        else:
+            image = batch.get("image")
+        pred = self._predict(inp, image)
+        dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared)
+
+        sil = self._to(batch["silhouette"][h:])
+        K, R, t = (self._to(batch[k][h:]) for k in ("K", "R", "t"))
+        size = tuple(sil.shape[-2:])
+        if cfg.render_size is not None and size != (cfg.render_size, cfg.render_size):
+            new = (cfg.render_size, cfg.render_size)
+            sil_4d = sil if sil.dim() == 4 else sil.unsqueeze(1)
+            sil = (F.interpolate(sil_4d.float(), size=new, mode="area") >= 0.5).float()
+            K, size = scale_intrinsics(K, size, new), new
+        rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius)
+        render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
+        loss = dcd + cfg.render_lambda * render
+        return loss, {"dcd": dcd.item(), "render": render.item()}
+
+    # ------------------------------------------------------------------ steps
+
+    def phase(self, step: int | None = None) -> str:
+        """Loss used at a step: "supervised", or "pc" (even steps) / "image" (odd) in weak mode."""
+        if self.config.mode == "supervised":
+            return "supervised"
+        return "pc" if (self.step if step is None else step) % 2 == 0 else "image"
+
+    def train_step(self, batch: Batch) -> dict[str, float]:
+        """One optimizer step on one batch; returns the scalar losses (this rank's)."""
+        self.net.train()
+        phase = self.phase()
+        loss_fn = {"supervised": self._supervised_loss, "pc": self._pc_loss, "image": self._image_loss}[phase]
+        loss, logs = loss_fn(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.config.grad_clip is not None:
+            self.scaler.unscale_(self.optimizer)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.step += 1
+        logs["loss"] = loss.item()
+        return logs
+
+    def fit(
+        self,
+        data: DataSource,
+        epochs: int | None = None,
+        *,
+        max_steps: int | None = None,
+        val_data: DataSource | None = None,
+        eval_every: int = 1,
+    ) -> dict[str, float]:
+        """Train until ``epochs`` epochs are complete (default ``config.epochs``).
+
+        Args:
+            data: an iterable of batches re-iterated every epoch, or ``epoch -> iterable``
+                (lets the loader reshuffle per epoch / shard per rank).
+            epochs: total epochs to reach (counting those already done when resuming).
+            max_steps: stop (and checkpoint) once this many optimizer steps are done,
+                possibly mid-epoch; a later ``fit`` continues from the same batch.
+            val_data: optional evaluation data (``xmfnet.evaluate.evaluate_model`` on rank 0)
+                every ``eval_every`` epochs; its mean CD / F-score go to the metrics log.
+
+        Returns:
+            The last finished epoch's mean losses (empty if none finished).
+        """
+        epochs = self.config.epochs if epochs is None else epochs
+        summary: dict[str, float] = {}
+        if max_steps is not None and self.step >= max_steps:
+            return summary
+        while self.epoch < epochs:
+            batches = data(self.epoch) if callable(data) else data
+            sums: dict[str, float] = defaultdict(float)
+            counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
+            t_epoch = time.perf_counter()
+            total = len(batches) if hasattr(batches, "__len__") else None
+            bar = tqdm(total=total, initial=self.batch_in_epoch, desc=f"epoch {self.epoch + 1}/{epochs}",
+                       disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True, leave=False)
+            t_prev = time.perf_counter()
+            for i, batch in enumerate(batches):
+                if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
+                    continue
+                logs = self.train_step(batch)
+                now = time.perf_counter()
+                # throughput over all ranks, data loading included
+                rate = batch["partial"].shape[0] * self.ctx.world_size / max(now - t_prev, 1e-9)
+                t_prev = now
+                self.batch_in_epoch = i + 1
+                for k, v in logs.items():
+                    sums[k] += v
+                    counts[k] += 1
+                bar.update(1)
+                bar.set_postfix(loss=f"{logs['loss']:.4f}", samples_s=f"{rate:.1f}")
+                if self.step % self.config.log_every == 0:
+                    self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step, "phase": self.phase(self.step - 1),
+                               "lr": self.lr, "samples_per_s": rate, **logs})
+                if max_steps is not None and self.step >= max_steps:
+                    bar.close()
+                    self.save_checkpoint()
+                    return summary
+            bar.close()
+            self.scheduler.step()
+            self.epoch += 1
+            self.batch_in_epoch = 0
+            means = all_reduce_mean({k: v / counts[k] for k, v in sums.items()}, self.ctx)
+            summary = means
+            record = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "lr": self.lr,
+                      "epoch_time_s": time.perf_counter() - t_epoch, **means}
+            if val_data is not None and eval_every > 0 and self.epoch % eval_every == 0:
+                record.update(self._validate(val_data))
+            self._log(record)
+            self.save_checkpoint(numbered=self.epoch % self.config.save_every == 0 or self.epoch == epochs)
+            if self.ctx.is_main and self.out_dir is not None:
+                plot_training_curves(self.metrics_path, self.out_dir / "curves.png")
+        return summary
+
+    def _validate(self, val_data: DataSource) -> dict[str, float]:
+        from .evaluate import evaluate_model
+
+        out: dict[str, float] = {}
+        if self.ctx.is_main:
+            data = val_data(self.epoch) if callable(val_data) else val_data
+            mean = evaluate_model(self.model, data, device=self.device).summary()["mean"]
+            out = {"val_cd": mean["cd"], "val_fscore": mean["fscore"]}
+        barrier(self.ctx)
+        return out
+
+    # ------------------------------------------------------------------ files
+
+    @property
+    def metrics_path(self) -> Path | None:
+        return None if self.out_dir is None else self.out_dir / "metrics.jsonl"
+
+    @property
+    def checkpoint_dir(self) -> Path | None:
+        return None if self.out_dir is None else self.out_dir / "checkpoints"
+
+    def _log(self, record: dict[str, Any]) -> None:
+        if not self.ctx.is_main or self.out_dir is None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.metrics_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume, as plain containers (``weights_only``-loadable).
+
+        Collective under DDP: every rank must call it (the augmentation RNG states of
+        all ranks are gathered).
+        """
+        gen_state = self.generator.get_state()
+        if self.ctx.distributed:
+            states: list[Any] = [None] * self.ctx.world_size
+            dist.all_gather_object(states, gen_state)
+        else:
+            states = [gen_state]
+        return {
+            "version": CHECKPOINT_VERSION,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "batch_in_epoch": self.batch_in_epoch,
+            "model_config": self.model_config.to_dict(),
+            "train_config": self.config.to_dict(),
+            "world_size": self.ctx.world_size,
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+                "python": random.getstate(),
+                "augment": states,
+            },
+        }
+
+    def save_checkpoint(self, path: str | os.PathLike | None = None, numbered: bool = False) -> Path | None:
+        """Write ``checkpoints/last.pt`` (and ``epoch_XXXX.pt`` if ``numbered``) atomically
+        from rank 0, or to ``path``. Collective under DDP. Returns the path on rank 0."""
+        state = self.state_dict()
+        target = None
+        if self.ctx.is_main and (path is not None or self.out_dir is not None):
+            target = Path(path) if path is not None else self.checkpoint_dir / "last.pt"
+            atomic_torch_save(state, target)
+            if numbered and path is None:
+                atomic_torch_save(state, self.checkpoint_dir / f"epoch_{self.epoch:04d}.pt")
+        barrier(self.ctx)
+        return target
+
+    def load_checkpoint(self, path: str | os.PathLike) -> None:
+        """Restore a :meth:`save_checkpoint` file (``torch.load(weights_only=True)``).
+
+        The model config must match this trainer's. Metrics records written after the
+        checkpoint's step (by a run that was killed later) are dropped from
+        ``metrics.jsonl`` so the log continues cleanly.
+        """
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        saved = XMFnetConfig.from_dict(ckpt["model_config"])
+        if saved != self.model_config:
+            raise ValueError(f"checkpoint model config {saved} differs from the trainer's {self.model_config}")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.scaler.load_state_dict(ckpt["scaler"])
+        self.epoch, self.step, self.batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
+        rng = ckpt["rng"]
+        torch.set_rng_state(rng["torch"])
+        if rng["cuda"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"][: torch.cuda.device_count()])
+        random.setstate(rng["python"])
+        if self.ctx.rank < len(rng["augment"]):
+            self.generator.set_state(rng["augment"][self.ctx.rank])
+        if self.ctx.is_main and self.metrics_path is not None and self.metrics_path.exists():
+            lines = self.metrics_path.read_text().splitlines()
+            kept = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= self.step]
+            self.metrics_path.write_text("".join(ln + "\n" for ln in kept))
+        barrier(self.ctx)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, out_dir: str | os.PathLike | None = None, **kwargs: Any) -> Trainer:
+        """Rebuild a trainer from the configs stored in a checkpoint and restore its state.
+
+        ``kwargs`` go to the constructor (resample, mixup, device, progress).
+        """
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        trainer = cls(XMFnetConfig.from_dict(ckpt["model_config"]), TrainConfig.from_dict(ckpt["train_config"]),
+                      out_dir, **kwargs)
+        trainer.load_checkpoint(path)
+        return trainer
+
+
+def run_training(
+    model_config: XMFnetConfig,
+    train_config: TrainConfig,
+    data: DataSource,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = True,
+    val_data: DataSource | None = None,
+    resample: Resample | None = None,
+    mixup: Mixup | None = None,
+    device: str | torch.device | None = None,
+    progress: bool = True,
+) -> Trainer:
+    """Train (or continue training) in ``out_dir``: the entry point for the CLI.
+
+    With ``resume`` and an existing ``out_dir/checkpoints/last.pt``, training continues
+    from it exactly (same batches, RNG streams, LR schedule). Returns the trainer.
+    """
+    trainer = Trainer(model_config, train_config, out_dir, resample=resample, mixup=mixup, device=device,
+                      progress=progress)
+    last = trainer.checkpoint_dir / "last.pt"
+    if resume and last.exists():
+        trainer.load_checkpoint(last)
+    trainer.fit(data, train_config.epochs, val_data=val_data)
+    return trainer
