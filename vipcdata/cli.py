@@ -127,5 +127,89 @@ def preview(target, out, views, objects):
     _write_preview(root, keys, out, views)
 
 
+@main.command()
+@click.option("--src", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A ShapeNet-ViPC-layout tree (ours or the public release).")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("--format", "fmt", default="webdataset", show_default=True,
+              type=click.Choice(["webdataset", "hdf5", "both"]))
+@click.option("--split-lists", help="List files, comma separated: train_list2.txt,test_list2.txt "
+                                    "(split = name before _list) or train=a.txt,test=b.txt. "
+                                    "Default: the tree's train_list.txt/test_list.txt, else "
+                                    "--by-object 0.8.")
+@click.option("--by-object", type=float, help="Split by object: this fraction per category "
+                                               "in train, the rest in test.")
+@click.option("--categories", help="Names or synset ids, comma separated (default: all).")
+@click.option("--maxsize", default="1GB", show_default=True, help="Bytes per shard (0: no limit).")
+@click.option("--maxcount", default=0, type=int, help="Samples (objects) per shard.")
+@click.option("--image-size", default=224, show_default=True, type=int,
+              help="Stored image side; 137 px release images are resized (0: keep).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of --by-object.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256))
+@click.option("--no-progress", is_flag=True)
+def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, image_size,
+          seed, workers, no_progress):
+    """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
+    from .shards import ShardConfig, parse_size, shard_tree
+    from .tree import SplitSpec, default_split, resolve_categories, split_name
+
+    if split_lists and by_object is not None:
+        raise click.UsageError("give --split-lists or --by-object, not both")
+    try:
+        cats = tuple(sorted(resolve_categories(categories.split(",")))) if categories else ()
+        if split_lists:
+            lists = tuple(tuple(x.split("=", 1)) if "=" in x else (split_name(x), x)
+                          for x in split_lists.split(",") if x.strip())
+            spec = SplitSpec(lists=lists, categories=cats, seed=seed)
+        elif by_object is not None:
+            if not 0.0 <= by_object <= 1.0:
+                raise ValueError("--by-object must be in [0, 1]")
+            spec = SplitSpec(by_object=by_object, categories=cats, seed=seed)
+        else:
+            base = default_split(src)
+            spec = SplitSpec(lists=base.lists, by_object=base.by_object, categories=cats,
+                             seed=seed)
+        formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
+        cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
+                          image_size=image_size, split=spec)
+        summary = shard_tree(src, out, cfg, workers=workers, progress=not no_progress)
+    except (ValueError, FileNotFoundError) as e:
+        raise click.UsageError(str(e)) from None
+    if not any(s.written or s.resumed or s.skipped for s in summary.splits):
+        sys.exit(1)
+
+
+@main.command("inspect")
+@click.argument("path", type=click.Path(exists=True, path_type=Path))
+@click.option("--sheet", type=click.Path(dir_okay=False, path_type=Path),
+              help="Contact sheet PNG (default: PATH/contact_sheet.png, or <stem>_sheet.png "
+                   "next to a file).")
+@click.option("--samples", default=4, show_default=True, type=int,
+              help="Samples on the contact sheet (0: none).")
+@click.option("--no-verify", is_flag=True, help="Check shard sizes only, not sha256.")
+def inspect_cmd(path, sheet, samples, no_verify):
+    """Schema, counts and sha256 check of shards or an HDF5 file, plus a contact sheet."""
+    from .inspect import contact_sheet, inspect_path
+    from .preview import write_sheet
+
+    try:
+        report = inspect_path(path, samples=samples, verify=not no_verify)
+    except (ValueError, FileNotFoundError) as e:
+        raise click.UsageError(str(e)) from None
+    for line in report.lines:
+        click.echo(line)
+    if report.samples:
+        if sheet is None:
+            sheet = path / "contact_sheet.png" if path.is_dir() else \
+                path.with_name(f"{path.stem}_sheet.png")
+        write_sheet(sheet, contact_sheet(report.samples))
+        click.echo(f"contact sheet: {sheet}")
+    for problem in report.problems:
+        click.echo(f"PROBLEM: {problem}", err=True)
+    click.echo("ok" if report.ok else f"{len(report.problems)} problem(s)")
+    if not report.ok:
+        sys.exit(1)
+
+
 if __name__ == "__main__":
     main()

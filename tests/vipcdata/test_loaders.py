@@ -1,0 +1,398 @@
+"""vipcdata.loaders / pairs: the batch contract, frames, cameras, distribution, epochs, resume."""
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
+
+from _shards_data import ours_shards, ours_tree, release_shards, release_tree  # noqa: F401
+
+from vipcdata import layout
+from vipcdata.codec import SampleError
+from vipcdata.loaders import (HDF5Pairs, ShardInfo, ShardStream, StreamConfig, make_loader,
+                              slot_segments)
+from vipcdata.pairs import PairConfig, collate_pairs
+from vipcdata.reference import ReferenceTreeDataset
+from vipcdata.shards import ShardError
+from vipcdata.tree import ReleaseCameras
+
+SMALL = PairConfig(points=256)
+
+
+def batches(stream, workers=0, **loader_kw):
+    if workers == 0 and not loader_kw:
+        return list(stream)
+    return list(make_loader(stream, num_workers=workers, **loader_kw))
+
+
+def pair_ids(batch_list):
+    return [(m, int(p), int(i)) for b in batch_list
+            for m, p, i in zip(b["model"], b["view_partial"], b["view_image"])]
+
+
+def test_batch_contract(ours_shards):
+    stream = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=5, pairs=SMALL))
+    for b in (next(iter(stream)), next(iter(make_loader(stream, num_workers=1)))):
+        shapes = {"partial": (5, 256, 3), "gt": (5, 256, 3), "image": (5, 3, 224, 224),
+                  "silhouette": (5, 1, 224, 224), "K": (5, 3, 3), "R": (5, 3, 3), "t": (5, 3)}
+        for key, shape in shapes.items():
+            assert b[key].shape == shape and b[key].dtype == torch.float32, key
+        for key in ("view_partial", "view_image"):
+            assert b[key].shape == (5,) and b[key].dtype == torch.int64
+        assert all(isinstance(x, str) and len(x) == 8 for x in b["category"])
+        assert all(isinstance(x, str) for x in b["model"])
+        assert 0.0 <= b["image"].min() and b["image"].max() <= 1.0 and b["image"].max() > 0.3
+        assert set(b["silhouette"].unique().tolist()) == {0.0, 1.0}
+        assert torch.allclose(b["gt"].mean(1), torch.zeros(5, 3), atol=1e-5)
+        assert torch.allclose(b["gt"].norm(dim=-1).max(1).values, torch.ones(5), atol=1e-5)
+
+
+def projected_inside(b, j, cams=None, source_size=64):
+    """Share of GT points of pair j whose projection falls in the silhouette, dilated by one
+    pixel of the rendered (source) resolution: silhouettes are ray hits at pixel centres."""
+    K, R, t = cams if cams is not None else (b["K"][j], b["R"][j], b["t"][j])
+    pts = b["gt"][j].double() @ R.double().T + t.double()
+    uv = pts[:, :2] / pts[:, 2:] * torch.stack([K[0, 0], K[1, 1]]).double() + \
+        torch.stack([K[0, 2], K[1, 2]]).double()
+    size = b["silhouette"].shape[-1]
+    r = -(-size // source_size)
+    sil = cv2.dilate(b["silhouette"][j, 0].numpy(), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    u, v = (uv.round().long().clamp(0, size - 1).numpy().T)
+    inside = sil[v, u] & (uv.min(1).values >= -0.5).numpy() & (uv.max(1).values < size).numpy()
+    return float(inside.mean()) if (pts[:, 2] > 0).all() else 0.0
+
+
+@pytest.mark.parametrize("policy", ["random", "aligned"])
+@pytest.mark.parametrize("image_size", [0, 224])
+def test_camera_projects_gt_into_silhouette(ours_shards, policy, image_size):
+    cfg = PairConfig(points=256, policy=policy, image_size=image_size)
+    b = next(iter(ShardStream(ours_shards / "train.json",
+                              StreamConfig(batch_size=24, pairs=cfg, mode="once"))))
+    assert b["image"].shape[-1] == (image_size or 64)
+    scores = [projected_inside(b, j) for j in range(24)]
+    assert min(scores) > 0.99, scores
+    # The check can fail: a camera turned by 90 degrees about the vertical misses.
+    yaw = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    turned = [projected_inside(b, j, (b["K"][j], b["R"][j] @ yaw, b["t"][j])) for j in range(24)]
+    assert np.mean(turned) < 0.9, turned
+
+
+def test_release_camera_from_metadata(release_shards):
+    b = next(iter(ShardStream(release_shards / "train.json",
+                              StreamConfig(batch_size=8, pairs=SMALL))))
+    assert b["image"].shape == (8, 3, 224, 224)
+    assert min(projected_inside(b, j, source_size=137) for j in range(8)) > 0.99
+    # The file's fov column (25) is not what the images were rendered with.
+    wrong = PairConfig(points=256, release_cameras=ReleaseCameras(use_file_fov=True))
+    b = next(iter(ShardStream(release_shards / "train.json",
+                              StreamConfig(batch_size=8, pairs=wrong))))
+    assert max(projected_inside(b, j, source_size=137) for j in range(8)) < 0.9
+
+
+def test_silhouette_fallbacks_for_the_release(release_shards):
+    # No stored silhouettes: alpha >= 128; RGB images without alpha: non-black pixels.
+    from vipcdata.pairs import PreparedObject
+    from vipcdata.hdf5 import HDF5Objects
+
+    s = HDF5Objects(release_shards / "train.h5")[0]
+    img = s.image(0)
+    img_a = PreparedObject(s, PairConfig()).view(0)[1]
+    assert np.array_equal(img_a, (img[..., 3] >= 128).astype(np.uint8))
+    for bg, value in (("black", 0), ("white", 255)):
+        rgb = PreparedObject(s, PairConfig(background=bg)).view(0)[0][..., :3]
+        assert (rgb[img[..., 3] == 0] == value).all()
+    drop = PreparedObject(s, PairConfig(background="drop")).view(0)[0]
+    assert np.array_equal(drop[..., :3], img[..., :3])
+
+
+def nearest(a, b):
+    return torch.cdist(a[None], b[None])[0].min(1).values
+
+
+def test_partial_is_moved_into_the_image_frame(ours_shards, release_shards):
+    for shards in (ours_shards, release_shards):
+        b = next(iter(ShardStream(shards / "train.json",
+                                  StreamConfig(batch_size=16, pairs=SMALL, mode="once"))))
+        moved = [j for j in range(len(b["model"])) if b["view_partial"][j] != b["view_image"][j]]
+        assert moved
+        for j in moved:  # every partial point lies on the GT surface of the image view
+            assert nearest(b["partial"][j], b["gt"][j]).max() < 0.15
+        j = moved[0]  # control: a partial left in its own frame does not
+        flipped = b["partial"][j] * torch.tensor([-1.0, 1.0, -1.0])
+        assert nearest(flipped, b["gt"][j]).max() > 0.15
+
+
+def test_aligned_pairs_keep_stored_points(ours_tree, ours_shards):
+    b = next(iter(ShardStream(ours_shards / "train.json", StreamConfig(
+        batch_size=8, shuffle=False, mode="once", pairs=PairConfig(points=256, policy="aligned",
+                                                                   image_size=0)))))
+    assert torch.equal(b["view_partial"], b["view_image"])
+    for j in range(8):
+        key = layout.ObjectKey(b["category"][j], b["model"][j])
+        v = int(b["view_partial"][j])
+        gt = layout.read_dat(layout.gt_path(ours_tree, key, v)).astype(np.float64)
+        part = layout.read_dat(layout.partial_path(ours_tree, key, v)).astype(np.float64)
+        mean, scale = gt.mean(0), np.linalg.norm(gt - gt.mean(0), axis=1).max()
+        assert np.allclose(b["partial"][j].numpy(), (part - mean) / scale, atol=1e-6)
+        assert np.allclose(b["gt"][j].numpy(), (gt - mean) / scale, atol=1e-6)
+        img = cv2.imread(str(layout.image_path(ours_tree, key, v)), cv2.IMREAD_UNCHANGED)
+        rgb = img[..., 2::-1].astype(np.float64) * img[..., 3:] / 255.0 / 255.0
+        assert np.abs(b["image"][j].permute(1, 2, 0).numpy() - rgb).max() <= 1 / 255 + 1e-6
+
+
+def test_reference_preset_matches_the_file_by_file_reader(ours_tree, ours_shards):
+    cfg = PairConfig.reference(image_size=0)
+    stream = ShardStream(ours_shards / "train.json",
+                         StreamConfig(batch_size=24, pairs=cfg, mode="once", shuffle=False))
+    b = next(iter(stream))
+    assert b["partial"].shape == (24, 3500, 3)
+    assert torch.equal(b["partial"][:, 0], b["partial"][:, 1])  # np.repeat: each point in place
+    items = layout.read_list(ours_tree / "train_list.txt")
+    ref = ReferenceTreeDataset(ours_tree, items, image_size=64)
+    index = {(k.model, v): n for n, (k, v) in enumerate(items)}
+    random_views = set()
+    for j in range(24):
+        key, p = items[index[(b["model"][j], int(b["view_partial"][j]))]]
+        ref_pair = ref.pair(key, p, int(b["view_image"][j]))  # the same pair, file by file
+        assert torch.allclose(b["partial"][j], ref_pair["partial"], atol=2e-6)
+        assert torch.allclose(b["gt"][j], ref_pair["gt"], atol=2e-6)
+        assert torch.equal(b["image"][j], ref_pair["image"])  # alpha dropped, / 255
+        random_views.add(int(b["view_image"][j]) == int(b["view_partial"][j]))
+    assert random_views == {True, False}  # image views are drawn, not aligned
+
+
+def test_epochs_reshuffle_and_repeat(ours_shards):
+    stream = ShardStream(ours_shards / "train.json",
+                         StreamConfig(batch_size=4, mode="once", buffer=16, pairs=SMALL))
+    stream.set_epoch(0)
+    e0 = pair_ids(batches(stream))
+    e0_again = pair_ids(batches(stream))
+    stream.set_epoch(1)
+    e1 = pair_ids(batches(stream))
+    assert e0 == e0_again
+    assert e0 != e1
+    assert sorted(x[:2] for x in e0) == sorted(x[:2] for x in e1)  # each pair once per epoch
+    assert len(e0) == 24 and len(set(x[:2] for x in e0)) == 24
+    assert [x[2] for x in sorted(e0)] != [x[2] for x in sorted(e1)]  # image views redrawn
+
+
+def test_slot_segments_split_samples_evenly():
+    shards = [ShardInfo(f"s{i}", n, 4 * n) for i, n in enumerate([3, 1, 4, 1, 5])]
+    order = [4, 0, 2, 1, 3]
+    segs = [slot_segments(shards, order, k, 4) for k in range(4)]
+    sizes = [sum(b - a for _, a, b in s) for s in segs]
+    assert sizes == [3, 4, 3, 4]
+    covered = sorted((j, x) for s in segs for j, a, b in s for x in range(a, b))
+    assert covered == sorted((j, x) for j, sh in enumerate(shards) for x in range(sh.samples))
+    assert slot_segments(shards[:1], [0], 5, 8) == [(0, 2, 3)]  # fewer samples than slots
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_exact_mode_equal_batches_disjoint_ranks(ours_shards, workers):
+    cfg = StreamConfig(batch_size=3, pairs=PairConfig(points=64, image_size=32))
+    seen, counts = [], []
+    for rank in range(2):
+        stream = ShardStream(ours_shards / "train.json", cfg, rank=rank, world_size=2)
+        got = batches(stream, workers)
+        counts.append(len(got))
+        assert len(stream) == 24 // (2 * 3)
+        assert all(len(b["model"]) == 3 for b in got)
+        seen.append({m for b in got for m in b["model"]})
+    assert counts == [4, 4]
+    assert not seen[0] & seen[1]
+    # The shard order, hence which rank sees which objects, changes with the epoch.
+    stream = ShardStream(ours_shards / "train.json", cfg, rank=0, world_size=2)
+    per_epoch = set()
+    for epoch in range(4):
+        stream.set_epoch(epoch)
+        per_epoch.add(frozenset(m for b in batches(stream, workers) for m in b["model"]))
+    assert len(per_epoch) > 1
+
+
+def test_torchrun_two_ranks_uneven_shards(ours_shards, tmp_path):
+    out = tmp_path / "ddp"
+    out.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           "--master_port", str(29500 + os.getpid() % 1000),
+           str(Path(__file__).parent / "_shards_ddp.py"), str(ours_shards / "train.json"),
+           str(out)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
+    assert len(json.loads((ours_shards / "train.json").read_text())["shardlist"]) % 4 != 0
+    for e in range(2):
+        n = [len(r["epochs"][e]) for r in ranks]
+        assert n[0] == n[1] == ranks[0]["len"] == 4
+        models = [{m for b in r["epochs"][e] for m, _ in b} for r in ranks]
+        assert not models[0] & models[1]
+    assert ranks[0]["epochs"][0] != ranks[0]["epochs"][1]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_continues_where_it_stopped(ours_shards, workers):
+    cfg = StreamConfig(batch_size=2, buffer=8, pairs=PairConfig(points=64, image_size=32))
+    stream = ShardStream(ours_shards / "train.json", cfg)
+    stream.set_epoch(3)
+    full = batches(stream, workers)
+    assert len(full) == 12
+    for step in (1, 5, 11):
+        stream.set_epoch(3, step)
+        rest = batches(stream, workers)
+        assert len(rest) == len(full) - step == len(stream)
+        for a, b in zip(full[step:], rest):
+            assert a["model"] == b["model"]
+            for key in ("partial", "image", "R", "view_image"):
+                assert torch.equal(a[key], b[key])
+
+
+def test_resampled_mode_is_endless_or_sized(ours_shards):
+    cfg = StreamConfig(batch_size=4, mode="resampled", pairs=PairConfig(points=64, image_size=32))
+    got = list(itertools.islice(iter(ShardStream(ours_shards / "train.json", cfg)), 15))
+    assert len(got) == 15  # more than the 6 batches an epoch holds
+    sized = ShardStream(ours_shards / "train.json",
+                        StreamConfig(batch_size=4, mode="resampled", epoch_batches=5,
+                                     pairs=PairConfig(points=64, image_size=32)))
+    assert len(sized) == 5 and len(batches(sized, 2)) == 5
+    with pytest.raises(TypeError):
+        len(ShardStream(ours_shards / "train.json", StreamConfig(mode="once")))
+
+
+def test_plain_urls_and_pipe(ours_shards):
+    m = json.loads((ours_shards / "train.json").read_text())
+    urls = [f"pipe:cat {ours_shards / r['url']}" for r in m["shardlist"]]
+    stream = ShardStream(urls, StreamConfig(batch_size=4, mode="resampled", epoch_batches=2,
+                                            pairs=PairConfig(points=64, image_size=32)))
+    assert len(batches(stream)) == 2
+    with pytest.raises(ValueError, match="needs per-shard sample counts"):
+        ShardStream(urls, StreamConfig())
+    templ = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=4, mode="once",
+                                                                 pairs=SMALL),
+                        shard_url=f"pipe:cat {ours_shards}/{{name}}")
+    assert len(pair_ids(batches(templ))) == 24
+
+
+def test_hdf5_pairs_match_the_stream(ours_shards):
+    cfg = PairConfig(points=256)
+    stream = ShardStream(ours_shards / "train.json",
+                         StreamConfig(batch_size=24, mode="once", shuffle=False, pairs=cfg))
+    a = next(iter(stream))
+    ds = HDF5Pairs(ours_shards / "train.h5", cfg)
+    assert len(ds) == 24
+    b = ds.collate([ds[k] for k in range(24)])
+    for key in ("partial", "gt", "image", "silhouette", "K", "R", "t", "view_image"):
+        assert torch.equal(a[key], b[key]), key
+    assert a["model"] == b["model"]
+    loader = make_loader(ds, batch_size=5, num_workers=2, drop_last=True)
+    got = list(loader)
+    assert len(got) == 4 and got[0]["image"].dtype == torch.float32
+
+
+def test_fps_sampling_spreads_points(release_shards):
+    def spread(cfg):
+        b = next(iter(ShardStream(release_shards / "train.json",
+                                  StreamConfig(batch_size=4, pairs=cfg, shuffle=False))))
+        assert b["partial"].shape == (4, 48, 3)
+        d = torch.cdist(b["partial"], b["partial"]) + torch.eye(48) * 10
+        return d.min(-1).values.mean().item()
+
+    assert spread(PairConfig(points=48, sampling="fps")) > 1.5 * spread(PairConfig(points=48))
+
+
+def test_truncated_shard_raises_or_warns(ours_shards, tmp_path, capsys):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ours_shards, bad)
+    data = (bad / "train-000002.tar").read_bytes()
+    (bad / "train-000002.tar").write_bytes(data[: len(data) // 3])
+    cfg = StreamConfig(batch_size=4, mode="once", shuffle=False, pairs=SMALL)
+    with pytest.raises(ShardError, match=r"train-000002\.tar: truncated"):
+        batches(ShardStream(bad / "train.json", cfg))
+    got = batches(ShardStream(bad / "train.json", StreamConfig(
+        batch_size=4, mode="exact", errors="warn", pairs=SMALL)))
+    assert len(got) == 6  # the exact count still holds: the worker repeated to fill its quota
+    assert "train-000002.tar: truncated" in capsys.readouterr().err
+    (bad / "train-000002.tar").write_bytes(data)
+    (bad / "train-000004.tar").write_bytes(data[:1024])  # ends on a member boundary
+    with pytest.raises(ShardError, match="train-000004.tar: truncated"):
+        batches(ShardStream(bad / "train.json", cfg))
+
+
+def test_gt_sizes_must_agree_in_a_batch():
+    pair = {"partial": np.zeros((4, 3), np.float32), "image": np.zeros((2, 2, 3), np.uint8),
+            "silhouette": np.zeros((2, 2), np.uint8), "K": np.eye(3), "R_world": np.eye(3),
+            "t_world": np.zeros(3), "rotation": np.eye(3), "move": np.eye(3), "gt_index": None,
+            "category": "x", "model": "m", "view_partial": 0, "view_image": 0, "fps_start": 0,
+            "where": "test"}
+    gts = [np.random.default_rng(0).random((n, 3), dtype=np.float32) for n in (5, 6)]
+    pairs = [dict(pair, gt=g) for g in gts]
+    with pytest.raises(SampleError, match="GT sizes differ"):
+        collate_pairs(pairs, PairConfig(points=4))
+    out = collate_pairs(pairs, PairConfig(points=4, gt_points=4, sampling="fps"))
+    assert out["gt"].shape == (2, 4, 3)  # FPS to a common size works
+    flat = [dict(pair, gt=np.zeros((5, 3), np.float32))]
+    with pytest.raises(SampleError, match="test: view 00 GT is a single point"):
+        collate_pairs(flat, PairConfig(points=4))
+
+
+def test_category_filter_keeps_counts_and_split(ours_shards):
+    cfg = StreamConfig(batch_size=2, categories=("airplane",), pairs=PairConfig(points=64,
+                                                                              image_size=32))
+    for workers in (0, 2):  # 2 or 4 slots for 3 airplanes (with 4, one repeats: documented)
+        seen, counts = [], []
+        for rank in range(2):
+            stream = ShardStream(ours_shards / "train.json", cfg, rank=rank, world_size=2)
+            got = batches(stream, workers)
+            counts.append(len(got))
+            assert {c for b in got for c in b["category"]} == {"02691156"}
+            seen.append({m for b in got for m in b["model"]})
+        assert counts == [3, 3]  # 3 airplanes x 4 views = 12 pairs -> 12 // (2 * 2)
+        assert len(seen[0] | seen[1]) == 3
+        assert workers or not seen[0] & seen[1]
+    with pytest.raises(ValueError, match="no shards with categories"):
+        ShardStream(ours_shards / "train.json", StreamConfig(categories=("lamp",)))
+
+
+def test_category_filter_inside_mixed_shards(ours_tree, tmp_path):
+    from _shards_data import shard
+
+    from vipcdata.shards import ShardConfig
+
+    shard(ours_tree, tmp_path, ShardConfig(image_size=0))  # one shard, all categories
+    once = ShardStream(tmp_path / "train.json", StreamConfig(
+        batch_size=5, mode="once", categories=("chair",), pairs=SMALL))
+    train = {k.model for k, _ in layout.read_list(ours_tree / "train_list.txt")}
+    got = pair_ids(batches(once))
+    assert len(got) == 8 and {m for m, _, _ in got} == {m for m in train if "chair" in m}
+    exact = ShardStream(tmp_path / "train.json", StreamConfig(
+        batch_size=2, categories=("car",), pairs=SMALL), rank=1, world_size=2)
+    got = batches(exact)  # one car: 4 pairs -> 1 batch of 2 per rank
+    assert len(got) == 1 and {m for b in got for m in b["model"]} == \
+        {m for m in train if "car" in m}
+
+
+def test_uint8_transport_converts_to_the_same_batch(ours_shards):
+    from vipcdata.pairs import to_float
+
+    cfg = StreamConfig(batch_size=6, mode="once", shuffle=False, pairs=SMALL)
+    direct = next(iter(ShardStream(ours_shards / "train.json", cfg)))
+    small = next(iter(ShardStream(ours_shards / "train.json",
+                                  StreamConfig(batch_size=6, mode="once", shuffle=False,
+                                               pairs=SMALL, image_dtype="uint8"))))
+    assert small["image"].dtype == torch.uint8 and small["silhouette_bits"].shape == (6, 1, 224, 28)
+    for got in (to_float(small), to_float(small, device="cpu"),
+                next(iter(make_loader(ShardStream(ours_shards / "train.json", cfg),
+                                      num_workers=1, device="cpu")))):
+        assert set(got) == set(direct)
+        for key, value in direct.items():
+            assert torch.equal(got[key], value) if torch.is_tensor(value) else got[key] == value

@@ -1,0 +1,187 @@
+"""Training pairs per second through a DataLoader: WebDataset shards, HDF5, and file by file.
+
+    python tools/bench_loader.py [--work /tmp/vipc_bench] [--repeats 5] [--markdown]
+
+Makes (once, cached under --work) two trees and their shards:
+
+* ``generated``: ``vipc generate`` defaults (24 views, 224 px RGBA, 2048 points, cameras.json,
+  silhouettes), 16 procedural objects in each of 6 categories;
+* ``release-like``: the same objects rendered at 137 px and rewritten the way the public release
+  stores them (no cameras.json or silhouettes, partials of 1,200..2,048 points, clouds at the
+  3D-R2N2 scale, fov 25 in the metadata), so the file-by-file reader resizes every image as it
+  must on the real release.
+
+For each tree it times one epoch of the train split per round for each loader, the loaders built
+once (persistent workers) and interleaved round by round so that load from other processes hits
+all of them alike:
+
+* ``shards``: :class:`vipcdata.loaders.ShardStream` (exact mode, default pairing: random image
+  view, 2048 random points, black background) through :func:`vipcdata.loaders.make_loader`;
+* ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
+* ``hdf5``: :class:`vipcdata.loaders.HDF5Pairs` through ``make_loader``;
+* ``files``: :class:`vipcdata.reference.ReferenceTreeDataset`, the reference loader's way (two
+  pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
+
+Every loader delivers the batch contract's float32 images. A round's rate counts the pairs after
+its first batch, from that batch's arrival to the end of the epoch. Reported: the median over the
+rounds (the first, with the workers' warm-up, included) and its ratio to ``files``, and the
+median of the per-round ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from vipcdata import layout
+from vipcdata.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.loaders import HDF5Pairs, ShardStream, StreamConfig, make_loader
+from vipcdata.pairs import PairConfig
+from vipcdata.reference import ReferenceTreeDataset
+from vipcdata.shards import ShardConfig, shard_tree
+
+CATEGORIES = ("airplane", "chair", "car", "table", "lamp", "sofa")
+
+
+def prepare(work: Path, per_category: int, progress: bool) -> dict[str, Path]:
+    """{kind: tree}, each with its shards in ``<tree>-shards``."""
+    tasks = procedural_tasks([(c, per_category) for c in CATEGORIES], seed=0)
+    workers = os.cpu_count() or 1
+    trees = {"generated": work / "tree", "release-like": work / "release"}
+    generate(tasks, trees["generated"], GenerateConfig(), workers=workers, progress=progress)
+    if not (trees["release-like"] / layout.TRAIN_LIST).is_file():
+        gen137 = work / "tree137"
+        generate(tasks, gen137, GenerateConfig(size=137), workers=workers, progress=progress)
+        release_like(gen137, trees["release-like"])
+    for tree in trees.values():
+        shard_tree(tree, Path(f"{tree}-shards"),
+                   ShardConfig(formats=("webdataset", "hdf5"), maxcount=16),
+                   workers=workers, progress=progress)
+    return trees
+
+
+def release_like(src: Path, dst: Path, seed: int = 0) -> None:
+    """Rewrite a generated tree as the public release stores it (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    scale = 1.75 / GenerateConfig().sampling.max_distance()  # 3D-R2N2 units: d = ratio * 1.75
+    for key in layout.complete_objects(src):
+        for tree in (layout.PARTIAL_DIR, layout.GT_DIR):
+            key.dir(dst, tree).mkdir(parents=True, exist_ok=True)
+        for v in range(GenerateConfig().views):
+            part = layout.read_dat(layout.partial_path(src, key, v))
+            keep = rng.choice(len(part), int(rng.integers(1200, len(part) + 1)), replace=False)
+            layout.partial_path(dst, key, v).write_bytes(layout.dat_bytes(part[keep] * scale))
+            gt = layout.read_dat(layout.gt_path(src, key, v))
+            layout.gt_path(dst, key, v).write_bytes(layout.dat_bytes(gt * scale))
+        rdir = layout.rendering_dir(dst, key)
+        shutil.copytree(layout.rendering_dir(src, key), rdir, dirs_exist_ok=True)
+        lines = (rdir / "rendering_metadata.txt").read_text().splitlines()
+        (rdir / "rendering_metadata.txt").write_text("".join(
+            " ".join(line.split()[:4] + ["25"]) + "\n" for line in lines))
+    for name in (layout.TRAIN_LIST, layout.TEST_LIST):
+        shutil.copy(src / name, dst / name)
+
+
+def loaders(tree: Path, batch: int, workers: int) -> dict:
+    shards = Path(f"{tree}-shards")
+
+    def stream(pairs):
+        return make_loader(ShardStream(shards / "train.json",
+                                       StreamConfig(batch_size=batch, pairs=pairs)),
+                           num_workers=workers)
+
+    items = layout.read_list(tree / layout.TRAIN_LIST)
+    return {
+        "shards": lambda: stream(PairConfig()),
+        "shards-reference": lambda: stream(PairConfig.reference()),
+        "hdf5": lambda: make_loader(HDF5Pairs(shards / "train.h5"), batch_size=batch,
+                                    num_workers=workers),
+        "files": lambda: DataLoader(ReferenceTreeDataset(tree, items), batch_size=batch,
+                                    shuffle=True, num_workers=workers, drop_last=True,
+                                    persistent_workers=workers > 0),
+    }
+
+
+def run_once(loader) -> float:
+    """Pairs per second after the first batch, over one epoch."""
+    t0, n = None, 0
+    for b in loader:
+        if t0 is None:
+            t0 = time.perf_counter()
+            continue
+        n += len(b["partial"])
+    return n / (time.perf_counter() - t0)
+
+
+def bench(tree: Path, names, args) -> list[tuple]:
+    make = loaders(tree, args.batch_size, args.workers)
+    built = {name: make[name]() for name in names}
+    rates = {name: [] for name in names}
+    for r in range(args.repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:  # rotate the order
+            loader = built[name]
+            for target in (loader, getattr(loader, "dataset", None)):
+                if hasattr(target, "set_epoch"):
+                    target.set_epoch(r)
+                    break
+            rates[name].append(run_once(loader))
+        print(f"{tree.name} round {r + 1}: " + ", ".join(f"{n} {rates[n][-1]:.0f}"
+                                                        for n in names), file=sys.stderr)
+    base = rates.get("files")
+    rows = []
+    for name in names:
+        med = statistics.median(rates[name])
+        ratio = f"{med / statistics.median(base):.1f}x" if base else "-"
+        rounds = (f"{statistics.median(a / b for a, b in zip(rates[name], base)):.1f}x"
+                  if base else "-")
+        rows.append((name, med, min(rates[name]), max(rates[name]), ratio, rounds))
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/vipc_bench"))
+    ap.add_argument("--per-category", type=int, default=16,
+                    help="Objects per category (6 categories, 80%% in train).")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--only", help="Comma-separated subset of loaders.")
+    ap.add_argument("--trees", default="generated,release-like")
+    ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
+    args = ap.parse_args(argv)
+    trees = prepare(args.work, args.per_category, sys.stderr.isatty())
+    names = args.only.split(",") if args.only else ["shards", "shards-reference", "hdf5",
+                                                     "files"]
+    load_before = os.getloadavg()
+    results = {kind: bench(trees[kind], names, args) for kind in args.trees.split(",")}
+    load_after = os.getloadavg()
+    pairs = len(layout.read_list(trees["generated"] / layout.TRAIN_LIST))
+    print(f"{pairs} train pairs per epoch, batch {args.batch_size}, {args.workers} workers, "
+          f"{os.cpu_count()} CPUs, torch {torch.__version__}, load average "
+          f"{load_before[0]:.1f} -> {load_after[0]:.1f}")
+    for kind, rows in results.items():
+        print(f"{kind}:")
+        for name, med, lo, hi, ratio, rounds in rows:
+            print(f"  {name:<17} {med:8.0f} pairs/s (min {lo:.0f}, max {hi:.0f})  vs files "
+                  f"{ratio} (per round {rounds})")
+    if args.markdown:
+        print("\n| tree | loader | pairs/s (median) | min - max | vs files (medians) | "
+              "vs files (per-round median) |\n|---|---|---|---|---|---|")
+        for kind, rows in results.items():
+            for name, med, lo, hi, ratio, rounds in rows:
+                print(f"| {kind} | {name} | {med:.0f} | {lo:.0f} - {hi:.0f} | {ratio} | "
+                      f"{rounds} |")
+
+
+if __name__ == "__main__":
+    main()

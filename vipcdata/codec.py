@@ -1,0 +1,245 @@
+"""The object sample: one ShapeNet-ViPC object with all its views, as bytes and back.
+
+A sample is what one WebDataset tar sample (or one HDF5 object group) holds: every view's partial
+and complete cloud, image, silhouette (when the tree has them), the 5-column metadata, the camera
+(when the tree has ``cameras.json``), ids and category. Field names are the tar member suffixes
+(``<key>.<field>``), payloads are ``.npy`` (no pickles), ``.png`` and ``.json``; docs/FORMAT.md
+("Object samples") is the contract. :func:`encode_object` makes the fields of a
+:class:`vipcdata.tree.TreeObject`; :func:`decode_sample` turns fields back into an
+:class:`ObjectSample` whose images stay PNG bytes until a view is asked for.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+SCHEMA_VERSION = 1
+# Decoding is the loaders' largest cost: no PNG row filter and zlib level 1 decode fastest
+# (~25% faster than libpng's adaptive filters on our renders, and smaller there too); bilevel
+# silhouettes decode ~3x faster than 8-bit ones.
+PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_BILEVEL, 1]
+ARRAY_FIELDS = ("partial.npy", "gt.npy", "metadata.npy")
+CAMERA_FIELDS = ("K.npy", "R.npy", "t.npy")
+
+
+class SampleError(ValueError):
+    """A sample lacks a field or holds an undecodable payload (message names both)."""
+
+
+def sample_key(synset: str, model: str) -> str:
+    """A dot-free, slash-free, reversible key: WebDataset splits member names at the first dot."""
+    def esc(s: str) -> str:
+        return s.replace("%", "%25").replace(".", "%2E").replace("/", "%2F")
+
+    return f"{esc(synset)}_{esc(model)}"
+
+
+def image_field(view: int) -> str:
+    return f"image_{view:02d}.png"
+
+
+def silhouette_field(view: int) -> str:
+    return f"silhouette_{view:02d}.png"
+
+
+def npy_bytes(arr: np.ndarray) -> bytes:
+    """Deterministic ``.npy`` bytes (no pickles)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def npy_array(data: bytes) -> np.ndarray:
+    """Parse ``.npy`` bytes without a copy (read-only view into ``data``)."""
+    buf = io.BytesIO(data)
+    version = np.lib.format.read_magic(buf)
+    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                   else np.lib.format.read_array_header_2_0)
+    shape, fortran, dtype = read_header(buf)
+    if dtype.hasobject:
+        raise ValueError("object arrays are not allowed")
+    arr = np.frombuffer(data, dtype=dtype, count=int(np.prod(shape)), offset=buf.tell())
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def png_bytes(image: np.ndarray, mask: bool = False) -> bytes:
+    """PNG of an (H, W) or (H, W, 3|4) uint8 array in cv2 channel order (BGR / BGRA)."""
+    ok, buf = cv2.imencode(".png", image, PNG_MASK if mask else PNG_IMAGE)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_png(data, what: str) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise SampleError(f"{what}: undecodable PNG")
+    return img
+
+
+def encode_object(obj) -> list[tuple[str, bytes]]:
+    """Fields of one object sample in a fixed order (tar member order).
+
+    Args:
+        obj: a :class:`vipcdata.tree.TreeObject`.
+    Returns:
+        [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes.
+    """
+    views = len(obj.images)
+    meta = {
+        "schema_version": SCHEMA_VERSION, "synset": obj.key.synset, "model": obj.key.model,
+        "category": obj.category, "views": views, "listed_views": list(obj.listed_views),
+        "partial_counts": [len(p) for p in obj.partials], "gt_counts": [len(g) for g in obj.gts],
+        "image_size": int(obj.images[0].shape[0]),
+        "image_channels": int(obj.images[0].shape[2]),
+        "source_image_size": int(obj.source_image_size), "cameras": obj.camera_source,
+        "silhouettes": obj.silhouettes is not None,
+    }
+    fields = [("meta.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
+              ("partial.npy", npy_bytes(np.concatenate(obj.partials).astype(np.float32))),
+              ("gt.npy", npy_bytes(np.concatenate(obj.gts).astype(np.float32))),
+              ("metadata.npy", npy_bytes(obj.metadata.astype(np.float64)))]
+    if obj.K is not None:
+        fields += [("K.npy", npy_bytes(obj.K)), ("R.npy", npy_bytes(obj.R)),
+                   ("t.npy", npy_bytes(obj.t))]
+    fields += [(image_field(v), png_bytes(obj.images[v])) for v in range(views)]
+    if obj.silhouettes is not None:
+        fields += [(silhouette_field(v), png_bytes(obj.silhouettes[v], mask=True))
+                   for v in range(views)]
+    return fields
+
+
+@dataclass
+class ObjectSample:
+    """One decoded object sample; images and silhouettes stay PNG bytes until decoded.
+
+    Attributes:
+        key: the sample key. meta: the ``meta.json`` dict (see docs/FORMAT.md).
+        partial: (sum N_v, 3) float32, every view's partial (view v's frame) one after another
+            (an array, or an h5py dataset read view by view).
+        gt: (sum P_v, 3) float32, likewise for the complete clouds.
+        metadata: (V, 5) float64 rows az, el, inplane, distance ratio, fov (degrees).
+        K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 world->camera, or None (public release:
+            derived at load time, see :class:`vipcdata.tree.ReleaseCameras`).
+        images: V PNG payloads (uint8 BGR or BGRA once decoded).
+        silhouettes: V PNG payloads (uint8 0/255) or None.
+        source: where the sample came from (shard URL or HDF5 path), for error messages.
+    """
+
+    key: str
+    meta: dict
+    partial: np.ndarray
+    gt: np.ndarray
+    metadata: np.ndarray
+    K: np.ndarray | None
+    R: np.ndarray | None
+    t: np.ndarray | None
+    images: list
+    silhouettes: list | None
+    source: str = ""
+    _offsets: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def views(self) -> int:
+        return int(self.meta["views"])
+
+    @property
+    def listed_views(self) -> list[int]:
+        return list(self.meta["listed_views"])
+
+    @property
+    def synset(self) -> str:
+        return self.meta["synset"]
+
+    @property
+    def model(self) -> str:
+        return self.meta["model"]
+
+    def _slice(self, name: str, v: int) -> np.ndarray:
+        if name not in self._offsets:
+            self._offsets[name] = np.concatenate([[0], np.cumsum(self.meta[f"{name}_counts"])])
+        off = self._offsets[name]
+        arr = self.partial if name == "partial" else self.gt
+        return arr[off[v]:off[v + 1]]
+
+    def partial_view(self, v: int) -> np.ndarray:
+        """(N_v, 3) float32 partial seen from view v, in view v's frame."""
+        return self._slice("partial", v)
+
+    def gt_view(self, v: int) -> np.ndarray:
+        """(P_v, 3) float32 complete cloud in view v's frame."""
+        return self._slice("gt", v)
+
+    def image(self, v: int) -> np.ndarray:
+        """(S, S, 3|4) uint8 BGR(A) image of view v."""
+        return decode_png(self.images[v], f"{self.source}: {self.key}.{image_field(v)}")
+
+    def silhouette(self, v: int) -> np.ndarray | None:
+        """(S, S) uint8 0/255 silhouette of view v, or None when the tree had none."""
+        if self.silhouettes is None:
+            return None
+        return decode_png(self.silhouettes[v], f"{self.source}: {self.key}.{silhouette_field(v)}")
+
+
+def _need(fields: dict, name: str, where: str):
+    if name not in fields:
+        raise SampleError(f"{where}: missing field {name!r}")
+    return fields[name]
+
+
+def decode_sample(fields: dict, source: str = "") -> ObjectSample:
+    """Fields ({suffix: bytes}, e.g. one tar sample) -> :class:`ObjectSample`.
+
+    Raises:
+        SampleError: a field is missing or unreadable, or the counts disagree (names the
+            source and key).
+    """
+    key = fields.get("__key__", "?")
+    where = f"{source}: sample {key}" if source else f"sample {key}"
+    try:
+        meta = json.loads(_need(fields, "meta.json", where))
+        if meta.get("schema_version") != SCHEMA_VERSION:
+            raise SampleError(f"{where}: schema_version {meta.get('schema_version')} is not "
+                              f"{SCHEMA_VERSION}")
+        arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
+        cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS if name in fields}
+    except SampleError:
+        raise
+    except Exception as e:
+        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+    views = int(meta["views"])
+    images = [_need(fields, image_field(v), where) for v in range(views)]
+    sils = ([_need(fields, silhouette_field(v), where) for v in range(views)]
+            if meta.get("silhouettes") else None)
+    return make_sample(key, meta, arrays["partial.npy"], arrays["gt.npy"],
+                       arrays["metadata.npy"], cams.get("K.npy"), cams.get("R.npy"),
+                       cams.get("t.npy"), images, sils, source)
+
+
+def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
+                source="") -> ObjectSample:
+    """Build an :class:`ObjectSample` and check that its arrays agree with ``meta``."""
+    where = f"{source}: sample {key}" if source else f"sample {key}"
+    views = int(meta["views"])
+    checks = [
+        (partial.ndim == 2 and partial.shape[1] == 3 and partial.dtype == np.float32
+         and len(partial) == sum(meta["partial_counts"]), "partial.npy shape/dtype"),
+        (gt.ndim == 2 and gt.shape[1] == 3 and gt.dtype == np.float32
+         and len(gt) == sum(meta["gt_counts"]), "gt.npy shape/dtype"),
+        (metadata.shape == (views, 5), "metadata.npy shape"),
+        (len(meta["partial_counts"]) == views and len(meta["gt_counts"]) == views,
+         "per-view counts"),
+        (K is None or (K.shape == (views, 3, 3) and R.shape == (views, 3, 3)
+                       and t.shape == (views, 3)), "camera shapes"),
+        (len(images) == views, "image count"),
+    ]
+    for ok, what in checks:
+        if not ok:
+            raise SampleError(f"{where}: inconsistent {what}")
+    return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source)

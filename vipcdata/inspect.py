@@ -1,0 +1,213 @@
+"""`vipc inspect`: schema, counts and integrity of shards or HDF5 files, and a contact sheet.
+
+Accepts a shard folder (every ``<split>.json`` manifest and ``.h5`` file in it), a manifest, a
+single ``.tar`` shard or an ``.h5`` file. Shards listed in a manifest are checked against its
+size and sha256; a lone tar is read through to count its samples.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import codec, layout
+from .shards import MANIFEST_SCHEMA, ShardError, iter_tar, read_manifest, sha256_file
+
+CELL = 160
+
+
+@dataclass
+class Report:
+    """What :func:`inspect_path` found: printable lines, problems, and samples to draw."""
+
+    lines: list = field(default_factory=list)
+    problems: list = field(default_factory=list)
+    samples: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def describe_sample(sample: codec.ObjectSample) -> list[str]:
+    """Schema lines of one object sample: field, dtype, shape."""
+    lines = [f"  sample {sample.key}: {sample.meta['category']} {sample.synset}/{sample.model}, "
+             f"{sample.views} views, listed {sample.meta['listed_views']}"]
+    arrays = [("partial", sample.partial), ("gt", sample.gt), ("metadata", sample.metadata),
+              ("K", sample.K), ("R", sample.R), ("t", sample.t)]
+    for name, arr in arrays:
+        if arr is not None:
+            lines.append(f"    {name:<13} {str(arr.dtype):<8} {tuple(arr.shape)}")
+    img = sample.image(0)
+    lines.append(f"    {'image_VV':<13} png      {tuple(img.shape)} x {sample.views} "
+                 f"(uint8 {'BGRA' if img.shape[2] == 4 else 'BGR'})")
+    if sample.silhouettes is not None:
+        lines.append(f"    {'silhouette_VV':<13} png      {tuple(sample.silhouette(0).shape)} x "
+                     f"{sample.views} (uint8 0/255)")
+    lines.append(f"    meta.json     {sorted(sample.meta)}")
+    return lines
+
+
+def _categories(table: dict) -> list[str]:
+    return [f"    {syn} {c['name']:<11} {c['samples']:>7} samples {c['pairs']:>9} pairs"
+            for syn, c in table.items()]
+
+
+def _inspect_manifest(path: Path, report: Report, verify: bool, want: int) -> None:
+    m = read_manifest(path)
+    report.lines += [f"{path}: split {m['name']}, manifest schema {m['schema_version']}, sample "
+                     f"schema {m['sample_schema_version']}",
+                     f"  {m['samples']} samples, {m['pairs']} pairs, {len(m['shardlist'])} "
+                     f"shards" + (f", HDF5 {m['hdf5']}" if m.get("hdf5") else "")]
+    report.lines += _categories(m["categories"])
+    bad = 0
+    for rec in m["shardlist"]:
+        p = path.parent / rec["url"]
+        if not p.is_file():
+            report.problems.append(f"{p}: missing")
+        elif p.stat().st_size != rec["bytes"]:
+            report.problems.append(f"{p}: {p.stat().st_size} bytes, manifest says {rec['bytes']}")
+        elif verify and sha256_file(p) != rec["sha256"]:
+            report.problems.append(f"{p}: sha256 differs from the manifest")
+        else:
+            continue
+        bad += 1
+    if m["shardlist"]:
+        report.lines.append(f"  shards: {len(m['shardlist']) - bad} ok, {bad} bad"
+                            + (" (sha256 verified)" if verify else " (sizes only)"))
+    target = len(report.samples) + want
+    present = [path.parent / r["url"] for r in m["shardlist"] if (path.parent / r["url"]).is_file()]
+    for k, shard in enumerate(present):
+        if k and len(report.samples) >= target:
+            break
+        _read_tar(shard, report, target - len(report.samples), count=False, describe=k == 0)
+
+
+def _read_tar(path: Path, report: Report, want: int, count: bool = True,
+              describe: bool = True) -> None:
+    """Keep ``want`` samples (and describe the first); ``count``: read to the end, report n."""
+    n, desc, kept = 0, None, 0
+    try:
+        with open(path, "rb") as f:
+            for raw in iter_tar(f, str(path)):
+                n += 1
+                if (describe and desc is None) or kept < want:
+                    sample = codec.decode_sample(raw, str(path))
+                    if describe and desc is None:
+                        desc = describe_sample(sample)
+                    if kept < want:
+                        report.samples.append(sample)
+                        kept += 1
+                if not count and kept >= want and (desc or not describe):
+                    break
+    except (ShardError, codec.SampleError) as e:
+        report.problems.append(str(e))
+    if count:
+        report.lines.append(f"{path}: {n} samples")
+    report.lines += desc or []
+
+
+def _inspect_hdf5(path: Path, report: Report, want: int) -> None:
+    from .hdf5 import HDF5Objects
+
+    try:
+        objs = HDF5Objects(path)
+    except codec.SampleError as e:
+        report.problems.append(str(e))
+        return
+    a = objs.attrs
+    report.lines += [f"{path}: HDF5 split {a['split']}, schema {a['schema_version']}, "
+                     f"{a['samples']} samples, {a['pairs']} pairs"]
+    report.lines += _categories(json.loads(a["categories"]))
+    if len(objs) != int(a["samples"]):
+        report.problems.append(f"{path}: {len(objs)} objects, attributes say {a['samples']}")
+    for k in range(min(len(objs), max(want, 1))):
+        try:
+            sample = objs[k]
+            if k == 0:
+                report.lines += describe_sample(sample)
+            if k < want:
+                report.samples.append(sample)
+        except codec.SampleError as e:
+            report.problems.append(str(e))
+
+
+def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
+    """Inspect shards / HDF5 at ``path``; see the module docstring."""
+    path = Path(path)
+    report = Report()
+    if path.is_dir():
+        targets = sorted(path.glob("*.json")) + sorted(path.glob("*.h5"))
+        manifests = []
+        for t in targets[:]:
+            if t.suffix == ".json":
+                try:
+                    if json.loads(t.read_text()).get("schema") == MANIFEST_SCHEMA:
+                        manifests.append(t)
+                        continue
+                except (OSError, ValueError):
+                    pass
+                targets.remove(t)
+        if not targets:
+            raise FileNotFoundError(f"{path}: no shard manifests or HDF5 files")
+    else:
+        targets = [path]
+    for t in targets:
+        want = max(0, samples - len(report.samples))
+        try:
+            if t.suffix == ".json":
+                _inspect_manifest(t, report, verify, want)
+            elif t.suffix in (".h5", ".hdf5"):
+                _inspect_hdf5(t, report, want)
+            elif t.suffix == ".tar":
+                _read_tar(t, report, want)
+            else:
+                report.problems.append(f"{t}: not a manifest, tar shard or HDF5 file")
+        except ShardError as e:
+            report.problems.append(str(e))
+    return report
+
+
+def _cell(img: np.ndarray, label: str = "") -> np.ndarray:
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    img = cv2.resize(np.ascontiguousarray(img), (CELL, CELL), interpolation=cv2.INTER_AREA)
+    if label:  # dark text on a light strip: readable on black renders too
+        cv2.rectangle(img, (0, 0), (CELL - 1, 18), (235, 235, 235), -1)
+        cv2.putText(img, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
+                    cv2.LINE_AA)
+    return img
+
+
+def contact_sheet(samples, views: int = 2) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: per sample and view, the image, its silhouette, and the GT and the
+    partial drawn with the loader's camera (so a misaligned camera shows at a glance)."""
+    from .pairs import PairConfig, collate_pairs, expand
+    from .preview import draw_points
+
+    rows = []
+    cfg = PairConfig(policy="aligned", image_size=0)
+    for s in samples:
+        specs = {sp.p: sp for sp in expand(s, cfg, 0)}
+        chosen = np.linspace(0, s.views - 1, min(views, s.views)).round().astype(int)
+        cells = []
+        for v in chosen:
+            spec = specs.get(int(v)) or next(iter(specs.values()))
+            b = {k: (x[0].numpy().astype(np.float64) if hasattr(x, "numpy") else x[0])
+                 for k, x in collate_pairs([spec.make()], cfg).items()}
+            size = b["image"].shape[-1]
+            rgb = np.round(b["image"].transpose(1, 2, 0) * 255).astype(np.uint8)
+            sil = (b["silhouette"][0] * 255).astype(np.uint8)
+            cam = [b[k] @ b["R"].T + b["t"] for k in ("gt", "partial")]
+            cells += [_cell(rgb, f"{layout.CATEGORY_NAMES.get(s.synset, s.synset)} "
+                                 f"v{spec.p:02d}"), _cell(sil, "silhouette"),
+                      _cell(draw_points(cam[0], b["K"], size, size), "gt"),
+                      _cell(draw_points(cam[1], b["K"], size, size), "partial")]
+        rows.append(np.concatenate(cells, axis=1))
+    width = max(r.shape[1] for r in rows)
+    return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)),
+                                  constant_values=255) for r in rows], axis=0)

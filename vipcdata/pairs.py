@@ -1,0 +1,424 @@
+"""Training pairs from object samples: view pairing, frames, normalisation, resampling, collation.
+
+A pair (partial view p, image view i) of one object becomes, in order (the reference loader's):
+
+1. the partial of view p is moved into view i's frame (``Rx(el_i) Ry(pi - az_i)`` after undoing
+   ``Rx(el_p) Ry(pi - az_p)``, in float64); the GT is view i's complete cloud, already there;
+2. both are normalised by the GT: subtract the GT mean, divide by the GT's largest norm;
+3. the partial is brought to N points: ``random`` (subset, or all points plus random repeats),
+   ``fps`` (farthest point sampling, batched in torch at collation) or ``repeat`` (the
+   reference's ``np.repeat`` up to N, then the first N);
+4. the image of view i becomes (3, S, S) float RGB in [0, 1] on the chosen background, with its
+   silhouette and its camera (K, R, t) expressed in the same normalised frame as the clouds
+   (:func:`vipcdata.cameras.camera_in_frame`): projecting the GT with it lands on the silhouette.
+
+Batches are dicts (THE CONTRACT, docs/FORMAT.md "Loader batches"): ``partial`` (B, N, 3) float32,
+``gt`` (B, P, 3) float32 (P = 2048 for the release and default trees), ``image`` (B, 3, S, S)
+float32 in [0, 1], ``silhouette`` (B, 1, S, S) float32 in {0, 1}, ``K`` (B, 3, 3), ``R``
+(B, 3, 3), ``t`` (B, 3) float32, ``category`` list[str] (synset ids), ``model`` list[str],
+``view_partial`` (B,) int64, ``view_image`` (B,) int64.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from .cameras import camera_in_frame, reference_rotation, rot_x, rot_y
+from .codec import ObjectSample, SampleError
+from .tree import ReleaseCameras, resize_image, scale_intrinsics
+
+POLICIES = ("random", "aligned")
+SAMPLINGS = ("random", "fps", "repeat")
+BACKGROUNDS = ("black", "white", "drop")
+REFERENCE_POINTS = 3500
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """How object samples become training pairs.
+
+    Attributes:
+        policy: ``random`` (image + GT from a uniformly drawn view, any view including the
+            partial's own: the reference default) or ``aligned`` (same view).
+        points: N, points of the output partial.
+        sampling: ``random``, ``fps`` or ``repeat`` (see the module docstring).
+        gt_points: resample the GT to this many points the same way (0: keep the stored count).
+        image_size: output image side (0: as stored, 224 for ``vipc shard`` defaults); K follows.
+        background: for RGBA images, composite on ``black`` or ``white``, or ``drop`` the alpha
+            channel and keep the stored colour (the reference). RGB images are used as they are.
+        alpha_threshold: without stored silhouettes, silhouette = alpha >= this (0..255).
+        black_threshold: without silhouettes and alpha, silhouette = any channel > this.
+        release_cameras: how cameras are made for samples without ``cameras.json``.
+    """
+
+    policy: str = "random"
+    points: int = 2048
+    sampling: str = "random"
+    gt_points: int = 0
+    image_size: int = 224
+    background: str = "black"
+    alpha_threshold: int = 128
+    black_threshold: int = 0
+    release_cameras: ReleaseCameras = field(default_factory=ReleaseCameras)
+
+    def __post_init__(self):
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
+        if self.points < 1 or self.gt_points < 0 or self.image_size < 0:
+            raise ValueError("points must be >= 1, gt_points and image_size >= 0")
+
+    @classmethod
+    def reference(cls, **overrides) -> "PairConfig":
+        """The reference loader's pairing and preprocessing: partial from the listed view, image
+        and GT from a random view, partial repeated up to 3,500 points, alpha dropped, no mean/std
+        normalisation. (Its bilinear resize of 137 px images is PIL's; ours is cv2's.)"""
+        kw = dict(policy="random", points=REFERENCE_POINTS, sampling="repeat", background="drop")
+        kw.update(overrides)
+        return cls(**kw)
+
+
+def derive_seed(*parts) -> int:
+    """A 63-bit seed from any parts (stable across processes and runs)."""
+    digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def _resample_indices(n: int, count: int, method: str, rng: np.random.Generator) -> np.ndarray:
+    if method == "repeat":  # the reference: each point repeated in place, then the first N
+        return np.repeat(np.arange(n), count // n + 1)[:count] if n < count else np.arange(count)
+    if n == count or (n > count and method == "fps"):
+        return np.arange(n)
+    if n > count:
+        return rng.permutation(n)[:count]
+    return np.concatenate([np.arange(n), rng.integers(0, n, count - n)])
+
+
+class PreparedObject:
+    """An object sample with the per-config state its pairs share: view rotations and cameras
+    (computed on first use) and decoded views, each decoded once and dropped when the last pair
+    reserved for it has taken it."""
+
+    def __init__(self, sample: ObjectSample, cfg: PairConfig):
+        self.sample, self.cfg = sample, cfg
+        self.stored_size = int(sample.meta["image_size"])
+        self.size = cfg.image_size or self.stored_size
+        self._rot: dict[int, np.ndarray] = {}
+        self._views: dict[int, tuple] = {}
+        self._pending: dict[int, int] = {}
+
+    def rotation(self, v: int) -> np.ndarray:
+        """(3, 3) world -> view v's frame."""
+        if v not in self._rot:
+            az, el = self.sample.metadata[v, :2]
+            self._rot[v] = reference_rotation(float(az), float(el))
+        return self._rot[v]
+
+    def camera(self, v: int):
+        """World->camera K (3, 3), R (3, 3), t (3,) float64 of view v at the output size."""
+        s = self.sample
+        if s.K is None:
+            K, R, t = self.cfg.release_cameras.cameras(s.metadata[v:v + 1], self.size)
+            return K[0], R[0], t[0]
+        K = s.K[v] if self.size == self.stored_size else \
+            scale_intrinsics(s.K[v], self.size / self.stored_size)
+        return K, s.R[v], s.t[v]
+
+    def reserve(self, v: int) -> None:
+        self._pending[v] = self._pending.get(v, 0) + 1
+
+    def release(self, v: int) -> None:
+        left = self._pending.get(v, 1) - 1
+        self._pending[v] = left
+        if left <= 0:
+            self._views.pop(v, None)
+
+    def view(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """Image (S, S, 3|4) uint8 BGR(A) (colour channels on the configured background; alpha,
+        if any, unused) and silhouette (S, S) uint8 in {0, 1}."""
+        if v not in self._views:
+            self._views[v] = self._decode(v)
+        out = self._views[v]
+        self.release(v)
+        return out
+
+    def _decode(self, v: int):
+        cfg, size = self.cfg, self.size
+        img = resize_image(self.sample.image(v), size)
+        sil = self.sample.silhouette(v)
+        if sil is not None:
+            sil = resize_image(sil, size) if sil.shape[0] != size else sil
+            sil = (sil > 127).view(np.uint8)
+        elif img.shape[2] == 4:
+            sil = (img[..., 3] >= cfg.alpha_threshold).view(np.uint8)
+        else:
+            sil = (img.max(axis=2) > cfg.black_threshold).view(np.uint8)
+        if img.shape[2] == 4 and cfg.background != "drop":
+            alpha = img[..., 3:]
+            img = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)  # colour * alpha: on black
+            if cfg.background == "white":  # c*a + 255*(1-a) <= 255: no overflow
+                img = img[..., :3] + (255 - alpha)
+        return img, sil
+
+
+def _view_frame_move(meta: np.ndarray, p: int, i: int) -> np.ndarray:
+    """(3, 3) float64 taking view p's frame to view i's, composed as the reference does:
+    ``rotation_y(rotation_x(x, -el_p), pi + az_p)`` then ``rotation_x(rotation_y(., pi - az_i),
+    el_i)`` (each ``x @ R.T``)."""
+    az_p, el_p = math.radians(meta[p, 0]), math.radians(meta[p, 1])
+    az_i, el_i = math.radians(meta[i, 0]), math.radians(meta[i, 1])
+    return rot_x(el_i) @ rot_y(math.pi - az_i) @ rot_y(math.pi + az_p) @ rot_x(-el_p)
+
+
+def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
+    """One training pair as numpy arrays, before the arithmetic :func:`collate_pairs` does for
+    the whole batch at once (frames, normalisation, camera); randomness from ``seed``.
+
+    Returns:
+        dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
+        gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
+        after normalising, or None), move (3, 3) float64 view p -> view i, image (S, S, 3|4)
+        uint8 BGR(A), silhouette (S, S) uint8 {0, 1}, K, R_world, rotation (3, 3) and t_world
+        (3,) float64, category, model, view_partial, view_image, fps_start.
+    """
+    cfg, s = obj.cfg, obj.sample
+    rng = np.random.default_rng(seed)
+    gt = s.gt_view(i)
+    part = s.partial_view(p)
+    n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
+    part = part[_resample_indices(len(part), n_pre, cfg.sampling, rng)]
+    gt_index = None
+    if cfg.gt_points and cfg.gt_points != len(gt):
+        n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
+        gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng)
+    # Same view: no rotation at all, so aligned pairs keep the stored coordinates.
+    move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
+    image, sil = obj.view(i)
+    K, R_w, t_w = obj.camera(i)
+    return {"partial": part, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
+            "silhouette": sil, "K": K, "R_world": R_w, "t_world": t_w,
+            "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
+            "view_partial": p, "view_image": i, "fps_start": int(rng.integers(1 << 30)),
+            "where": f"{s.source}: sample {s.key}"}
+
+
+def normalise(pairs: list[dict]):
+    """The frame move and unit-sphere normalisation of a batch, vectorised when sizes agree.
+
+    Returns:
+        partials: list of (M, 3) float32 in the image view's frame, normalised;
+        gts: list of (P', 3) float32 normalised (``gt_index`` applied);
+        mean (B, 3) float32 and scale (B,) float32 of each GT.
+    """
+    gts = [q["gt"] for q in pairs]
+    uniform = len({len(g) for g in gts}) == 1
+    groups = [np.stack(gts)] if uniform else [g[None] for g in gts]
+    means, scales, normed = [], [], []
+    for G in groups:  # (b, P, 3)
+        mean = np.matmul(np.ones(G.shape[1], np.float32), G) / np.float32(G.shape[1])  # BLAS
+        Gc = G - mean[:, None]
+        scale = np.sqrt(np.einsum("bpc,bpc->bp", Gc, Gc).max(axis=1))
+        means.append(mean)
+        scales.append(scale)
+        normed.append(Gc)
+    mean, scale = np.concatenate(means), np.concatenate(scales)
+    for q, s in zip(pairs, scale):
+        if not s > 0:
+            raise SampleError(f"{q['where']}: view {q['view_image']:02d} GT is a single point")
+    normed = [g for G, s in zip(normed, scales) for g in G / s[:, None, None]]
+    # Rotation and normalisation as one affine map per pair, in float64.
+    A = np.stack([q["move"].T for q in pairs]) / scale[:, None, None].astype(np.float64)
+    b = mean.astype(np.float64) / scale[:, None].astype(np.float64)
+    parts = [q["partial"] for q in pairs]
+    if len({len(x) for x in parts}) == 1:
+        P = np.matmul(np.stack(parts), A) - b[:, None]
+        partials = list(P.astype(np.float32))
+    else:
+        partials = [(x @ a - c).astype(np.float32) for x, a, c in zip(parts, A, b)]
+    gts = [g if q["gt_index"] is None else g[q["gt_index"]] for g, q in zip(normed, pairs)]
+    return partials, gts, mean, scale
+
+
+def farthest_point_indices(points: torch.Tensor, count: int,
+                           start: torch.Tensor | None = None,
+                           valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Batched farthest point sampling.
+
+    Args:
+        points: (B, M, 3) float, M >= count.
+        start: (B,) int64 first index per cloud (default 0; must be a valid point).
+        valid: (B, M) bool, points that may be chosen (default all). Once every valid point is
+            taken, chosen points repeat.
+    Returns:
+        (B, count) int64 indices.
+    """
+    B, M, _ = points.shape
+    if count > M:
+        raise ValueError(f"cannot pick {count} of {M} points")
+    rows = torch.arange(B)
+    idx = torch.zeros(B, dtype=torch.long) if start is None else start % M
+    out = torch.empty(B, count, dtype=torch.long)
+    # One contiguous (B, M) plane per axis: elementwise ops on them beat (B, M, 3) reductions.
+    x, y, z = (points[..., k].contiguous() for k in range(3))
+    dist = torch.full((B, M), float("inf"), dtype=points.dtype)
+    if valid is not None:
+        dist.masked_fill_(~valid, -1.0)
+    d, tmp = torch.empty_like(dist), torch.empty_like(dist)
+    for k in range(count):
+        out[:, k] = idx
+        torch.sub(x, x[rows, idx][:, None], out=d)
+        d.mul_(d)
+        for axis in (y, z):
+            torch.sub(axis, axis[rows, idx][:, None], out=tmp)
+            d.addcmul_(tmp, tmp)
+        torch.minimum(dist, d, out=dist)  # invalid points stay at -1: never the farthest
+        idx = dist.argmax(1)
+    return out
+
+
+def _stack_points(clouds: list[np.ndarray], count: int, fps: bool, starts,
+                  shared: bool) -> torch.Tensor:
+    """(B, M, 3): the clouds stacked, or with ``fps`` reduced to ``count`` points each by FPS
+    (clouds of any sizes >= count, padded with copies of their point 0)."""
+    if not fps:
+        out = _empty((len(clouds),) + clouds[0].shape, torch.float32, shared)
+        np.stack(clouds, out=out.numpy())
+        return out
+    m = max(len(c) for c in clouds)
+    padded = np.stack([np.concatenate([c, np.repeat(c[:1], m - len(c), axis=0)]) for c in clouds])
+    pts = torch.from_numpy(padded)
+    starts = torch.tensor([s % len(c) for s, c in zip(starts, clouds)], dtype=torch.long)
+    idx = farthest_point_indices(pts, count, starts)
+    return torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))
+
+
+def _empty(shape, dtype: torch.dtype, shared: bool) -> torch.Tensor:
+    """A new tensor, born in shared memory when ``shared``: a DataLoader worker then sends it
+    without the copy (and page faults) of moving it there."""
+    if not shared:
+        return torch.empty(shape, dtype=dtype)
+    storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(math.prod(shape))
+    return torch.empty(0, dtype=dtype).new(storage).view(shape)
+
+
+def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
+                  image_dtype: str = "float32") -> dict:
+    """Stack pairs from :func:`make_pair` into a batch (THE CONTRACT, module docstring).
+
+    Args:
+        cfg: the pairs' config (for ``fps`` reduction); default PairConfig().
+        image_dtype: ``float32`` (the contract) or ``uint8`` (the transport form, ~4x smaller:
+            ``image`` (B, 3, S, S) uint8 and ``silhouette_bits`` (B, 1, S, ceil(S / 8)) uint8,
+            ``np.packbits`` of the silhouette along its rows); :func:`to_float` turns it into
+            the contract. Inside DataLoader workers the uint8 tensors are made in shared memory.
+    """
+    cfg = cfg or PairConfig()
+    B = len(pairs)
+    shared = image_dtype == "uint8" and torch.utils.data.get_worker_info() is not None
+    starts = [q["fps_start"] for q in pairs]
+    fps_gt = bool(cfg.gt_points) and cfg.sampling == "fps"
+    sizes = {len(q["gt"]) if q["gt_index"] is None else len(q["gt_index"]) for q in pairs}
+    if not fps_gt and len(sizes) != 1:
+        raise SampleError(f"GT sizes differ within a batch ({sorted(sizes)}); set "
+                          f"PairConfig.gt_points")
+    parts, gts, mean, scale = normalise(pairs)
+    partial = _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, shared)
+    gt = _stack_points(gts, cfg.gt_points, fps_gt, starts, shared)
+    h, w = pairs[0]["image"].shape[:2]
+    image = _empty((B, 3, h, w), torch.uint8, shared)
+    planes = image.numpy()
+    for b, q in enumerate(pairs):  # BGR(A) -> RGB planes straight into the batch
+        cv2.mixChannels([q["image"]], [planes[b, 0], planes[b, 1], planes[b, 2]],
+                        [2, 0, 1, 1, 0, 2])
+    batch = {"partial": partial, "gt": gt, "image": image}
+    if image_dtype == "uint8":
+        bits = _empty((B, 1, h, -(-w // 8)), torch.uint8, shared)
+        for b, q in enumerate(pairs):
+            bits.numpy()[b, 0] = np.packbits(q["silhouette"], axis=-1)
+        batch["silhouette_bits"] = bits
+    else:
+        batch["silhouette"] = torch.from_numpy(np.stack([q["silhouette"] for q in pairs])[:, None])
+    # The image view's camera in the normalised frame of the clouds.
+    cams = [camera_in_frame(q["R_world"], q["t_world"], q["rotation"], m.astype(np.float64),
+                            float(sc)) for q, m, sc in zip(pairs, mean, scale)]
+    batch.update({
+        "K": torch.from_numpy(np.stack([q["K"] for q in pairs]).astype(np.float32)),
+        "R": torch.from_numpy(np.stack([c[0] for c in cams]).astype(np.float32)),
+        "t": torch.from_numpy(np.stack([c[1] for c in cams]).astype(np.float32)),
+        "category": [q["category"] for q in pairs], "model": [q["model"] for q in pairs],
+        "view_partial": torch.tensor([q["view_partial"] for q in pairs], dtype=torch.int64),
+        "view_image": torch.tensor([q["view_image"] for q in pairs], dtype=torch.int64),
+    })
+    return to_float(batch) if image_dtype == "float32" else batch
+
+
+def to_float(batch: dict, device=None, non_blocking: bool = False) -> dict:
+    """A batch with uint8 ``image`` and ``silhouette`` or ``silhouette_bits`` -> the contract
+    (float32, image / 255, silhouette in {0, 1}), optionally moving every tensor to ``device``
+    first (convert on the GPU: 4x less to copy)."""
+    out = {}
+    for k, v in batch.items():
+        if k == "silhouette_bits":
+            width = batch["image"].shape[-1]
+            v = torch.from_numpy(np.unpackbits(v.numpy(), axis=-1, count=width))
+            k = "silhouette"
+        if isinstance(v, torch.Tensor) and device is not None:
+            v = v.to(device, non_blocking=non_blocking)
+        if k in ("image", "silhouette") and v.dtype == torch.uint8:
+            if v.device.type == "cpu":  # numpy's uint8 -> float32 is ~10x torch's on CPU
+                f = np.empty(v.shape, np.float32)
+                if k == "image":
+                    np.divide(v.numpy(), np.float32(255.0), out=f)  # as ToTensor's / 255
+                else:
+                    np.copyto(f, v.numpy())
+                v = torch.from_numpy(f)
+            else:
+                v = v.float().div_(255.0) if k == "image" else v.float()
+        out[k] = v
+    return out
+
+
+@dataclass
+class PairSpec:
+    """A pair not yet materialised: its object, views and seed (cheap to skip)."""
+
+    obj: PreparedObject
+    p: int
+    i: int
+    seed: int
+
+    def make(self) -> dict:
+        return make_pair(self.obj, self.p, self.i, self.seed)
+
+    def skip(self) -> None:
+        self.obj.release(self.i)
+
+
+def pair_choices(sample: ObjectSample, cfg: PairConfig, seed: int):
+    """(partial views, image views, pair seeds) of an object's pairs, drawn from ``seed``: one
+    pair per listed view, the image view following ``cfg.policy``."""
+    rng = np.random.default_rng(seed)
+    views = sample.listed_views
+    images = views if cfg.policy == "aligned" else rng.integers(0, sample.views, len(views))
+    return views, [int(i) for i in images], [int(x) for x in rng.integers(0, 1 << 62, len(views))]
+
+
+def expand(sample: ObjectSample, cfg: PairConfig, seed: int,
+           only: int | None = None) -> list[PairSpec]:
+    """The pair specs of one object (see :func:`pair_choices`); ``only``: just the pair of
+    that listed view (same choices as in the full expansion)."""
+    obj = PreparedObject(sample, cfg)
+    specs = [PairSpec(obj, int(p), i, s) for p, i, s in zip(*pair_choices(sample, cfg, seed))
+             if only is None or p == only]
+    for spec in specs:
+        obj.reserve(spec.i)
+    return specs

@@ -1,0 +1,330 @@
+"""Reading any ShapeNet-ViPC-layout tree: ours (``vipc generate``) and the public release.
+
+What differs between the two and how it is handled (docs/FORMAT.md, "Reading trees"):
+
+* Views: ``cameras.json`` when present (ours), else the lines of ``rendering_metadata.txt``.
+* Clouds: ``.dat`` pickles through :func:`vipcdata.layout.read_dat` (numpy arrays only, nothing
+  executed); partials may have any number of points.
+* Images: 8-bit gray, RGB or RGBA PNGs of any square size, resized to ``image_size`` (224) with
+  bilinear filtering on premultiplied colour (so transparent pixels do not bleed into edges);
+  alpha is kept, background handling is a load-time choice (``PairConfig.background``).
+* Silhouettes: ``silhouette/<VV>.png`` when the tree has them (ours); the release has none and
+  the loaders derive them from alpha.
+* Cameras: ``cameras.json`` (ours) is authoritative; the release only has the metadata lines, and
+  :class:`ReleaseCameras` turns them into K, R, t at load time (unverified, overridable).
+
+Bad objects (missing view, unreadable file, refused pickle) raise :class:`TreeError` naming the
+file, so a caller can report and skip them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import layout
+from .cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, reference_rotation
+from .layout import ObjectKey
+
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+class TreeError(ValueError):
+    """One object of a tree cannot be read (the message names the file and the problem)."""
+
+
+@dataclass(frozen=True)
+class ReleaseCameras:
+    """K, R, t for trees without ``cameras.json`` (the public release), from the metadata lines.
+
+    UNVERIFIED against the release: we assume 3D-R2N2's renderer (Blender's default lens, not the
+    fov written in column 5), a camera at ``distance_ratio * max_distance`` looking at the origin,
+    and the view frame convention of :mod:`vipcdata.cameras` (in view v's frame the camera is
+    ``R = diag(1, -1, -1)``, ``t = (0, 0, d_v)``). Override the fields if the release disagrees.
+
+    Attributes:
+        fov_deg: horizontal field of view used for K, degrees (Blender default, 49.134).
+        max_distance: distance for ratio 1, in the units of the ``.dat`` clouds (3D-R2N2: 1.75).
+        use_file_fov: take the fov from column 5 instead of ``fov_deg``.
+    """
+
+    fov_deg: float = BLENDER_DEFAULT_FOV_DEG
+    max_distance: float = 1.75
+    use_file_fov: bool = False
+
+    def cameras(self, metadata: np.ndarray, size: int):
+        """World->camera K (V, 3, 3), R (V, 3, 3), t (V, 3) float64 for (V, 5) metadata rows."""
+        K, R, t = [], [], []
+        for az, el, _inplane, ratio, fov in metadata:
+            K.append(intrinsics(fov if self.use_file_fov else self.fov_deg, size, size))
+            R.append(_GL_TO_CV @ reference_rotation(az, el))
+            t.append([0.0, 0.0, ratio * self.max_distance])
+        return np.array(K), np.array(R), np.array(t)
+
+
+@dataclass
+class TreeObject:
+    """Everything of one object that goes into a sample.
+
+    Attributes:
+        key: (synset, model). category: name (``airplane``) or the synset when unknown.
+        listed_views: views the split's list names for this object (all views for by-object).
+        partials, gts: per view (N_v, 3) / (P_v, 3) float32 clouds in that view's frame.
+        images: per view (S, S, 3|4) uint8 BGR(A), resized to the requested size.
+        silhouettes: per view (S, S) uint8 0/255, or None.
+        metadata: (V, 5) float64 az, el, inplane, ratio, fov.
+        K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 from ``cameras.json`` (K rescaled to S),
+            or None.
+        source_image_size: side of the images in the tree. camera_source: ``cameras.json`` or
+            ``rendering_metadata``.
+    """
+
+    key: ObjectKey
+    category: str
+    listed_views: list
+    partials: list
+    gts: list
+    images: list
+    silhouettes: list | None
+    metadata: np.ndarray
+    K: np.ndarray | None
+    R: np.ndarray | None
+    t: np.ndarray | None
+    source_image_size: int
+    camera_source: str
+
+
+def resize_image(img: np.ndarray, size: int) -> np.ndarray:
+    """Resize a square uint8 (S, S[, C]) image to (size, size); RGBA on premultiplied colour."""
+    if img.shape[0] == size:
+        return img
+    interp = cv2.INTER_LINEAR if size > img.shape[0] else cv2.INTER_AREA
+    if img.ndim == 3 and img.shape[2] == 4:
+        # Premultiply so that the colour of transparent pixels cannot bleed into edges.
+        premult = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)
+        return cv2.cvtColor(cv2.resize(premult, (size, size), interpolation=interp),
+                            cv2.COLOR_mRGBA2RGBA)
+    return cv2.resize(img, (size, size), interpolation=interp)
+
+
+def scale_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
+    """Intrinsics after resizing by ``factor`` (pixel centres at integers, half-pixel aligned)."""
+    K = np.array(K, dtype=np.float64)
+    K[..., 0, 0] *= factor
+    K[..., 1, 1] *= factor
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * factor - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * factor - 0.5
+    return K
+
+
+def _read_png(path: Path, mask: bool = False) -> np.ndarray:
+    if not path.is_file():
+        raise TreeError(f"{path}: missing")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise TreeError(f"{path}: unreadable image")
+    if img.dtype != np.uint8:
+        raise TreeError(f"{path}: expected 8-bit pixels, got {img.dtype}")
+    if img.shape[0] != img.shape[1]:
+        raise TreeError(f"{path}: expected a square image, got {img.shape[1]}x{img.shape[0]}")
+    if mask:
+        if img.ndim == 3:
+            img = img[..., 0]
+        return np.where(img > 127, 255, 0).astype(np.uint8)
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] not in (3, 4):
+        raise TreeError(f"{path}: expected gray, RGB or RGBA, got {img.shape[2]} channels")
+    return img
+
+
+def _read_cloud(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise TreeError(f"{path}: missing")
+    try:
+        pts = layout.read_dat(path)
+    except ValueError as e:  # UnsafePickleError included; the message names the file
+        raise TreeError(str(e)) from None
+    if len(pts) == 0:
+        raise TreeError(f"{path}: empty cloud")
+    return pts
+
+
+def _views_and_cameras(root: Path, key: ObjectKey):
+    """(V, 5) metadata and the cameras.json K, R, t (or None) of one object."""
+    vdir = key.dir(root, layout.VIEW_DIR)
+    if not vdir.is_dir():
+        raise TreeError(f"{vdir}: missing (object not in the tree)")
+    cam_path = vdir / layout.EXTRA_FILES["cameras"]
+    if cam_path.is_file():
+        try:
+            views = json.loads(cam_path.read_text())["views"]
+            meta = np.array([[v["azimuth"], v["elevation"], v["inplane"], v["distance_ratio"],
+                              v["fov"]] for v in views], dtype=np.float64)
+            K = np.array([v["K"] for v in views], dtype=np.float64)
+            R = np.array([v["R"] for v in views], dtype=np.float64)
+            t = np.array([v["t"] for v in views], dtype=np.float64)
+            width = int(views[0]["width"])
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise TreeError(f"{cam_path}: unreadable cameras ({type(e).__name__}: {e})") from None
+        return meta, (K, R, t, width)
+    meta_path = layout.rendering_dir(root, key) / "rendering_metadata.txt"
+    if not meta_path.is_file():
+        raise TreeError(f"{meta_path}: missing (and no {layout.EXTRA_FILES['cameras']})")
+    try:
+        rows = layout.read_rendering_metadata(meta_path)
+    except ValueError as e:
+        raise TreeError(str(e)) from None
+    if not rows:
+        raise TreeError(f"{meta_path}: no views")
+    return np.array(rows, dtype=np.float64), None
+
+
+def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224) -> TreeObject:
+    """Read every view of one object.
+
+    Args:
+        root: dataset root. listed_views: the views a list names (None: all).
+        image_size: side of the stored images (0: keep the tree's size).
+    Raises:
+        TreeError: a view's file is missing or unreadable, a pickle is refused, sizes disagree.
+    """
+    root = Path(root)
+    metadata, cams = _views_and_cameras(root, key)
+    views = len(metadata)
+    listed = list(range(views)) if listed_views is None else sorted(set(listed_views))
+    if listed and listed[-1] >= views:
+        raise TreeError(f"{key.dir(root, layout.VIEW_DIR)}: list names view {listed[-1]:02d} "
+                        f"but the object has {views} views")
+    partials = [_read_cloud(layout.partial_path(root, key, v)) for v in range(views)]
+    gts = [_read_cloud(layout.gt_path(root, key, v)) for v in range(views)]
+    raw = [_read_png(layout.image_path(root, key, v)) for v in range(views)]
+    src_size = raw[0].shape[0]
+    for v, img in enumerate(raw):
+        if img.shape[:2] != raw[0].shape[:2] or img.shape[2] != raw[0].shape[2]:
+            raise TreeError(f"{layout.image_path(root, key, v)}: {img.shape} differs from view "
+                            f"00's {raw[0].shape}")
+    size = image_size or src_size
+    images = [resize_image(img, size) for img in raw]
+    sil_dir = key.dir(root, layout.VIEW_DIR) / "silhouette"
+    silhouettes = None
+    if sil_dir.is_dir():
+        silhouettes = []
+        for v in range(views):
+            path = sil_dir / f"{layout.view_name(v)}.png"
+            sil = _read_png(path, mask=True)
+            if sil.shape[0] != src_size:
+                raise TreeError(f"{path}: size {sil.shape[0]} differs from the image's {src_size}")
+            if size != src_size:
+                sil = np.where(resize_image(sil, size) > 127, 255, 0).astype(np.uint8)
+            silhouettes.append(sil)
+    K = R = t = None
+    source = "rendering_metadata"
+    if cams is not None:
+        K, R, t, width = cams
+        if width != src_size:
+            raise TreeError(f"{key.dir(root, layout.VIEW_DIR)}: cameras.json width {width} "
+                            f"differs from the images' {src_size}")
+        K = scale_intrinsics(K, size / src_size) if size != src_size else K
+        source = "cameras.json"
+    return TreeObject(key=key, category=layout.CATEGORY_NAMES.get(key.synset, key.synset),
+                      listed_views=listed, partials=partials, gts=gts, images=images,
+                      silhouettes=silhouettes, metadata=metadata, K=K, R=R, t=t,
+                      source_image_size=src_size, camera_source=source)
+
+
+def tree_objects(root) -> list[ObjectKey]:
+    """Every object with a View folder (ours and the release alike), sorted."""
+    view_root = Path(root) / layout.VIEW_DIR
+    if not view_root.is_dir():
+        raise FileNotFoundError(f"{root}: no {layout.VIEW_DIR} folder; not a ShapeNet-ViPC tree")
+    return sorted(ObjectKey(s.name, m.name) for s in view_root.iterdir() if s.is_dir()
+                  for m in s.iterdir() if m.is_dir())
+
+
+def resolve_categories(names) -> set[str]:
+    """Category names or synset ids -> synset ids."""
+    out = set()
+    for name in names:
+        name = name.strip()
+        if not name:
+            continue
+        if name in layout.SYNSETS:
+            out.add(layout.SYNSETS[name])
+        elif name in layout.CATEGORY_NAMES or (name.isdigit() and len(name) == 8):
+            out.add(name)
+        else:
+            raise ValueError(f"unknown category {name!r}; use a name ({', '.join(layout.SYNSETS)})"
+                             f" or a synset id")
+    return out
+
+
+def split_name(list_path: str) -> str:
+    """``train_list2.txt`` -> ``train``; ``val.txt`` -> ``val``."""
+    stem = Path(list_path).name.split(".")[0]
+    return stem.split("_list")[0] or stem
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """Which objects (and listed views) go into which split.
+
+    Attributes:
+        lists: ((split name, list file), ...); list paths are tried as given, then under the root.
+        by_object: fraction of objects per synset in ``train`` (the rest in ``test``), used when
+            ``lists`` is empty; seeded by ``seed`` (the same split ``vipc generate`` makes).
+        categories: synset ids to keep (empty: all).
+        seed: seed of the by-object split.
+    """
+
+    lists: tuple = ()
+    by_object: float | None = None
+    categories: tuple = ()
+    seed: int = 0
+
+    def to_json(self) -> dict:
+        return {"lists": [list(x) for x in self.lists], "by_object": self.by_object,
+                "categories": list(self.categories), "seed": self.seed}
+
+
+def default_split(root) -> SplitSpec:
+    """The tree's own ``train_list.txt``/``test_list.txt`` when present, else by-object 0.8."""
+    root = Path(root)
+    if (root / layout.TRAIN_LIST).is_file() and (root / layout.TEST_LIST).is_file():
+        return SplitSpec(lists=(("train", layout.TRAIN_LIST), ("test", layout.TEST_LIST)))
+    return SplitSpec(by_object=0.8)
+
+
+def split_items(root, spec: SplitSpec) -> dict[str, list[tuple[ObjectKey, list | None]]]:
+    """{split: [(object, listed views or None for all)]}, objects sorted within a split.
+
+    Raises:
+        FileNotFoundError / ValueError: a list file is missing or malformed (names it).
+    """
+    from .generate import split_objects
+
+    root = Path(root)
+    keep = set(spec.categories)
+    out: dict[str, list] = {}
+    if spec.lists:
+        for name, path in spec.lists:
+            p = Path(path)
+            if not p.is_file() and (root / p).is_file():
+                p = root / p
+            if not p.is_file():
+                raise FileNotFoundError(f"{path}: list file not found (also tried under {root})")
+            views: dict[ObjectKey, set] = {}
+            for key, v in layout.read_list(p):
+                if not keep or key.synset in keep:
+                    views.setdefault(key, set()).add(v)
+            out[name] = [(k, sorted(views[k])) for k in sorted(views)]
+        return out
+    keys = [k for k in tree_objects(root) if not keep or k.synset in keep]
+    train, test = split_objects(keys, 0.8 if spec.by_object is None else spec.by_object,
+                                spec.seed)
+    return {"train": [(k, None) for k in train], "test": [(k, None) for k in test]}
+
