@@ -262,11 +262,13 @@ class Trainer:
             sums: dict[str, float] = defaultdict(float)
             counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
             t_epoch = time.perf_counter()
-            total = len(batches) if hasattr(batches, "__len__") else None
+            total = len(batches) + getattr(batches, "start_step", 0) if hasattr(batches, "__len__") else None
             bar = tqdm(total=total, initial=self.batch_in_epoch, desc=f"epoch {self.epoch + 1}/{epochs}",
                        disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True, leave=False)
             t_prev = time.perf_counter()
-            for i, batch in enumerate(batches):
+            # A loader that resumes mid-epoch by itself (vipcdata's, after set_epoch(epoch,
+            # step)) says so with start_step; anything else is skipped through here.
+            for i, batch in enumerate(batches, start=getattr(batches, "start_step", 0)):
                 if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
                     continue
                 logs = self.train_step(batch)

@@ -1,0 +1,377 @@
+"""`xmfnet`: train, evaluate and use the model; a thin layer over xmfnet and vipcdata.loaders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+SHARD_HELP = ("A split manifest (<split>.json), a folder holding one (the split is chosen by "
+              "--split), or shard URLs (a brace pattern; streamed in resampled mode).")
+
+
+def _manifest_or_urls(shards: str, split: str):
+    p = Path(shards)
+    if p.is_dir():
+        p = p / f"{split}.json"
+        if not p.is_file():
+            raise click.BadParameter(f"{p} does not exist", param_hint="--shards")
+        return str(p), None
+    if p.suffix == ".json":
+        if not p.is_file():
+            raise click.BadParameter(f"{p} does not exist", param_hint="--shards")
+        return str(p), None
+    import webdataset as wds
+
+    urls = list(wds.shardlists.expand_urls(shards))
+    if not urls:
+        raise click.BadParameter(f"no shards in {shards!r}", param_hint="--shards")
+    return None, urls
+
+
+def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, pairs,
+            categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0,
+            transforms: tuple = ()):
+    from vipcdata.loaders import ShardStream, StreamConfig
+
+    manifest, urls = _manifest_or_urls(shards, split)
+    if urls is not None and mode != "resampled":
+        mode = "resampled"
+        if not epoch_batches:
+            raise click.UsageError("shard URLs without a manifest stream endlessly: give "
+                                   "--steps-per-epoch, or pass the manifest")
+    cfg = StreamConfig(batch_size=batch_size, mode=mode, seed=seed, pairs=pairs,
+                       shuffle=shuffle, epoch_batches=epoch_batches, transforms=transforms,
+                       categories=categories)
+    try:
+        return ShardStream(manifest or urls, cfg)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+
+
+def _pairs(model_config, pairing: str):
+    from vipcdata.pairs import PairConfig
+
+    kw = dict(points=model_config.num_points, image_size=model_config.image_size)
+    if pairing == "reference":
+        return PairConfig.reference(**kw)
+    return PairConfig(policy=pairing, **kw)
+
+
+def _categories(text: str | None) -> tuple[str, ...]:
+    from vipcdata.tree import resolve_categories
+
+    if not text:
+        return ()
+    try:
+        return tuple(sorted(resolve_categories(text.split(","))))
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--categories") from None
+
+
+def _ints(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected integers separated by commas, got {text!r}",
+                                 param_hint=name) from None
+
+
+@click.group()
+def main():
+    """XMFnet: cross-modal point cloud completion."""
+
+
+@main.command()
+@click.option("--shards", required=True, help=SHARD_HELP)
+@click.option("--split", default="train", show_default=True)
+@click.option("--val-shards", help="Validation shards (same forms); evaluated every epoch.")
+@click.option("--val-split", default="test", show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Run folder: checkpoints/, metrics.jsonl, curves.png.")
+@click.option("--mode", default="supervised", show_default=True,
+              type=click.Choice(["supervised", "weakly"]))
+@click.option("--preset", default="paper", show_default=True,
+              type=click.Choice(["paper", "small"]))
+@click.option("--unimodal", is_flag=True, help="The ablation without the image branch.")
+@click.option("--categories", help="Train on these categories only, e.g. airplane,chair.")
+@click.option("--epochs", default=200, show_default=True, type=int)
+@click.option("--batch-size", default=128, show_default=True, type=int,
+              help="Per process (GPU) batch.")
+@click.option("--lr", default=1e-3, show_default=True, type=float)
+@click.option("--milestones", default="25,125", show_default=True,
+              help="Epochs at which the learning rate is divided by 10.")
+@click.option("--pairing", default="random", show_default=True,
+              type=click.Choice(["random", "aligned", "reference"]),
+              help="View pairing; 'reference' also copies the reference preprocessing.")
+@click.option("--workers", default=2, show_default=True, type=int, help="Loader processes.")
+@click.option("--steps-per-epoch", default=0, type=int,
+              help="Batches per epoch for manifest-less shard URLs.")
+@click.option("--max-steps", default=0, type=int, help="Stop (with a checkpoint) after N steps.")
+@click.option("--resume/--no-resume", default=True, show_default=True,
+              help="Continue from OUT/checkpoints/last.pt when it exists.")
+@click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present).")
+@click.option("--amp", default="bf16", show_default=True,
+              type=click.Choice(["none", "bf16", "fp16"]), help="Mixed precision (CUDA only).")
+@click.option("--image-weights", type=click.Path(exists=True, dir_okay=False),
+              help="A torchvision resnet18 state dict for the image encoder.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--save-every", default=10, show_default=True, type=int)
+@click.option("--no-progress", is_flag=True)
+def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, categories, epochs,
+          batch_size, lr, milestones, pairing, workers, steps_per_epoch, max_steps, resume,
+          device, amp, image_weights, seed, save_every, no_progress):
+    """Train XMFnet (supervised, or weakly supervised with the rendering loss).
+
+    Runs as is on one device, or under `torchrun --nproc_per_node=N` with
+    DistributedDataParallel (NCCL on CUDA, gloo on CPU); rank 0 alone writes.
+    """
+    from vipcdata.loaders import make_loader
+
+    from .config import TrainConfig, get_config
+    from .nn import load_resnet18_weights
+    from .train import Trainer
+
+    model_cfg = get_config(preset, unimodal=unimodal)
+    try:
+        train_cfg = TrainConfig(mode="weak" if mode == "weakly" else "supervised", epochs=epochs,
+                                batch_size=batch_size, lr=lr,
+                                milestones=_ints(milestones, "--milestones"), amp=amp, seed=seed,
+                                save_every=save_every)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+    cats = _categories(categories)
+    pairs = _pairs(model_cfg, pairing)
+    resample = mixup = None
+    if train_cfg.mode == "weak":
+        from vipcdata.augment import Mixup, Resample
+
+        resample, mixup = Resample(), Mixup()
+    stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
+                     categories=cats, epoch_batches=steps_per_epoch)
+    loader = make_loader(stream, num_workers=workers, device=device)
+    val_loader = None
+    if val_shards:
+        val = _stream(val_shards, val_split, batch_size=batch_size, mode="once", seed=seed,
+                      pairs=pairs, categories=cats, shuffle=False)
+        val_loader = make_loader(val, num_workers=workers, device=device)
+
+    trainer = Trainer(model_cfg, train_cfg, out, resample=resample, mixup=mixup, device=device,
+                      progress=not no_progress)
+    last = trainer.checkpoint_dir / "last.pt"
+    if resume and last.exists():
+        trainer.load_checkpoint(last)
+        click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}",
+                   err=True)
+    elif image_weights:
+        load_resnet18_weights(trainer.model, image_weights)
+
+    def epoch_data(epoch: int):
+        loader.set_epoch(epoch, trainer.batch_in_epoch if epoch == trainer.epoch else 0)
+        return loader
+
+    def val_data(epoch: int):
+        return val_loader
+
+    trainer.fit(epoch_data, epochs, max_steps=max_steps or None,
+                val_data=val_data if val_loader is not None else None)
+    if trainer.ctx.is_main:
+        click.echo(f"done: epoch {trainer.epoch}, step {trainer.step}; {out}/checkpoints, "
+                   f"{out}/metrics.jsonl, {out}/curves.png", err=True)
+
+
+@main.command("eval")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--shards", required=True, help=SHARD_HELP)
+@click.option("--split", default="test", show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Where metrics.json, metrics.md and samples.jsonl go (default: next to the "
+                   "checkpoint's run folder, eval-<split>/).")
+@click.option("--categories", help="Evaluate these categories only.")
+@click.option("--pairing", default="random", show_default=True,
+              type=click.Choice(["random", "aligned", "reference"]))
+@click.option("--batch-size", default=32, show_default=True, type=int)
+@click.option("--workers", default=2, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=int,
+              help="View pairing seed (fixed: the table is deterministic).")
+@click.option("--device", default=None)
+def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, workers, seed,
+             device):
+    """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
+    mean, and per view; a table, JSON and Markdown."""
+    import torch
+
+    from vipcdata.loaders import make_loader
+
+    from .evaluate import evaluate_model
+    from .inference import load_model
+
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    model = load_model(checkpoint, device)
+    stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
+                     pairs=_pairs(model.config, pairing), categories=_categories(categories),
+                     shuffle=False)
+    report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
+                            device=device, progress=True)
+    out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"
+    paths = report.save(out)
+    click.echo(report.to_markdown())
+    click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+
+
+def read_cloud(path: Path):
+    """(N, 3) float32 from .npy, .ply (or any trimesh-readable mesh/cloud) or .pcd."""
+    import numpy as np
+
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npy":
+            pts = np.load(path, allow_pickle=False)
+        elif suffix == ".pcd":
+            pts = _read_pcd(path)
+        else:
+            import trimesh
+
+            geom = trimesh.load(str(path), process=False)
+            pts = np.asarray(geom.vertices if hasattr(geom, "vertices") else geom.dump(
+                concatenate=True).vertices)
+    except Exception as e:
+        raise click.BadParameter(f"{path}: unreadable ({type(e).__name__}: {e})",
+                                 param_hint="--partial") from None
+    pts = np.asarray(pts, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise click.BadParameter(f"{path}: expected N x 3 points, got shape {pts.shape}",
+                                 param_hint="--partial")
+    if not np.isfinite(pts).all():
+        raise click.BadParameter(f"{path}: NaN or infinite coordinates", param_hint="--partial")
+    return pts
+
+
+def _read_pcd(path: Path):
+    """x, y, z of an ASCII or uncompressed binary PCD file."""
+    import numpy as np
+
+    raw = path.read_bytes()
+    header, fields, sizes, types, counts, points = {}, [], [], [], [], 0
+    offset = 0
+    for line in raw.split(b"\n"):
+        offset += len(line) + 1
+        words = line.decode("ascii", "replace").split()
+        if not words or words[0].startswith("#"):
+            continue
+        header[words[0].upper()] = words[1:]
+        if words[0].upper() == "DATA":
+            break
+    fields = header["FIELDS"]
+    sizes = [int(s) for s in header["SIZE"]]
+    types = header["TYPE"]
+    counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
+    points = int(header["POINTS"][0])
+    kind = header["DATA"][0].lower()
+    if kind == "ascii":
+        table = np.loadtxt(raw[offset:].decode().splitlines(), ndmin=2)
+        cols = np.cumsum([0] + counts)
+        return np.stack([table[:, cols[fields.index(a)]] for a in "xyz"], axis=1)
+    if kind != "binary":
+        raise ValueError(f"PCD DATA {kind} is not supported (ascii or binary)")
+    dtype = np.dtype([(f, f"{ {'F': 'f', 'I': 'i', 'U': 'u'}[t]}{s}", (c,))
+                      for f, s, t, c in zip(fields, sizes, types, counts)])
+    rec = np.frombuffer(raw, dtype=dtype, count=points, offset=offset)
+    return np.stack([rec[a][:, 0] for a in "xyz"], axis=1)
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--partial", required=True, type=click.Path(exists=True, dir_okay=False,
+                                                          path_type=Path),
+              help="Partial cloud: .ply, .npy (N x 3) or .pcd.")
+@click.option("--image", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The view's image (PNG, RGB or RGBA).")
+@click.option("--camera", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="cameras.json of a generated object: the partial is in that object's "
+                   "canonical frame and is moved into --view's frame (the image's) first.")
+@click.option("--view", default=0, show_default=True, type=int)
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Completed cloud (.ply); a PNG of partial vs completion goes beside it.")
+@click.option("--device", default=None)
+def complete(checkpoint, partial, image, camera, view, out, device):
+    """Complete one partial cloud guided by one image.
+
+    The partial is normalised by its own centroid and largest norm (the GT used in training is
+    unknown here), completed, and mapped back to the input's frame and scale.
+    """
+    import cv2
+    import numpy as np
+
+    from vipcdata.cameras import reference_rotation
+
+    from .inference import complete as run_complete, load_model
+
+    model = load_model(checkpoint, device or "cpu")
+    pts = read_cloud(partial).astype(np.float64)
+    rotation = np.eye(3)
+    if camera is not None:
+        views = json.loads(camera.read_text())["views"]
+        if not 0 <= view < len(views):
+            raise click.BadParameter(f"{camera} has views 0..{len(views) - 1}",
+                                     param_hint="--view")
+        rotation = reference_rotation(views[view]["azimuth"], views[view]["elevation"])
+    pts = pts @ rotation.T
+    center = pts.mean(axis=0)
+    scale = float(np.linalg.norm(pts - center, axis=1).max()) or 1.0
+    img = None
+    if not model.config.unimodal:
+        if image is None:
+            raise click.UsageError("this model uses images: pass --image")
+        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise click.BadParameter(f"{image}: not a readable image", param_hint="--image")
+        img = _to_rgb(img)
+    done = run_complete(model, ((pts - center) / scale).astype(np.float32), img).numpy()
+    result = (done.astype(np.float64) * scale + center) @ rotation
+    out.parent.mkdir(parents=True, exist_ok=True)
+    import trimesh
+
+    trimesh.PointCloud(result).export(out)
+    png = out.with_suffix(".png")
+    _comparison_png(png, ((pts - center) / scale), done)
+    click.echo(f"wrote {out} ({len(result)} points) and {png}", err=True)
+
+
+def _to_rgb(img):
+    """cv2 BGR(A)/grey -> RGB uint8 composited on black, as the loaders do."""
+    import cv2
+    import numpy as np
+
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.dtype != np.uint8:
+        img = (img / np.iinfo(img.dtype).max * 255).astype(np.uint8)
+    if img.shape[2] == 4:
+        a = img[..., 3:].astype(np.float32) / 255.0
+        img = (img[..., :3] * a).astype(np.uint8)
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def _comparison_png(path: Path, partial, completed, size: int = 320) -> None:
+    """Partial (left) and completion (right) seen from the same three-quarter camera."""
+    import cv2
+    import numpy as np
+
+    from vipcdata.cameras import CameraSampling, make_view
+    from vipcdata.preview import draw_points
+
+    view = make_view(45.0, 25.0, 0.8, CameraSampling(), size, size)
+    panels = []
+    for name, pts in (("partial", partial), ("completion", completed)):
+        cam = np.asarray(pts, np.float64) @ view.R.T + view.t
+        img = draw_points(cam, view.K, size, size, radius=2)
+        cv2.putText(img, f"{name} ({len(pts)})", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (20, 20, 20), 1, cv2.LINE_AA)
+        panels.append(img)
+    cv2.imwrite(str(path), np.concatenate(panels, axis=1)[..., ::-1])
+
+
+if __name__ == "__main__":
+    main()
