@@ -1,8 +1,25 @@
 #!/usr/bin/env bash
-# The main job on the bundled procedural shapes: generate a dataset and a contact sheet.
+# The main job on the bundled procedural shapes, about three minutes on 2 CPU cores:
+# generate a dataset -> shard it -> train XMFnet (small preset) -> evaluate -> pictures.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-demo}
+EPOCHS=${EPOCHS:-6}
 export PATH="$PWD/.venv/bin:$PATH"
-vipc generate --procedural all:5 --out "$OUT/data" --workers 2 --preview 8
-echo "dataset: $OUT/data   contact sheet: $OUT/data/preview.png"
+vipc generate --procedural all:8 --out "$OUT/data" --workers 2 --preview 8
+vipc shard --src "$OUT/data" --out "$OUT/shards" --workers 2
+vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.png"
+xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small \
+  --epochs "$EPOCHS" --batch-size 16 --milestones 4 --workers 2
+xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
+python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" \
+  --out "$OUT/completions.png"
+cat <<MSG
+
+Done. Look at:
+  $OUT/data/preview.png        renders, silhouettes, depth, partial and complete clouds
+  $OUT/shards/samples.png      shard samples
+  $OUT/run/curves.png          training curves        ($OUT/run/metrics.jsonl)
+  $OUT/eval/metrics.md         CD x1e3 / F-score@0.001 per category and view
+  $OUT/completions.png         image, partial, completion, ground truth
+MSG

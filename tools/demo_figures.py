@@ -1,5 +1,5 @@
 """Picture of a trained model at work: for a few test pairs, the input image, the partial, the
-completion and the ground truth, seen from the image's own camera.
+completion and the ground truth, seen from the image's own camera; one pair per category.
 
 Usage: python tools/demo_figures.py --checkpoint RUN/checkpoints/last.pt --shards SHARDS_DIR
            [--split test] [--count 6] [--out completions.png]
@@ -28,6 +28,21 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return img
 
 
+def _one_per_category(stream, count: int) -> dict:
+    """A batch of up to ``count`` pairs, the first pair of each category in turn."""
+    picked, seen = [], set()
+    for batch in stream:
+        for i, cat in enumerate(batch["category"]):
+            if cat not in seen:
+                seen.add(cat)
+                picked.append({k: v[i] for k, v in batch.items()})
+        if len(picked) >= count:
+            break
+    picked = picked[:count]
+    return {k: (torch.stack([p[k] for p in picked]) if torch.is_tensor(picked[0][k])
+                else [p[k] for p in picked]) for k in picked[0]}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True)
@@ -43,7 +58,7 @@ def main():
     stream = ShardStream(f"{args.shards}/{args.split}.json",
                          StreamConfig(batch_size=args.count, mode="once", shuffle=False,
                                       pairs=pairs))
-    batch = next(iter(stream))
+    batch = _one_per_category(stream, args.count)
     with torch.no_grad():
         image = None if cfg.unimodal else batch["image"]
         pred = model(batch["partial"], image)

@@ -1,0 +1,164 @@
+"""`xmfnet train / eval / complete` end to end on tiny generated shards."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from click.testing import CliRunner
+
+from vipcdata.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.shards import ShardConfig, shard_tree
+from xmfnet.cli import _read_pcd, main as xmf
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    root = tmp_path_factory.mktemp("xmf_cli")
+    tasks = procedural_tasks([("chair", 3), ("airplane", 3)], seed=0)
+    generate(tasks, root / "data", GenerateConfig(views=3, size=64, points=256), progress=False,
+             log=lambda m: None)
+    shard_tree(root / "data", root / "shards", ShardConfig(image_size=0), workers=1, progress=False,
+               log=lambda m: None)
+    return root
+
+
+def _train(shards, out, *extra):
+    args = ["train", "--shards", str(shards / "shards"), "--out", str(out), "--preset", "small",
+            "--epochs", "2", "--batch-size", "4", "--workers", "0", "--no-progress", *extra]
+    result = CliRunner().invoke(xmf, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return result
+
+
+def _steps(run):
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()
+            if json.loads(x)["kind"] == "step"]
+
+
+def test_train_checkpoints_and_resumes_where_it_stopped(shards, tmp_path):
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "3")
+    assert (run / "checkpoints" / "last.pt").is_file()
+    assert [r["step"] for r in _steps(run)] == [1, 2, 3]
+    result = _train(shards, run, "--max-steps", "5")
+    assert "resumed" in result.output and "step 3" in result.output
+    assert [r["step"] for r in _steps(run)] == [1, 2, 3, 4, 5]
+    ckpt = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["step"] == 5
+
+
+def test_weakly_supervised_training_runs(shards, tmp_path):
+    run = tmp_path / "weak"
+    _train(shards, run, "--mode", "weakly", "--max-steps", "2")
+    phases = [r["phase"] for r in _steps(run)]
+    assert len(phases) == 2 and len(set(phases)) == 2  # the two alternating steps
+
+
+def test_eval_is_deterministic_and_filters_categories(shards, tmp_path):
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "2")
+    ckpt = str(run / "checkpoints" / "last.pt")
+    outs = []
+    for name in ("a", "b"):
+        result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                          str(shards / "shards"), "--split", "train",
+                                          "--workers", "0", "--out", str(tmp_path / name)])
+        assert result.exit_code == 0, result.output
+        assert "CD x1e3" in result.output and "F-score" in result.output
+        outs.append(json.loads((tmp_path / name / "metrics.json").read_text()))
+    assert outs[0] == outs[1]
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                      str(shards / "shards"), "--split", "train", "--workers",
+                                      "0", "--categories", "chair", "--out", str(tmp_path / "c")])
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "c" / "metrics.md").read_text()
+    assert "chair" in text and "airplane" not in text
+
+
+def _write_pcd(path, pts, binary):
+    head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+            f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\n")
+    if binary:
+        path.write_bytes((head + "DATA binary\n").encode() + pts.astype("<f4").tobytes())
+    else:
+        rows = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in pts)
+        path.write_text(head + "DATA ascii\n" + rows + "\n")
+
+
+def test_pcd_reader_ascii_and_binary(tmp_path):
+    pts = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    for binary in (False, True):
+        path = tmp_path / f"p{binary}.pcd"
+        _write_pcd(path, pts, binary)
+        np.testing.assert_allclose(_read_pcd(path), pts, atol=1e-5)
+
+
+def test_complete_from_npy_ply_and_pcd(shards, tmp_path):
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "1")
+    ckpt = str(run / "checkpoints" / "last.pt")
+    view_dir = next((shards / "data" / "ShapeNetViPC-View" / "03001627").iterdir())
+    model = view_dir.name
+    partials = np.load(shards / "data" / "ShapeNetViPC-Partial" / "03001627" / model /
+                       "partials.npy")
+    inputs = {"p.npy": None, "p.ply": None, "p.pcd": None}
+    np.save(tmp_path / "p.npy", partials[1])
+    trimesh.PointCloud(partials[1]).export(tmp_path / "p.ply")
+    _write_pcd(tmp_path / "p.pcd", partials[1], binary=True)
+    outputs = []
+    for name in inputs:
+        out = tmp_path / f"{name}.done.ply"
+        result = CliRunner().invoke(xmf, [
+            "complete", "--checkpoint", ckpt, "--partial", str(tmp_path / name),
+            "--image", str(view_dir / "rendering" / "01.png"),
+            "--camera", str(view_dir / "cameras.json"), "--view", "1", "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        done = np.asarray(trimesh.load(out).vertices)
+        assert done.shape == (512, 3)  # the small preset's output size
+        assert out.with_suffix(".png").is_file()
+        outputs.append(done)
+    # Same cloud in three formats, same completion; and it sits where the input was.
+    np.testing.assert_allclose(outputs[0], outputs[1], atol=1e-4)
+    np.testing.assert_allclose(outputs[0], outputs[2], atol=1e-4)
+    assert np.linalg.norm(outputs[0].mean(0) - partials[1].mean(0)) < 0.5
+
+
+def test_bad_inputs_get_one_clear_error(shards, tmp_path):
+    bad = tmp_path / "nan.npy"
+    np.save(bad, np.array([[0, 0, np.nan]] * 4, np.float32))
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "1")
+    result = CliRunner().invoke(xmf, ["complete", "--checkpoint",
+                                      str(run / "checkpoints" / "last.pt"), "--partial", str(bad),
+                                      "--out", str(tmp_path / "o.ply")])
+    assert result.exit_code == 2 and "nan.npy" in result.output and "NaN" in result.output
+    for args in (["train", "--shards", str(tmp_path / "none.json"), "--out", str(tmp_path / "x")],
+                 ["train", "--shards", str(shards / "shards"), "--out", str(tmp_path / "x"),
+                  "--mode", "semi"],
+                 ["train", "--shards", str(shards / "shards"), "--out", str(tmp_path / "x"),
+                  "--milestones", "a,b"],
+                 ["train", "--shards", str(shards / "shards"), "--out", str(tmp_path / "x"),
+                  "--categories", "spoon"]):
+        result = CliRunner().invoke(xmf, args)
+        assert result.exit_code == 2, (args, result.output)
+        assert "Error" in result.output
+
+
+def test_train_under_torchrun_two_processes(shards, tmp_path):
+    """DDP on gloo through the CLI: both ranks step together; rank 0 alone writes."""
+    import os
+    import subprocess
+    import sys
+
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           "--master_port=29533", "-m", "xmfnet.cli", "train", "--shards",
+           str(shards / "shards"), "--out", str(run), "--preset", "small", "--epochs", "1",
+           "--batch-size", "2", "--workers", "0", "--max-steps", "2", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert [r["step"] for r in _steps(run)] == [1, 2]
+    assert proc.stderr.count("done: epoch") == 1
