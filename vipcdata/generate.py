@@ -8,6 +8,7 @@ its (synset, model) key, so outputs are byte-identical whatever the worker count
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
@@ -180,8 +181,6 @@ class ObjectResult:
     label: str
     status: str  # done | failed
     reason: str = ""
-    seconds: float = 0.0
-    timings: dict = field(default_factory=dict)
 
 
 def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -> dict:
@@ -311,20 +310,17 @@ def commit_object(out: Path, key: ObjectKey, files: dict[str, bytes]) -> None:
 
 def run_task(args) -> ObjectResult:
     task, cfg, out = args
-    t0 = time.perf_counter()
-    timings: dict = {}
     try:
-        files = build_object(task, cfg, timings)
-        commit_object(Path(out), task.key, files)
+        commit_object(Path(out), task.key, build_object(task, cfg))
     except (MeshError, ValueError) as e:
         msg = str(e)
         if task.label not in msg:
             msg = f"{task.label}: {msg}"
-        return ObjectResult(task.key, task.label, "failed", msg, time.perf_counter() - t0)
+        return ObjectResult(task.key, task.label, "failed", msg)
     except Exception as e:  # a bug or an environment problem: still one line, run goes on
         return ObjectResult(task.key, task.label, "failed",
-                            f"{task.label}: {type(e).__name__}: {e}", time.perf_counter() - t0)
-    return ObjectResult(task.key, task.label, "done", "", time.perf_counter() - t0, timings)
+                            f"{task.label}: {type(e).__name__}: {e}")
+    return ObjectResult(task.key, task.label, "done")
 
 
 def split_objects(keys: list[ObjectKey], fraction: float, seed: int):
@@ -408,17 +404,15 @@ def generate(tasks: list[Task], out: Path, cfg: GenerateConfig, workers: int = 1
             summary.skipped += 1
         else:
             todo.append(task)
-    failures = open(out / "failures.jsonl", "w")
-    bar = tqdm(total=len(todo), unit="obj", disable=not progress, dynamic_ncols=True,
-               desc="generate")
     args = [(task, cfg, str(out)) for task in todo]
-    try:
-        if workers <= 1:
-            results = map(run_task, args)
-            pool = None
-        else:
+    with contextlib.ExitStack() as stack:
+        failures = stack.enter_context(open(out / "failures.jsonl", "w"))
+        bar = stack.enter_context(tqdm(total=len(todo), unit="obj", disable=not progress,
+                                       dynamic_ncols=True, desc="generate"))
+        results = map(run_task, args)
+        if workers > 1:
             # spawn: a GL context must never be inherited through fork.
-            pool = mp.get_context("spawn").Pool(workers)
+            pool = stack.enter_context(mp.get_context("spawn").Pool(workers))
             results = pool.imap_unordered(run_task, args)
         for res in results:
             if res.status == "done":
@@ -431,14 +425,6 @@ def generate(tasks: list[Task], out: Path, cfg: GenerateConfig, workers: int = 1
                 failures.flush()
             bar.set_postfix(failed=summary.failed)
             bar.update()
-        if pool is not None:
-            pool.close()
-            pool.join()
-    finally:
-        bar.close()
-        failures.close()
-        if workers > 1 and pool is not None:
-            pool.terminate()
     summary.train_objects, summary.test_objects = write_lists(out, cfg)
     summary.seconds = time.perf_counter() - t0
     log(summary.line())
