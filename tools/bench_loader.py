@@ -11,6 +11,9 @@ Makes (once, cached under --work) two trees and their shards:
   3D-R2N2 scale, fov 25 in the metadata), so the file-by-file reader resizes every image as it
   must on the real release.
 
+Each tree is sharded twice: ``<tree>-shards`` (PNG images, the default, plus HDF5) and
+``<tree>-shards-raw`` (``--image-format raw``: uint8 image arrays, no decoding when loading).
+
 For each tree it times one epoch of the train split per round for each loader, the loaders built
 once (persistent workers) and interleaved round by round so that load from other processes hits
 all of them alike:
@@ -18,6 +21,7 @@ all of them alike:
 * ``shards``: :class:`vipcdata.loaders.ShardStream` (exact mode, default pairing: random image
   view, 2048 random points, black background) through :func:`vipcdata.loaders.make_loader`;
 * ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
+* ``shards-raw``, ``shards-raw-reference``: the same two over the raw shards;
 * ``hdf5``: :class:`vipcdata.loaders.HDF5Pairs` through ``make_loader``;
 * ``files``: :class:`vipcdata.reference.ReferenceTreeDataset`, the reference loader's way (two
   pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
@@ -66,6 +70,9 @@ def prepare(work: Path, per_category: int, progress: bool) -> dict[str, Path]:
         shard_tree(tree, Path(f"{tree}-shards"),
                    ShardConfig(formats=("webdataset", "hdf5"), maxcount=16),
                    workers=workers, progress=progress)
+        shard_tree(tree, Path(f"{tree}-shards-raw"),
+                   ShardConfig(maxcount=16, image_format="raw"), workers=workers,
+                   progress=progress)
     return trees
 
 
@@ -94,8 +101,8 @@ def release_like(src: Path, dst: Path, seed: int = 0) -> None:
 def loaders(tree: Path, batch: int, workers: int) -> dict:
     shards = Path(f"{tree}-shards")
 
-    def stream(pairs):
-        return make_loader(ShardStream(shards / "train.json",
+    def stream(pairs, where=shards):
+        return make_loader(ShardStream(where / "train.json",
                                        StreamConfig(batch_size=batch, pairs=pairs)),
                            num_workers=workers)
 
@@ -103,6 +110,9 @@ def loaders(tree: Path, batch: int, workers: int) -> dict:
     return {
         "shards": lambda: stream(PairConfig()),
         "shards-reference": lambda: stream(PairConfig.reference()),
+        "shards-raw": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw")),
+        "shards-raw-reference": lambda: stream(PairConfig.reference(),
+                                               Path(f"{tree}-shards-raw")),
         "hdf5": lambda: make_loader(HDF5Pairs(shards / "train.h5"), batch_size=batch,
                                     num_workers=workers),
         "files": lambda: DataLoader(ReferenceTreeDataset(tree, items), batch_size=batch,
@@ -160,8 +170,8 @@ def main(argv=None) -> None:
     ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
     args = ap.parse_args(argv)
     trees = prepare(args.work, args.per_category, sys.stderr.isatty())
-    names = args.only.split(",") if args.only else ["shards", "shards-reference", "hdf5",
-                                                     "files"]
+    names = args.only.split(",") if args.only else [
+        "shards-raw", "shards-raw-reference", "shards", "shards-reference", "hdf5", "files"]
     load_before = os.getloadavg()
     results = {kind: bench(trees[kind], names, args) for kind in args.trees.split(",")}
     load_after = os.getloadavg()
@@ -172,7 +182,7 @@ def main(argv=None) -> None:
     for kind, rows in results.items():
         print(f"{kind}:")
         for name, med, lo, hi, ratio, rounds in rows:
-            print(f"  {name:<17} {med:8.0f} pairs/s (min {lo:.0f}, max {hi:.0f})  vs files "
+            print(f"  {name:<21} {med:8.0f} pairs/s (min {lo:.0f}, max {hi:.0f})  vs files "
                   f"{ratio} (per round {rounds})")
     if args.markdown:
         print("\n| tree | loader | pairs/s (median) | min - max | vs files (medians) | "

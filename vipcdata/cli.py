@@ -144,11 +144,15 @@ def preview(target, out, views, objects):
 @click.option("--maxcount", default=0, type=int, help="Samples (objects) per shard.")
 @click.option("--image-size", default=224, show_default=True, type=int,
               help="Stored image side; 137 px release images are resized (0: keep).")
+@click.option("--image-format", default="png", show_default=True,
+              type=click.Choice(["png", "raw"]),
+              help="png, or raw uint8 arrays: no decoding when loading, ~4.7x the bytes "
+                   "(WebDataset only).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of --by-object.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256))
 @click.option("--no-progress", is_flag=True)
 def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, image_size,
-          seed, workers, no_progress):
+          image_format, seed, workers, no_progress):
     """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
     from .shards import ShardConfig, parse_size, shard_tree
     from .tree import SplitSpec, default_split, resolve_categories, split_name
@@ -171,7 +175,7 @@ def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, 
                              seed=seed)
         formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
         cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
-                          image_size=image_size, split=spec)
+                          image_size=image_size, image_format=image_format, split=spec)
         summary = shard_tree(src, out, cfg, workers=workers, progress=not no_progress)
     except (ValueError, FileNotFoundError) as e:
         raise click.UsageError(str(e)) from None

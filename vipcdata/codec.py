@@ -18,7 +18,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 1  # PNG images and silhouettes (the default, ``vipc shard --image-format png``)
+RAW_SCHEMA_VERSION = 2  # raw images (``--image-format raw``): older readers refuse it by number
+SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION)
+IMAGE_FORMATS = ("png", "raw")
+RAW_IMAGES = "images.npy"  # (V, S, S, C) uint8 BGR(A), cv2 order
+RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of {0, 1} rows
 # Decoding is the loaders' largest cost: no PNG row filter and zlib level 1 decode fastest
 # (~25% faster than libpng's adaptive filters on our renders, and smaller there too); bilevel
 # silhouettes decode ~3x faster than 8-bit ones.
@@ -55,9 +60,12 @@ def npy_bytes(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def npy_array(data: bytes) -> np.ndarray:
-    """Parse ``.npy`` bytes without a copy (read-only view into ``data``)."""
-    buf = io.BytesIO(data)
+def npy_array(data) -> np.ndarray:
+    """Parse ``.npy`` bytes (or a memoryview) without a copy (read-only view into ``data``)."""
+    head = bytes(data[:12])
+    hlen = int.from_bytes(head[8:10], "little") + 10 if head[6:7] == b"\x01" else \
+        int.from_bytes(head[8:12], "little") + 12
+    buf = io.BytesIO(bytes(data[:hlen]))
     version = np.lib.format.read_magic(buf)
     read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                    else np.lib.format.read_array_header_2_0)
@@ -83,17 +91,24 @@ def decode_png(data, what: str) -> np.ndarray:
     return img
 
 
-def encode_object(obj) -> list[tuple[str, bytes]]:
+def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
     """Fields of one object sample in a fixed order (tar member order).
 
     Args:
         obj: a :class:`vipcdata.tree.TreeObject`.
+        image_format: ``png`` (schema 1: one PNG per view) or ``raw`` (schema 2: all views in
+            one uint8 ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the
+            bytes, no decoding at load time).
     Returns:
         [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes.
     """
+    if image_format not in IMAGE_FORMATS:
+        raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+    raw = image_format == "raw"
     views = len(obj.images)
     meta = {
-        "schema_version": SCHEMA_VERSION, "synset": obj.key.synset, "model": obj.key.model,
+        "schema_version": RAW_SCHEMA_VERSION if raw else SCHEMA_VERSION,
+        "synset": obj.key.synset, "model": obj.key.model,
         "category": obj.category, "views": views, "listed_views": list(obj.listed_views),
         "partial_counts": [len(p) for p in obj.partials], "gt_counts": [len(g) for g in obj.gts],
         "image_size": int(obj.images[0].shape[0]),
@@ -101,6 +116,8 @@ def encode_object(obj) -> list[tuple[str, bytes]]:
         "source_image_size": int(obj.source_image_size), "cameras": obj.camera_source,
         "silhouettes": obj.silhouettes is not None,
     }
+    if raw:
+        meta["image_format"] = "raw"
     fields = [("meta.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
               ("partial.npy", npy_bytes(np.concatenate(obj.partials).astype(np.float32))),
               ("gt.npy", npy_bytes(np.concatenate(obj.gts).astype(np.float32))),
@@ -108,6 +125,12 @@ def encode_object(obj) -> list[tuple[str, bytes]]:
     if obj.K is not None:
         fields += [("K.npy", npy_bytes(obj.K)), ("R.npy", npy_bytes(obj.R)),
                    ("t.npy", npy_bytes(obj.t))]
+    if raw:
+        fields.append((RAW_IMAGES, npy_bytes(np.stack(obj.images))))
+        if obj.silhouettes is not None:
+            fields.append((RAW_SILHOUETTES, npy_bytes(np.packbits(
+                np.stack(obj.silhouettes) > 127, axis=-1))))
+        return fields
     fields += [(image_field(v), png_bytes(obj.images[v])) for v in range(views)]
     if obj.silhouettes is not None:
         fields += [(silhouette_field(v), png_bytes(obj.silhouettes[v], mask=True))
@@ -127,8 +150,10 @@ class ObjectSample:
         metadata: (V, 5) float64 rows az, el, inplane, distance ratio, fov (degrees).
         K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 world->camera, or None (public release:
             derived at load time, see :class:`vipcdata.tree.ReleaseCameras`).
-        images: V PNG payloads (uint8 BGR or BGRA once decoded).
-        silhouettes: V PNG payloads (uint8 0/255) or None.
+        images: V PNG payloads (uint8 BGR or BGRA once decoded), or V (S, S, C) uint8 arrays
+            (raw samples).
+        silhouettes: V PNG payloads (uint8 0/255), V (S, ceil(S / 8)) bit-packed uint8 rows
+            (raw samples), or None.
         source: where the sample came from (shard URL or HDF5 path), for error messages.
     """
 
@@ -148,6 +173,11 @@ class ObjectSample:
     @property
     def views(self) -> int:
         return int(self.meta["views"])
+
+    @property
+    def raw(self) -> bool:
+        """Images and silhouettes are arrays (``image_format`` raw), not PNG payloads."""
+        return self.meta.get("image_format", "png") == "raw"
 
     @property
     def listed_views(self) -> list[int]:
@@ -177,14 +207,28 @@ class ObjectSample:
         return self._slice("gt", v)
 
     def image(self, v: int) -> np.ndarray:
-        """(S, S, 3|4) uint8 BGR(A) image of view v."""
+        """(S, S, 3|4) uint8 BGR(A) image of view v (read-only for raw samples)."""
+        if self.raw:
+            return self.images[v]
         return decode_png(self.images[v], f"{self.source}: {self.key}.{image_field(v)}")
 
     def silhouette(self, v: int) -> np.ndarray | None:
         """(S, S) uint8 0/255 silhouette of view v, or None when the tree had none."""
         if self.silhouettes is None:
             return None
+        bits = self.silhouette_bits(v)
+        if bits is not None:
+            size = int(self.meta["image_size"])
+            return np.unpackbits(bits, axis=-1, count=size) * np.uint8(255)
         return decode_png(self.silhouettes[v], f"{self.source}: {self.key}.{silhouette_field(v)}")
+
+
+    def silhouette_bits(self, v: int) -> np.ndarray | None:
+        """(S, ceil(S / 8)) uint8 ``np.packbits`` rows of view v's silhouette for raw samples
+        (no decoding at all), else None."""
+        if self.silhouettes is None or not self.raw:
+            return None
+        return self.silhouettes[v]
 
 
 def _need(fields: dict, name: str, where: str):
@@ -203,10 +247,10 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
     key = fields.get("__key__", "?")
     where = f"{source}: sample {key}" if source else f"sample {key}"
     try:
-        meta = json.loads(_need(fields, "meta.json", where))
-        if meta.get("schema_version") != SCHEMA_VERSION:
+        meta = json.loads(bytes(_need(fields, "meta.json", where)))
+        if meta.get("schema_version") not in SCHEMA_VERSIONS:
             raise SampleError(f"{where}: schema_version {meta.get('schema_version')} is not "
-                              f"{SCHEMA_VERSION}")
+                              f"one of {SCHEMA_VERSIONS}")
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
         cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS if name in fields}
     except SampleError:
@@ -214,12 +258,35 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
     except Exception as e:
         raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
     views = int(meta["views"])
-    images = [_need(fields, image_field(v), where) for v in range(views)]
-    sils = ([_need(fields, silhouette_field(v), where) for v in range(views)]
-            if meta.get("silhouettes") else None)
+    if meta.get("image_format", "png") == "raw":
+        images, sils = _raw_views(fields, meta, where)
+    else:
+        images = [_need(fields, image_field(v), where) for v in range(views)]
+        sils = ([_need(fields, silhouette_field(v), where) for v in range(views)]
+                if meta.get("silhouettes") else None)
     return make_sample(key, meta, arrays["partial.npy"], arrays["gt.npy"],
                        arrays["metadata.npy"], cams.get("K.npy"), cams.get("R.npy"),
                        cams.get("t.npy"), images, sils, source)
+
+
+def _raw_views(fields: dict, meta: dict, where: str):
+    """Per-view (read-only) arrays of a raw sample's ``images.npy`` / ``silhouettes.npy``."""
+    views, size = int(meta["views"]), int(meta["image_size"])
+    try:
+        images = npy_array(_need(fields, RAW_IMAGES, where))
+        sils = npy_array(_need(fields, RAW_SILHOUETTES, where)) if meta.get("silhouettes") \
+            else None
+    except SampleError:
+        raise
+    except Exception as e:
+        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+    if images.dtype != np.uint8 or images.shape != (views, size, size,
+                                                    int(meta["image_channels"])):
+        raise SampleError(f"{where}: inconsistent {RAW_IMAGES} shape/dtype")
+    if sils is not None and (sils.dtype != np.uint8 or sils.shape != (views, size,
+                                                                        -(-size // 8))):
+        raise SampleError(f"{where}: inconsistent {RAW_SILHOUETTES} shape/dtype")
+    return list(images), (list(sils) if sils is not None else None)
 
 
 def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,

@@ -43,10 +43,11 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
         if arr is not None:
             lines.append(f"    {name:<13} {str(arr.dtype):<8} {tuple(arr.shape)}")
     img = sample.image(0)
-    lines.append(f"    {'image_VV':<13} png      {tuple(img.shape)} x {sample.views} "
+    fmt = sample.meta.get("image_format", "png")
+    lines.append(f"    {'image_VV':<13} {fmt:<8} {tuple(img.shape)} x {sample.views} "
                  f"(uint8 {'BGRA' if img.shape[2] == 4 else 'BGR'})")
     if sample.silhouettes is not None:
-        lines.append(f"    {'silhouette_VV':<13} png      {tuple(sample.silhouette(0).shape)} x "
+        lines.append(f"    {'silhouette_VV':<13} {fmt:<8} {tuple(sample.silhouette(0).shape)} x "
                      f"{sample.views} (uint8 0/255)")
     lines.append(f"    meta.json     {sorted(sample.meta)}")
     return lines

@@ -46,7 +46,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 
 from .codec import SampleError, decode_sample
 from .pairs import PairConfig, collate_pairs, derive_seed, expand, to_float
-from .shards import ShardError, iter_tar, read_manifest
+from .shards import MappedTar, ShardError, iter_tar, read_manifest
 
 MODES = ("exact", "once", "resampled")
 
@@ -175,15 +175,18 @@ def _warn(msg: str) -> None:
 def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
                  keep: frozenset | None = None):
     """Raw samples [start, stop) of one shard (stop None: to the end); with ``keep``, of its
-    samples of those synsets (the others are passed over undecoded).
+    samples of those synsets (the others are passed over undecoded). A local file is
+    memory-mapped (:class:`vipcdata.shards.MappedTar`: large payloads are views into the page
+    cache), any other URL goes through WebDataset's ``gopen``.
 
     Raises:
         ShardError: unreadable, truncated (fewer samples than the manifest says) or corrupt.
     """
     from webdataset.gopen import gopen
 
-    try:
-        stream = gopen(info.url, "rb")
+    try:  # local shards are memory-mapped: payloads are views, not copies
+        stream = MappedTar(info.url) if os.path.isfile(info.url) and os.path.getsize(
+            info.url) else gopen(info.url, "rb")
     except Exception as e:
         raise ShardError(f"{info.url}: cannot open ({type(e).__name__}: {e})") from None
     n = 0

@@ -142,9 +142,10 @@ class PreparedObject:
         if left <= 0:
             self._views.pop(v, None)
 
-    def view(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+    def view(self, v: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Image (S, S, 3|4) uint8 BGR(A) (colour channels on the configured background; alpha,
-        if any, unused) and silhouette (S, S) uint8 in {0, 1}."""
+        if any, unused), silhouette (S, S) uint8 in {0, 1} and/or its ``np.packbits`` rows
+        (S, ceil(S / 8)) (raw samples: the stored bits, never unpacked)."""
         if v not in self._views:
             self._views[v] = self._decode(v)
         out = self._views[v]
@@ -154,8 +155,11 @@ class PreparedObject:
     def _decode(self, v: int):
         cfg, size = self.cfg, self.size
         img = resize_image(self.sample.image(v), size)
-        sil = self.sample.silhouette(v)
-        if sil is not None:
+        bits = self.sample.silhouette_bits(v) if size == self.stored_size else None
+        sil = self.sample.silhouette(v) if bits is None else None
+        if bits is not None:
+            pass  # raw sample at its stored size: the stored bits go out as they are
+        elif sil is not None:
             sil = resize_image(sil, size) if sil.shape[0] != size else sil
             sil = (sil > 127).view(np.uint8)
         elif img.shape[2] == 4:
@@ -167,7 +171,7 @@ class PreparedObject:
             img = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)  # colour * alpha: on black
             if cfg.background == "white":  # c*a + 255*(1-a) <= 255: no overflow
                 img = img[..., :3] + (255 - alpha)
-        return img, sil
+        return img, sil, bits
 
 
 def _view_frame_move(meta: np.ndarray, p: int, i: int) -> np.ndarray:
@@ -187,8 +191,9 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
         dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
         gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
         after normalising, or None), move (3, 3) float64 view p -> view i, image (S, S, 3|4)
-        uint8 BGR(A), silhouette (S, S) uint8 {0, 1}, K, R_world, rotation (3, 3) and t_world
-        (3,) float64, category, model, view_partial, view_image, fps_start.
+        uint8 BGR(A), silhouette (S, S) uint8 {0, 1} (None when silhouette_bits, its
+        (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation (3, 3) and t_world (3,)
+        float64, category, model, view_partial, view_image, fps_start.
     """
     cfg, s = obj.cfg, obj.sample
     rng = np.random.default_rng(seed)
@@ -202,10 +207,10 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
         gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng)
     # Same view: no rotation at all, so aligned pairs keep the stored coordinates.
     move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
-    image, sil = obj.view(i)
+    image, sil, bits = obj.view(i)
     K, R_w, t_w = obj.camera(i)
     return {"partial": part, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
-            "silhouette": sil, "K": K, "R_world": R_w, "t_world": t_w,
+            "silhouette": sil, "silhouette_bits": bits, "K": K, "R_world": R_w, "t_world": t_w,
             "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
             "view_partial": p, "view_image": i, "fps_start": int(rng.integers(1 << 30)),
             "where": f"{s.source}: sample {s.key}"}
@@ -319,7 +324,9 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
         image_dtype: ``float32`` (the contract) or ``uint8`` (the transport form, ~4x smaller:
             ``image`` (B, 3, S, S) uint8 and ``silhouette_bits`` (B, 1, S, ceil(S / 8)) uint8,
             ``np.packbits`` of the silhouette along its rows); :func:`to_float` turns it into
-            the contract. Inside DataLoader workers the uint8 tensors are made in shared memory.
+            the contract. Inside DataLoader workers the uint8 tensors are made in shared memory
+            and the small entries (K, R, t, category, model, view_*) travel by value in one
+            ``_small`` entry (:class:`SmallArrays`), which :func:`to_float` unpacks.
     """
     cfg = cfg or PairConfig()
     B = len(pairs)
@@ -343,28 +350,57 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
     if image_dtype == "uint8":
         bits = _empty((B, 1, h, -(-w // 8)), torch.uint8, shared)
         for b, q in enumerate(pairs):
-            bits.numpy()[b, 0] = np.packbits(q["silhouette"], axis=-1)
+            bits.numpy()[b, 0] = q["silhouette_bits"] if q.get("silhouette_bits") is not None \
+                else np.packbits(q["silhouette"], axis=-1)
         batch["silhouette_bits"] = bits
     else:
-        batch["silhouette"] = torch.from_numpy(np.stack([q["silhouette"] for q in pairs])[:, None])
+        batch["silhouette"] = torch.from_numpy(np.stack([
+            q["silhouette"] if q.get("silhouette") is not None
+            else np.unpackbits(q["silhouette_bits"], axis=-1, count=w) for q in pairs])[:, None])
     # The image view's camera in the normalised frame of the clouds.
     cams = [camera_in_frame(q["R_world"], q["t_world"], q["rotation"], m.astype(np.float64),
                             float(sc)) for q, m, sc in zip(pairs, mean, scale)]
-    batch.update({
-        "K": torch.from_numpy(np.stack([q["K"] for q in pairs]).astype(np.float32)),
-        "R": torch.from_numpy(np.stack([c[0] for c in cams]).astype(np.float32)),
-        "t": torch.from_numpy(np.stack([c[1] for c in cams]).astype(np.float32)),
+    small = {
+        "K": np.stack([q["K"] for q in pairs]).astype(np.float32),
+        "R": np.stack([c[0] for c in cams]).astype(np.float32),
+        "t": np.stack([c[1] for c in cams]).astype(np.float32),
         "category": [q["category"] for q in pairs], "model": [q["model"] for q in pairs],
-        "view_partial": torch.tensor([q["view_partial"] for q in pairs], dtype=torch.int64),
-        "view_image": torch.tensor([q["view_image"] for q in pairs], dtype=torch.int64),
-    })
+        "view_partial": np.array([q["view_partial"] for q in pairs], dtype=np.int64),
+        "view_image": np.array([q["view_image"] for q in pairs], dtype=np.int64),
+    }
+    if shared:  # by value in the worker's message: no shared memory segment each
+        batch["_small"] = SmallArrays(small)
+    else:
+        batch.update({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
+                      for k, v in small.items()})
     return to_float(batch) if image_dtype == "float32" else batch
+
+
+class SmallArrays:
+    """The small entries of a transport batch (cameras, views, names), pickled by value: as
+    tensors each would cost a shared memory segment and a file descriptor handed over a socket
+    per batch (more than the bytes themselves). :func:`to_float` turns them into tensors."""
+
+    __slots__ = ("arrays",)
+
+    def __init__(self, arrays: dict):
+        self.arrays = arrays
+
+    def __getstate__(self):
+        return self.arrays
+
+    def __setstate__(self, state):
+        self.arrays = state
 
 
 def to_float(batch: dict, device=None, non_blocking: bool = False) -> dict:
     """A batch with uint8 ``image`` and ``silhouette`` or ``silhouette_bits`` -> the contract
     (float32, image / 255, silhouette in {0, 1}), optionally moving every tensor to ``device``
     first (convert on the GPU: 4x less to copy)."""
+    if "_small" in batch:  # the transport form of a DataLoader worker (collate_pairs)
+        batch = dict(batch)
+        batch.update({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
+                      for k, v in batch.pop("_small").arrays.items()})
     out = {}
     for k, v in batch.items():
         if k == "silhouette_bits":

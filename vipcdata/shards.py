@@ -56,6 +56,8 @@ class ShardConfig:
         maxsize: bytes per tar shard, a sample never straddles two (0: no limit).
         maxcount: samples per tar shard (0: no limit).
         image_size: side of the stored images; 137x137 release images are resized (0: keep).
+        image_format: ``png`` (default) or ``raw`` (uint8 arrays: no decoding when loading,
+            ~4.7x the bytes; WebDataset only), see docs/FORMAT.md.
         split: which objects/views go into which split.
     """
 
@@ -63,6 +65,7 @@ class ShardConfig:
     maxsize: int = 10 ** 9
     maxcount: int = 0
     image_size: int = 224
+    image_format: str = "png"
     split: SplitSpec = field(default_factory=SplitSpec)
 
     def __post_init__(self):
@@ -71,11 +74,18 @@ class ShardConfig:
             raise ValueError(f"formats must be webdataset and/or hdf5, got {self.formats}")
         if self.maxsize < 0 or self.maxcount < 0 or self.image_size < 0:
             raise ValueError("maxsize, maxcount and image_size must be >= 0")
+        if self.image_format not in codec.IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {codec.IMAGE_FORMATS}, got "
+                             f"{self.image_format!r}")
+        if self.image_format == "raw" and "hdf5" in self.formats:
+            raise ValueError("image_format 'raw' is for WebDataset shards only (HDF5 keeps PNG)")
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["formats"] = list(self.formats)
         d["split"] = self.split.to_json()
+        if self.image_format == "png":  # the default, absent as before the option existed
+            del d["image_format"]
         return d
 
 
@@ -166,6 +176,30 @@ class TarShard:
 
 
 _ZERO_BLOCK = bytes(BLOCK)
+
+
+class MappedTar:
+    """A read-only stream over a memory-mapped local shard: :func:`iter_tar` gets payloads of
+    ``zero_copy`` bytes or more as memoryviews into the page cache (no copy, no fresh memory to
+    fault in; pages a loader never touches, e.g. unused raw views, are never read), smaller
+    reads as bytes. Views keep the mapping alive after :meth:`close`."""
+
+    def __init__(self, path, zero_copy: int = 1 << 16):
+        import mmap
+
+        with open(path, "rb") as f:
+            self._view = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+        self._pos, self.zero_copy = 0, zero_copy
+
+    def read(self, n: int = -1):
+        start = self._pos
+        end = len(self._view) if n < 0 else min(start + n, len(self._view))
+        self._pos = end
+        chunk = self._view[start:end]
+        return chunk if end - start >= self.zero_copy else chunk.tobytes()
+
+    def close(self) -> None:
+        self._view = memoryview(b"")
 
 
 def _read_exact(stream, n: int) -> bytes:
@@ -304,7 +338,8 @@ def manifest(split: str, records: list, cfg: ShardConfig, src: str, hdf5: str | 
     return {
         "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": split,
         "schema": MANIFEST_SCHEMA, "schema_version": MANIFEST_VERSION,
-        "sample_schema_version": codec.SCHEMA_VERSION,
+        "sample_schema_version": (codec.RAW_SCHEMA_VERSION if cfg.image_format == "raw"
+                                  else codec.SCHEMA_VERSION),
         "samples": sum(r["nsamples"] for r in totals),
         "pairs": sum(r["pairs"] for r in totals),
         "categories": _category_table(totals),
@@ -316,10 +351,10 @@ def manifest(split: str, records: list, cfg: ShardConfig, src: str, hdf5: str | 
 
 def _encode_task(args):
     """Worker: read + encode one object; returns (index, key, fields | None, reason)."""
-    index, root, key, listed, image_size = args
+    index, root, key, listed, image_size, image_format = args
     try:
         obj = read_object(root, key, listed, image_size)
-        return index, key, codec.encode_object(obj), len(obj.listed_views), ""
+        return index, key, codec.encode_object(obj, image_format), len(obj.listed_views), ""
     except TreeError as e:
         return index, key, None, 0, str(e)
     except Exception as e:  # a bug or an environment problem: one line, the run goes on
@@ -455,7 +490,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
                     for sample in iter_tar(f, rec["url"]):
                         key = sample.pop("__key__")
                         h5.add(key, list(sample.items()))
-        tasks = [(i, str(src), key, listed, cfg.image_size)
+        tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format)
                  for i, (key, listed) in enumerate(items) if i >= start]
         if workers > 1:
             pool = mp.get_context("spawn").Pool(workers)

@@ -1,0 +1,148 @@
+"""``vipc shard --image-format raw``: exact round trip, identical batches to PNG shards."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
+
+from _shards_data import (RELEASE_SPLIT, ours_shards, ours_tree, release_shards,  # noqa: F401
+                          release_tree, shard)
+from test_shards import all_shard_samples, check_against_tree, tar_samples
+
+from vipcdata import codec
+from vipcdata.cli import main as vipc
+from vipcdata.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.pairs import PairConfig
+from vipcdata.shards import MappedTar, ShardConfig, iter_tar, read_manifest
+
+RAW = ShardConfig(maxcount=1, image_size=0, image_format="raw")
+
+
+@pytest.fixture(scope="module")
+def raw_ours(ours_tree, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("raw_ours")
+    shard(ours_tree, out, RAW)
+    return out
+
+
+@pytest.fixture(scope="module")
+def raw_release(release_tree, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("raw_release")
+    shard(release_tree, out, ShardConfig(maxcount=2, image_format="raw", split=RELEASE_SPLIT))
+    return out
+
+
+def test_raw_round_trip_is_exact(ours_tree, ours_shards, raw_ours):  # noqa: F811
+    for split in ("train", "test"):
+        raw, png = all_shard_samples(raw_ours, split), all_shard_samples(ours_shards, split)
+        assert [s.key for s in raw] == [s.key for s in png]
+        for r, p in zip(raw, png):
+            assert r.raw and not p.raw and r.meta["schema_version"] == 2
+            check_against_tree(r, ours_tree)
+            for v in range(r.views):
+                assert np.array_equal(r.image(v), p.image(v))
+                assert np.array_equal(r.silhouette(v), p.silhouette(v))
+                assert np.array_equal(np.unpackbits(r.silhouette_bits(v), axis=-1,
+                                                    count=r.image(v).shape[1]),
+                                      p.silhouette(v) // 255)
+    m = read_manifest(raw_ours / "train.json")
+    assert m["sample_schema_version"] == 2 and m["config"]["image_format"] == "raw"
+    assert "image_format" not in read_manifest(ours_shards / "train.json")["config"]
+
+
+def test_mapped_tar_reads_the_same_samples(raw_ours, ours_shards):  # noqa: F811
+    for root in (raw_ours, ours_shards):
+        path = root / "train-000000.tar"
+        plain = list(iter_tar(open(path, "rb"), str(path)))
+        mapped = list(iter_tar(MappedTar(path, zero_copy=4096), str(path)))
+        assert [sorted(s) for s in plain] == [sorted(s) for s in mapped]
+        for a, b in zip(plain, mapped):
+            assert a["__key__"] == b["__key__"]
+            assert all(bytes(a[k]) == bytes(b[k]) for k in a if k != "__key__")
+            assert any(isinstance(b[k], memoryview) for k in b)  # payloads >= 4 KiB
+
+
+def batches(root, pairs, workers=None, epochs=(0, 1), **kw):
+    stream = ShardStream(root / "train.json", StreamConfig(batch_size=5, pairs=pairs, **kw),
+                         rank=0, world_size=1)
+    loader = make_loader(stream, num_workers=workers) if workers is not None else stream
+    out = []
+    for e in epochs:
+        loader.set_epoch(e)
+        out += list(loader)
+    return out
+
+
+def assert_same(a, b):
+    assert len(a) == len(b) and a
+    for x, y in zip(a, b):
+        assert list(x) == list(y)  # same keys in the same order
+        for k in x:
+            if isinstance(x[k], torch.Tensor):
+                assert x[k].dtype == y[k].dtype and torch.equal(x[k], y[k]), k
+            else:
+                assert x[k] == y[k], k
+
+
+@pytest.mark.parametrize("pairs", [PairConfig(points=128), PairConfig.reference(points=300),
+                                   PairConfig(points=128, background="white", image_size=48)])
+def test_raw_and_png_give_identical_batches(ours_shards, raw_ours, pairs):  # noqa: F811
+    assert_same(batches(ours_shards, pairs), batches(raw_ours, pairs))
+    uint8 = dict(image_dtype="uint8")
+    assert_same(batches(ours_shards, pairs, **uint8), batches(raw_ours, pairs, **uint8))
+
+
+def test_raw_and_png_identical_through_workers_and_release(ours_shards, raw_ours,  # noqa: F811
+                                                           release_shards, raw_release):
+    pairs = PairConfig(points=128)
+    assert_same(batches(ours_shards, pairs, workers=2), batches(raw_ours, pairs, workers=2))
+    assert_same(batches(ours_shards, pairs), batches(raw_ours, pairs, workers=0))
+    # Worker transport (shared memory, small entries by value) == the in-process contract.
+    assert_same(batches(raw_ours, pairs, workers=1), batches(raw_ours, pairs))
+    for p in (pairs, PairConfig.reference(points=300), PairConfig(points=128, image_size=112)):
+        assert_same(batches(release_shards, p), batches(raw_release, p))
+    resumed = ShardStream(raw_ours / "train.json", StreamConfig(batch_size=5, pairs=pairs),
+                          rank=0, world_size=1)
+    resumed.set_epoch(1, 2)
+    assert_same(list(resumed), batches(ours_shards, pairs, epochs=(1,))[2:])
+
+
+def test_raw_option_checks_and_cli(ours_tree, tmp_path):  # noqa: F811
+    with pytest.raises(ValueError, match="WebDataset shards only"):
+        ShardConfig(formats=("webdataset", "hdf5"), image_format="raw")
+    with pytest.raises(ValueError, match="image_format"):
+        ShardConfig(image_format="jpeg")
+    out = tmp_path / "raw"
+    res = CliRunner().invoke(vipc, ["shard", "--src", str(ours_tree), "--out", str(out),
+                                    "--image-format", "raw", "--image-size", "0",
+                                    "--no-progress"])
+    assert res.exit_code == 0, res.output
+    samples = tar_samples(out / "train-000000.tar")
+    assert samples and all(s.raw for s in samples)
+    res = CliRunner().invoke(vipc, ["shard", "--src", str(ours_tree), "--out", str(out),
+                                    "--format", "both", "--image-format", "raw"])
+    assert res.exit_code != 0 and "WebDataset shards only" in res.output
+    res = CliRunner().invoke(vipc, ["inspect", str(out), "--samples", "0"])
+    assert res.exit_code == 0 and "raw" in res.output, res.output
+
+
+def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
+    path = raw_ours / "train-000000.tar"
+    raw = next(iter_tar(open(path, "rb"), str(path)))
+    meta = json.loads(raw["meta.json"])
+    with pytest.raises(codec.SampleError, match="schema_version 3"):
+        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 3})
+                             .encode()})
+    with pytest.raises(codec.SampleError, match="images.npy"):
+        codec.decode_sample({**raw, "images.npy": codec.npy_bytes(np.zeros((1, 2, 2, 3),
+                                                                           np.uint8))})
+    broken = dict(raw)
+    del broken["silhouettes.npy"]
+    with pytest.raises(codec.SampleError, match="missing field 'silhouettes.npy'"):
+        codec.decode_sample(broken)
