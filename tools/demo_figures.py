@@ -15,17 +15,11 @@ import torch
 
 from vipcdata.loaders import ShardStream, StreamConfig
 from vipcdata.pairs import PairConfig
-from vipcdata.preview import draw_points
+from vipcdata.preview import draw_points, labelled_cell
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
 
 CELL = 192
-
-
-def _label(img: np.ndarray, text: str) -> np.ndarray:
-    img = cv2.resize(np.ascontiguousarray(img), (CELL, CELL), interpolation=cv2.INTER_AREA)
-    cv2.putText(img, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (20, 20, 20), 1, cv2.LINE_AA)
-    return img
 
 
 def _one_per_category(stream, count: int) -> dict:
@@ -67,12 +61,12 @@ def main():
     for i in range(len(pred)):
         K, R, t = (batch[k][i].double().numpy() for k in ("K", "R", "t"))
         rgb = np.round(batch["image"][i].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
-        cells = [_label(rgb, f"image {batch['category'][i]}")]
+        cells = [labelled_cell(rgb, f"image {batch['category'][i]}", CELL)]
         for name, pts in (("partial", batch["partial"][i]), ("completion", pred[i]),
                           ("ground truth", batch["gt"][i])):
             cam = pts.double().numpy() @ R.T + t
             text = f"{name} CD {cd[i]:.2f}" if name == "completion" else name
-            cells.append(_label(draw_points(cam, K, 224, 224, radius=1), text))
+            cells.append(labelled_cell(draw_points(cam, K, 224, 224, radius=1), text, CELL))
         rows.append(np.concatenate(cells, axis=1))
     sheet = np.concatenate(rows, axis=0)
     cv2.imwrite(args.out, sheet[..., ::-1])

@@ -11,13 +11,10 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from . import codec, layout
 from .shards import MANIFEST_SCHEMA, ShardError, iter_tar, read_manifest, sha256_file
-
-CELL = 160
 
 
 @dataclass
@@ -173,22 +170,11 @@ def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
     return report
 
 
-def _cell(img: np.ndarray, label: str = "") -> np.ndarray:
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    img = cv2.resize(np.ascontiguousarray(img), (CELL, CELL), interpolation=cv2.INTER_AREA)
-    if label:  # dark text on a light strip: readable on black renders too
-        cv2.rectangle(img, (0, 0), (CELL - 1, 18), (235, 235, 235), -1)
-        cv2.putText(img, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
-                    cv2.LINE_AA)
-    return img
-
-
 def contact_sheet(samples, views: int = 2) -> np.ndarray:
     """(H, W, 3) uint8 RGB: per sample and view, the image, its silhouette, and the GT and the
     partial drawn with the loader's camera (so a misaligned camera shows at a glance)."""
     from .pairs import PairConfig, collate_pairs, expand
-    from .preview import draw_points
+    from .preview import draw_points, labelled_cell
 
     rows = []
     cfg = PairConfig(policy="aligned", image_size=0)
@@ -204,10 +190,10 @@ def contact_sheet(samples, views: int = 2) -> np.ndarray:
             rgb = np.round(b["image"].transpose(1, 2, 0) * 255).astype(np.uint8)
             sil = (b["silhouette"][0] * 255).astype(np.uint8)
             cam = [b[k] @ b["R"].T + b["t"] for k in ("gt", "partial")]
-            cells += [_cell(rgb, f"{layout.CATEGORY_NAMES.get(s.synset, s.synset)} "
-                                 f"v{spec.p:02d}"), _cell(sil, "silhouette"),
-                      _cell(draw_points(cam[0], b["K"], size, size), "gt"),
-                      _cell(draw_points(cam[1], b["K"], size, size), "partial")]
+            cells += [labelled_cell(rgb, f"{layout.CATEGORY_NAMES.get(s.synset, s.synset)} "
+                                 f"v{spec.p:02d}"), labelled_cell(sil, "silhouette"),
+                      labelled_cell(draw_points(cam[0], b["K"], size, size), "gt"),
+                      labelled_cell(draw_points(cam[1], b["K"], size, size), "partial")]
         rows.append(np.concatenate(cells, axis=1))
     width = max(r.shape[1] for r in rows)
     return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)),

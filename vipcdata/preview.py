@@ -44,12 +44,15 @@ def _view_camera_points(points_view: np.ndarray, view: View) -> np.ndarray:
     return points_view @ _GL_TO_CV.T + np.array([0.0, 0.0, view.distance])
 
 
-def _cell(img: np.ndarray, label: str = "") -> np.ndarray:
+def labelled_cell(img: np.ndarray, label: str = "", size: int = CELL) -> np.ndarray:
+    """(size, size, 3) uint8 tile of an RGB or grey image with a caption on a light strip
+    (readable over black renders too)."""
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    img = cv2.resize(img, (CELL, CELL), interpolation=cv2.INTER_AREA)
+    img = cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_AREA)
     if label:
-        cv2.putText(img, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
+        cv2.rectangle(img, (0, 0), (size - 1, 18), (BG, BG, BG), -1)
+        cv2.putText(img, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
                     cv2.LINE_AA)
     return img
 
@@ -93,10 +96,11 @@ def contact_sheet(root, key: layout.ObjectKey, max_views: int = 6) -> np.ndarray
         partial = layout.read_dat(layout.partial_path(root, key, int(v)))
         gt = layout.read_dat(layout.gt_path(root, key, int(v)))
         columns.append(np.concatenate([
-            _cell(rgb, f"view {name}"), _cell(sil, "silhouette"), _cell(dimg, "depth"),
-            _cell(draw_points(_view_camera_points(partial, view), view.K, *size),
+            labelled_cell(rgb, f"view {name}"), labelled_cell(sil, "silhouette"),
+            labelled_cell(dimg, "depth"),
+            labelled_cell(draw_points(_view_camera_points(partial, view), view.K, *size),
                   f"partial {rec['distinct_points']}"),
-            _cell(draw_points(_view_camera_points(gt, view), view.K, *size),
+            labelled_cell(draw_points(_view_camera_points(gt, view), view.K, *size),
                   f"complete {len(gt)}"),
         ], axis=0))
     sheet = np.concatenate(columns, axis=1)

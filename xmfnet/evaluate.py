@@ -21,14 +21,10 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from vipcdata.layout import CATEGORY_NAMES
+
 from .metrics import FSCORE_THRESHOLD, completion_metrics
 
-SYNSET_NAMES = {
-    "02691156": "airplane", "02933112": "cabinet", "02958343": "car", "03001627": "chair",
-    "03636649": "lamp", "04256520": "sofa", "04379243": "table", "04530566": "watercraft",
-    "02828884": "bench", "03211117": "monitor", "03691459": "speaker", "04090263": "firearm",
-    "04401088": "cellphone",
-}
 
 
 def _mean(values: Iterable[float]) -> float:
@@ -67,7 +63,7 @@ class EvalReport:
             by_cat[s["category"]].append(s)
         per_category, per_view = {}, {}
         for cat, rows in by_cat.items():
-            per_category[cat] = {"name": SYNSET_NAMES.get(cat, cat), "n": len(rows),
+            per_category[cat] = {"name": CATEGORY_NAMES.get(cat, cat), "n": len(rows),
                                  "cd": _mean(r["cd"] for r in rows), "fscore": _mean(r["fscore"] for r in rows)}
             views: dict[int, list[dict[str, Any]]] = defaultdict(list)
             for r in rows:
