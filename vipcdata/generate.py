@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import multiprocessing as mp
 import os
@@ -28,6 +29,7 @@ from .geometry import RayCaster, farthest_point_sampling, sample_surface, triang
 from .layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
 from .partial import METHODS, partial_from_depth, partial_from_samples
+from .render import Renderer, raycast_depth
 
 SCHEMA_VERSION = 1
 DEPTH_LEVELS = 65534  # uint16 codes 1..65535; 0 marks background
@@ -169,8 +171,6 @@ def _renderer(size: int):
         _RENDERER.close()  # one GL context per process
         _RENDERER = None
     if _RENDERER is None:
-        from .render import Renderer
-
         _RENDERER = Renderer(size, size)
     return _RENDERER
 
@@ -189,8 +189,6 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
     Relative paths are inside the dataset root. ``timings`` (if given) accumulates seconds per
     stage: load, sampling, render, visibility, encode.
     """
-    from .render import raycast_depth
-
     timings = {} if timings is None else timings
 
     def tick(stage, t0):
@@ -279,8 +277,6 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
 
 
 def _npy(arr: np.ndarray) -> bytes:
-    import io
-
     buf = io.BytesIO()
     np.save(buf, arr, allow_pickle=False)
     return buf.getvalue()

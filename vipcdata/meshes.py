@@ -113,8 +113,6 @@ def find_meshes(spec: str, category: str | None = None) -> list[MeshSource]:
         if not paths:
             raise FileNotFoundError(f"--meshes {spec}: no such file or folder, and no mesh "
                                     f"files match it as a glob")
-    # A ShapeNet v2 model folder also holds model_normalized.obj's .mtl; keep only meshes, and
-    # from a v1/v2 tree only the canonical file of each model.
     sources = [_source_for(q, category) for q in sorted(set(paths))]
     counts: dict[tuple[str, str], int] = {}
     for s in sources:
