@@ -31,8 +31,7 @@ def _manifest_or_urls(shards: str, split: str):
 
 
 def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, pairs,
-            categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0,
-            transforms: tuple = ()):
+            categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0):
     from vipcdata.loaders import ShardStream, StreamConfig
 
     manifest, urls = _manifest_or_urls(shards, split)
@@ -42,8 +41,7 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
             raise click.UsageError("shard URLs without a manifest stream endlessly: give "
                                    "--steps-per-epoch, or pass the manifest")
     cfg = StreamConfig(batch_size=batch_size, mode=mode, seed=seed, pairs=pairs,
-                       shuffle=shuffle, epoch_batches=epoch_batches, transforms=transforms,
-                       categories=categories)
+                       shuffle=shuffle, epoch_batches=epoch_batches, categories=categories)
     try:
         return ShardStream(manifest or urls, cfg)
     except ValueError as e:
