@@ -32,6 +32,7 @@ import json
 import os
 import random
 import time
+import warnings
 from collections import defaultdict
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -290,7 +291,11 @@ class Trainer:
                     self.save_checkpoint()
                     return summary
             bar.close()
-            self.scheduler.step()
+            with warnings.catch_warnings():
+                # A run resumed at the end of an epoch steps the schedule before any optimizer
+                # step of this process: correct here, though torch warns about it.
+                warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
+                self.scheduler.step()
             self.epoch += 1
             self.batch_in_epoch = 0
             means = all_reduce_mean({k: v / counts[k] for k, v in sums.items()}, self.ctx)
