@@ -162,3 +162,31 @@ def test_train_under_torchrun_two_processes(shards, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert [r["step"] for r in _steps(run)] == [1, 2]
     assert proc.stderr.count("done: epoch") == 1
+
+
+def test_image_weights_reach_the_image_encoder(shards, tmp_path):
+    """A torchvision-style resnet18 file (layer4/fc included) loads into the paper preset's
+    encoder; with lr 0 one step leaves the loaded weights in the checkpoint unchanged."""
+    from xmfnet.nn import ResNetTrunk
+
+    g = torch.Generator().manual_seed(0)
+    state = {k: torch.randn(v.shape, generator=g) if v.is_floating_point() else v
+             for k, v in ResNetTrunk().state_dict().items()}
+    state["layer4.0.conv1.weight"] = torch.zeros(512, 256, 3, 3)
+    state["fc.weight"] = torch.zeros(1000, 512)
+    weights = tmp_path / "resnet18.pth"
+    torch.save(state, weights)
+    run = tmp_path / "paper"
+    args = ["train", "--shards", str(shards / "shards"), "--out", str(run), "--epochs", "1",
+            "--batch-size", "2", "--workers", "0", "--max-steps", "1", "--lr", "0",
+            "--image-weights", str(weights), "--no-progress"]
+    result = CliRunner().invoke(xmf, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    model = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model"]
+    loaded = {k.split("backbone.", 1)[1]: v for k, v in model.items() if "backbone." in k}
+    assert torch.equal(loaded["conv1.weight"], state["conv1.weight"])
+    assert torch.equal(loaded["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
+    # The small preset's narrower encoder cannot take it: one clear error naming the file.
+    result = CliRunner().invoke(xmf, args[:-1] + ["--preset", "small", "--out",
+                                                  str(tmp_path / "small"), "--no-progress"])
+    assert result.exit_code == 2 and "resnet18.pth" in result.output

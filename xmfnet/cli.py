@@ -163,7 +163,13 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, cat
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}",
                    err=True)
     elif image_weights:
-        load_resnet18_weights(trainer.model, image_weights)
+        try:
+            load_resnet18_weights(trainer.model, image_weights)
+        except (RuntimeError, ValueError, TypeError) as e:
+            first = str(e).strip().splitlines()[0]
+            raise click.BadParameter(f"{image_weights}: not a resnet18 state dict for this "
+                                     f"model's image encoder ({first})",
+                                     param_hint="--image-weights") from None
 
     def epoch_data(epoch: int):
         loader.set_epoch(epoch, trainer.batch_in_epoch if epoch == trainer.epoch else 0)
