@@ -23,7 +23,8 @@ import numpy as np
 
 # Blender's default lens (35 mm on a 32 mm sensor), the camera 3D-R2N2 actually rendered with.
 BLENDER_DEFAULT_FOV_DEG = 2.0 * math.degrees(math.atan(16.0 / 35.0))
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
+# OpenGL camera axes (x right, y up, looking down -z) -> OpenCV axes (x right, y down, z forward).
+GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -157,12 +158,17 @@ def intrinsics(fov_deg: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def world_to_camera(azimuth_deg: float, elevation_deg: float, distance: float):
+    """R (3, 3), t (3,) of the camera of a view, in the convention of the module docstring:
+    the view frame turned to OpenCV axes, the camera ``distance`` away on its +z axis."""
+    return GL_TO_CV @ reference_rotation(azimuth_deg, elevation_deg), np.array([0.0, 0.0, distance])
+
+
 def make_view(azimuth: float, elevation: float, distance_ratio: float, sampling: CameraSampling,
               width: int, height: int) -> View:
     """The camera for one metadata line, in the convention of the module docstring."""
     distance = distance_ratio * sampling.max_distance()
-    R = _GL_TO_CV @ reference_rotation(azimuth, elevation)
-    t = np.array([0.0, 0.0, distance])
+    R, t = world_to_camera(azimuth, elevation, distance)
     return View(azimuth=float(azimuth), elevation=float(elevation), inplane=0.0,
                 distance_ratio=float(distance_ratio), fov=float(sampling.fov_deg),
                 distance=float(distance), K=intrinsics(sampling.fov_deg, width, height),

@@ -9,10 +9,9 @@ import cv2
 import numpy as np
 
 from . import layout
-from .cameras import View, project
+from .cameras import GL_TO_CV, View, project
 from .generate import decode_depth
 
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 CELL = 160
 BG = 235
 
@@ -41,7 +40,7 @@ def draw_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
 
 def _view_camera_points(points_view: np.ndarray, view: View) -> np.ndarray:
     """View-frame points (the `.dat` frame) -> OpenCV camera frame of the same view."""
-    return points_view @ _GL_TO_CV.T + np.array([0.0, 0.0, view.distance])
+    return points_view @ GL_TO_CV.T + np.array([0.0, 0.0, view.distance])
 
 
 def labelled_cell(img: np.ndarray, label: str = "", size: int = CELL) -> np.ndarray:

@@ -23,14 +23,13 @@ import os
 import cv2
 import numpy as np
 
-from .cameras import View, pixel_rays, project
+from .cameras import GL_TO_CV, View, pixel_rays, project
 from .geometry import RayCaster
 from .meshes import Object3D
 
 AMBIENT = 0.35
 DIFFUSE = 0.65
 LIGHT_CAMERA = np.array([-0.35, -0.55, -1.0]) / np.linalg.norm([-0.35, -0.55, -1.0])
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 def _import_pyrender():
@@ -69,7 +68,7 @@ class Renderer:
             fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=view.height - K[1, 2] - 0.5,
             znear=max(view.distance - 1.05, 1e-3), zfar=view.distance + 1.05)
         pose = np.eye(4)
-        pose[:3, :3] = (_GL_TO_CV @ view.R).T
+        pose[:3, :3] = (GL_TO_CV @ view.R).T
         pose[:3, 3] = view.center
         cam_node = self._scene.add(cam, pose=pose)
         try:

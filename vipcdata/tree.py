@@ -27,10 +27,9 @@ import cv2
 import numpy as np
 
 from . import layout
-from .cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, reference_rotation
+from .cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, world_to_camera
 from .layout import ObjectKey
 
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 class TreeError(ValueError):
@@ -61,8 +60,9 @@ class ReleaseCameras:
         K, R, t = [], [], []
         for az, el, _inplane, ratio, fov in metadata:
             K.append(intrinsics(fov if self.use_file_fov else self.fov_deg, size, size))
-            R.append(_GL_TO_CV @ reference_rotation(az, el))
-            t.append([0.0, 0.0, ratio * self.max_distance])
+            R_v, t_v = world_to_camera(az, el, ratio * self.max_distance)
+            R.append(R_v)
+            t.append(t_v)
         return np.array(K), np.array(R), np.array(t)
 
 
