@@ -11,18 +11,22 @@ and complete cloud, image, silhouette (when the tree has them), the 5-column met
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 SCHEMA_VERSION = 1  # PNG images and silhouettes (the default, ``vipc shard --image-format png``)
-RAW_SCHEMA_VERSION = 2  # raw images (``--image-format raw``): older readers refuse it by number
+RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
 SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION)
+RETIRED_SCHEMAS = {2: "raw images in (V, S, S, C) BGR(A) pixel order; re-run "
+                      "`vipc shard --image-format raw` to write schema 3"}
 IMAGE_FORMATS = ("png", "raw")
-RAW_IMAGES = "images.npy"  # (V, S, S, C) uint8 BGR(A), cv2 order
+RAW_IMAGES = "images.npy"  # (V, C, S, S) uint8 RGB(A) planes, straight alpha
 RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of {0, 1} rows
 # Decoding is the loaders' largest cost: no PNG row filter and zlib level 1 decode fastest
 # (~25% faster than libpng's adaptive filters on our renders, and smaller there too); bilevel
@@ -65,15 +69,25 @@ def npy_array(data) -> np.ndarray:
     head = bytes(data[:12])
     hlen = int.from_bytes(head[8:10], "little") + 10 if head[6:7] == b"\x01" else \
         int.from_bytes(head[8:12], "little") + 12
-    buf = io.BytesIO(bytes(data[:hlen]))
+    shape, fortran, dtype = _npy_header(bytes(data[:hlen]))
+    arr = np.frombuffer(data, dtype=dtype, count=math.prod(shape), offset=hlen)
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+@functools.lru_cache(maxsize=4096)
+def _npy_header(header: bytes):
+    """(shape, fortran, dtype) of a ``.npy`` header. Cached: numpy parses it with
+    ``ast.literal_eval`` (~25 us), and a shard's headers repeat from sample to sample."""
+    buf = io.BytesIO(header)
     version = np.lib.format.read_magic(buf)
     read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                    else np.lib.format.read_array_header_2_0)
     shape, fortran, dtype = read_header(buf)
     if dtype.hasobject:
         raise ValueError("object arrays are not allowed")
-    arr = np.frombuffer(data, dtype=dtype, count=int(np.prod(shape)), offset=buf.tell())
-    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+    if buf.tell() != len(header):
+        raise ValueError("malformed .npy header")
+    return shape, fortran, dtype
 
 
 def png_bytes(image: np.ndarray, mask: bool = False) -> bytes:
@@ -82,6 +96,21 @@ def png_bytes(image: np.ndarray, mask: bool = False) -> bytes:
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
+
+
+def to_planes(image: np.ndarray) -> np.ndarray:
+    """(S, S, 3|4) uint8 BGR(A) (cv2 order) -> new (3|4, S, S) RGB(A) planes."""
+    c = image.shape[2]
+    out = np.empty((c,) + image.shape[:2], np.uint8)
+    pairs = [2, 0, 1, 1, 0, 2, 3, 3][:2 * c]  # (source channel, plane) pairs
+    cv2.mixChannels([np.ascontiguousarray(image)], list(out), pairs)  # ~1.3x numpy's copy
+    return out
+
+
+def from_planes(planes: np.ndarray) -> np.ndarray:
+    """(3|4, S, S) uint8 RGB(A) planes -> new (S, S, 3|4) BGR(A) (cv2 order)."""
+    order = [2, 1, 0, 3][:planes.shape[0]]
+    return np.ascontiguousarray(planes[order].transpose(1, 2, 0))
 
 
 def decode_png(data, what: str) -> np.ndarray:
@@ -96,9 +125,9 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
 
     Args:
         obj: a :class:`vipcdata.tree.TreeObject`.
-        image_format: ``png`` (schema 1: one PNG per view) or ``raw`` (schema 2: all views in
-            one uint8 ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the
-            bytes, no decoding at load time).
+        image_format: ``png`` (schema 1: one PNG per view) or ``raw`` (schema 3: all views'
+            RGB(A) planes in one uint8 ``images.npy``, silhouettes bit-packed in
+            ``silhouettes.npy``; ~4.7x the bytes, no decoding at load time).
     Returns:
         [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes.
     """
@@ -126,7 +155,7 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
         fields += [("K.npy", npy_bytes(obj.K)), ("R.npy", npy_bytes(obj.R)),
                    ("t.npy", npy_bytes(obj.t))]
     if raw:
-        fields.append((RAW_IMAGES, npy_bytes(np.stack(obj.images))))
+        fields.append((RAW_IMAGES, npy_bytes(np.stack([to_planes(i) for i in obj.images]))))
         if obj.silhouettes is not None:
             fields.append((RAW_SILHOUETTES, npy_bytes(np.packbits(
                 np.stack(obj.silhouettes) > 127, axis=-1))))
@@ -150,8 +179,8 @@ class ObjectSample:
         metadata: (V, 5) float64 rows az, el, inplane, distance ratio, fov (degrees).
         K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 world->camera, or None (public release:
             derived at load time, see :class:`vipcdata.tree.ReleaseCameras`).
-        images: V PNG payloads (uint8 BGR or BGRA once decoded), or V (S, S, C) uint8 arrays
-            (raw samples).
+        images: V PNG payloads (uint8 BGR or BGRA once decoded), or V (C, S, S) uint8 RGB(A)
+            planes (raw samples).
         silhouettes: V PNG payloads (uint8 0/255), V (S, ceil(S / 8)) bit-packed uint8 rows
             (raw samples), or None.
         source: where the sample came from (shard URL or HDF5 path), for error messages.
@@ -207,10 +236,17 @@ class ObjectSample:
         return self._slice("gt", v)
 
     def image(self, v: int) -> np.ndarray:
-        """(S, S, 3|4) uint8 BGR(A) image of view v (read-only for raw samples)."""
+        """(S, S, 3|4) uint8 BGR(A) image of view v (cv2 order, straight alpha)."""
+        if self.raw:
+            return from_planes(self.images[v])
+        return decode_png(self.images[v], f"{self.source}: {self.key}.{image_field(v)}")
+
+    def planes(self, v: int) -> np.ndarray:
+        """(3|4, S, S) uint8 RGB(A) planes of view v (straight alpha; for raw samples the
+        stored, read-only array: no decoding, no copy)."""
         if self.raw:
             return self.images[v]
-        return decode_png(self.images[v], f"{self.source}: {self.key}.{image_field(v)}")
+        return to_planes(self.image(v))
 
     def silhouette(self, v: int) -> np.ndarray | None:
         """(S, S) uint8 0/255 silhouette of view v, or None when the tree had none."""
@@ -248,9 +284,12 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
     where = f"{source}: sample {key}" if source else f"sample {key}"
     try:
         meta = json.loads(bytes(_need(fields, "meta.json", where)))
-        if meta.get("schema_version") not in SCHEMA_VERSIONS:
-            raise SampleError(f"{where}: schema_version {meta.get('schema_version')} is not "
-                              f"one of {SCHEMA_VERSIONS}")
+        version = meta.get("schema_version")
+        if version in RETIRED_SCHEMAS:
+            raise SampleError(f"{where}: schema_version {version} ({RETIRED_SCHEMAS[version]})")
+        if version not in SCHEMA_VERSIONS:
+            raise SampleError(f"{where}: schema_version {version} is not one of "
+                              f"{SCHEMA_VERSIONS}")
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
         cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS if name in fields}
     except SampleError:
@@ -280,8 +319,8 @@ def _raw_views(fields: dict, meta: dict, where: str):
         raise
     except Exception as e:
         raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
-    if images.dtype != np.uint8 or images.shape != (views, size, size,
-                                                    int(meta["image_channels"])):
+    if images.dtype != np.uint8 or images.shape != (views, int(meta["image_channels"]), size,
+                                                    size):
         raise SampleError(f"{where}: inconsistent {RAW_IMAGES} shape/dtype")
     if sils is not None and (sils.dtype != np.uint8 or sils.shape != (views, size,
                                                                         -(-size // 8))):

@@ -45,8 +45,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
 from .codec import SampleError, decode_sample
-from .pairs import PairConfig, collate_pairs, derive_seed, expand, to_float
+from .pairs import PairConfig, collate_pairs, derive_seed, expand, to_float, transport_fields
 from .shards import MappedTar, ShardError, iter_tar, read_manifest
+from .transport import SlotArena, layout_bytes
 
 MODES = ("exact", "once", "resampled")
 
@@ -273,6 +274,7 @@ class ShardStream(IterableDataset):
             raise ValueError("mode 'exact' needs per-shard pair counts: give a manifest")
         # Epoch and resume step in shared memory: persistent DataLoader workers see set_epoch.
         self._state = torch.zeros(2, dtype=torch.int64).share_memory_()
+        self.arena = None  # a SlotArena for uint8 transport batches (make_loader sets it)
 
     @property
     def epoch(self) -> int:
@@ -375,6 +377,8 @@ class ShardStream(IterableDataset):
             import cv2
 
             cv2.setNumThreads(1)  # one process per core already: its thread pool only contends
+            if self.arena is not None:  # the previous pass's batches are consumed or dropped
+                self.arena.reset(phys)
         # On resume, the DataLoader polls physical worker 0 first: give it the role of the
         # worker whose batch comes next in the uninterrupted round-robin order.
         epoch, step = self.epoch, self.start_step  # fixed for this pass
@@ -416,7 +420,7 @@ class ShardStream(IterableDataset):
 
     def _collate(self, pairs: list[dict], epoch: int, logical: int, k: int) -> dict:
         cfg = self.config
-        batch = collate_pairs(pairs, cfg.pairs, cfg.image_dtype)
+        batch = collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena)
         if cfg.transforms:
             gen = torch.Generator().manual_seed(
                 derive_seed(cfg.seed, epoch, self.rank, logical, k, "transforms"))
@@ -494,8 +498,21 @@ class PairLoader:
 
     def __iter__(self):
         non_blocking = self.device is not None and torch.device(self.device).type == "cuda"
+        arena = getattr(self.loader.dataset, "arena", None)
         for batch in self.loader:
-            yield to_float(batch, self.device, non_blocking)
+            yield to_float(batch, self.device, non_blocking, arena)
+
+
+def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int = 2,
+                    gt_points: int = 2048) -> SlotArena:
+    """Slots for the uint8 batches of ``num_workers`` workers: each worker can have
+    ``prefetch_factor`` batches queued, one being read and one being written. Sized for
+    ``config``'s batches with GTs of ``gt_points`` (when ``gt_points`` is not set) and
+    224 px images (when ``image_size`` is 0); larger batches take the slower path."""
+    p = config.pairs
+    size = p.image_size or 224
+    fields = transport_fields(config.batch_size, p.points, p.gt_points or gt_points, size, size)
+    return SlotArena(num_workers, prefetch_factor + 2, layout_bytes(fields))
 
 
 def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bool = True,
@@ -511,7 +528,13 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
     """
     kwargs.setdefault("persistent_workers", num_workers > 0)  # no fork and warm-up per epoch
     if isinstance(dataset, ShardStream):
-        stream = dataset if dataset.config.transforms else dataset.with_config(image_dtype="uint8")
+        if dataset.config.transforms:
+            stream = dataset
+        else:
+            stream = dataset.with_config(image_dtype="uint8")
+            if kwargs["persistent_workers"]:  # see vipcdata.transport on why only then
+                stream.arena = transport_arena(stream.config, num_workers,
+                                               kwargs.get("prefetch_factor") or 2)
         return PairLoader(DataLoader(stream, batch_size=None, num_workers=num_workers,
                                      **kwargs), dataset, device)
     rank, world = dist_info()

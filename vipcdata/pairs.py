@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from .cameras import camera_in_frame, reference_rotation, rot_x, rot_y
-from .codec import ObjectSample, SampleError
+from .codec import ObjectSample, SampleError, to_planes
 from .tree import ReleaseCameras, resize_image, scale_intrinsics
 
 POLICIES = ("random", "aligned")
@@ -93,6 +93,11 @@ def derive_seed(*parts) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
+def _draws(n: int, count: int, method: str) -> bool:
+    """Whether :func:`_resample_indices` needs random numbers for these sizes."""
+    return method != "repeat" and (n < count or (n > count and method == "random"))
+
+
 def _resample_indices(n: int, count: int, method: str, rng: np.random.Generator) -> np.ndarray:
     if method == "repeat":  # the reference: each point repeated in place, then the first N
         return np.repeat(np.arange(n), count // n + 1)[:count] if n < count else np.arange(count)
@@ -143,9 +148,10 @@ class PreparedObject:
             self._views.pop(v, None)
 
     def view(self, v: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Image (S, S, 3|4) uint8 BGR(A) (colour channels on the configured background; alpha,
-        if any, unused), silhouette (S, S) uint8 in {0, 1} and/or its ``np.packbits`` rows
-        (S, ceil(S / 8)) (raw samples: the stored bits, never unpacked)."""
+        """Image planes (3|4, S, S) uint8 RGB(A), straight alpha (raw samples at their stored
+        size: the stored array itself; :func:`composite` puts them on the background),
+        silhouette (S, S) uint8 in {0, 1} and/or its ``np.packbits`` rows (S, ceil(S / 8))
+        (raw samples: the stored bits, never unpacked)."""
         if v not in self._views:
             self._views[v] = self._decode(v)
         out = self._views[v]
@@ -154,7 +160,10 @@ class PreparedObject:
 
     def _decode(self, v: int):
         cfg, size = self.cfg, self.size
-        img = resize_image(self.sample.image(v), size)
+        if size == self.stored_size:
+            planes = self.sample.planes(v)
+        else:
+            planes = to_planes(resize_image(self.sample.image(v), size))
         bits = self.sample.silhouette_bits(v) if size == self.stored_size else None
         sil = self.sample.silhouette(v) if bits is None else None
         if bits is not None:
@@ -162,16 +171,37 @@ class PreparedObject:
         elif sil is not None:
             sil = resize_image(sil, size) if sil.shape[0] != size else sil
             sil = (sil > 127).view(np.uint8)
-        elif img.shape[2] == 4:
-            sil = (img[..., 3] >= cfg.alpha_threshold).view(np.uint8)
+        elif planes.shape[0] == 4:
+            sil = (planes[3] >= cfg.alpha_threshold).view(np.uint8)
         else:
-            sil = (img.max(axis=2) > cfg.black_threshold).view(np.uint8)
-        if img.shape[2] == 4 and cfg.background != "drop":
-            alpha = img[..., 3:]
-            img = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)  # colour * alpha: on black
-            if cfg.background == "white":  # c*a + 255*(1-a) <= 255: no overflow
-                img = img[..., :3] + (255 - alpha)
-        return img, sil, bits
+            sil = (planes.max(axis=0) > cfg.black_threshold).view(np.uint8)
+        return planes, sil, bits
+
+
+def composite(planes: np.ndarray, background: str, out: np.ndarray | None = None) -> np.ndarray:
+    """RGB(A) planes on a background.
+
+    Args:
+        planes: (3|4, S, S) uint8 RGB(A), straight alpha (3 planes: used as they are).
+        background: ``black`` (colour x alpha / 255, rounded), ``white`` (that plus 255 - alpha)
+            or ``drop`` (the stored colour, alpha ignored: the reference).
+        out: (3, S, S) uint8 to write into (e.g. a batch's image), else a new array.
+    Returns:
+        (3, S, S) uint8 RGB, ``out`` when given.
+    """
+    if out is None:
+        out = np.empty((3,) + planes.shape[1:], np.uint8)
+    if planes.shape[0] == 3 or background == "drop":
+        np.copyto(out, planes[:3])
+        return out
+    alpha = planes[3]
+    for c in range(3):  # SIMD, straight into ``out``
+        cv2.multiply(planes[c], alpha, dst=out[c], scale=1.0 / 255.0)
+    if background == "white":  # c*a/255 <= a: adding 255 - a cannot overflow
+        inverse = cv2.bitwise_not(alpha)
+        for c in range(3):
+            cv2.add(out[c], inverse, dst=out[c])
+    return out
 
 
 def _view_frame_move(meta: np.ndarray, p: int, i: int) -> np.ndarray:
@@ -190,21 +220,24 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     Returns:
         dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
         gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
-        after normalising, or None), move (3, 3) float64 view p -> view i, image (S, S, 3|4)
-        uint8 BGR(A), silhouette (S, S) uint8 {0, 1} (None when silhouette_bits, its
+        after normalising, or None), move (3, 3) float64 view p -> view i, image (3|4, S, S)
+        uint8 RGB(A) planes (straight alpha), silhouette (S, S) uint8 {0, 1} (None when silhouette_bits, its
         (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation (3, 3) and t_world (3,)
         float64, category, model, view_partial, view_image, fps_start.
     """
     cfg, s = obj.cfg, obj.sample
-    rng = np.random.default_rng(seed)
     gt = s.gt_view(i)
     part = s.partial_view(p)
     n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
-    part = part[_resample_indices(len(part), n_pre, cfg.sampling, rng)]
-    gt_index = None
-    if cfg.gt_points and cfg.gt_points != len(gt):
-        n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
-        gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng)
+    n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
+    resample_gt = bool(cfg.gt_points) and cfg.gt_points != len(gt)
+    # A Generator costs ~12 us to make: only when a draw is needed (fps_start is the seed's).
+    draws = _draws(len(part), n_pre, cfg.sampling) or (
+        resample_gt and _draws(len(gt), n_gt, cfg.sampling))
+    rng = np.random.default_rng(seed) if draws else None
+    if len(part) != n_pre:
+        part = part[_resample_indices(len(part), n_pre, cfg.sampling, rng)]
+    gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng) if resample_gt else None
     # Same view: no rotation at all, so aligned pairs keep the stored coordinates.
     move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
     image, sil, bits = obj.view(i)
@@ -212,7 +245,7 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     return {"partial": part, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
             "silhouette": sil, "silhouette_bits": bits, "K": K, "R_world": R_w, "t_world": t_w,
             "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
-            "view_partial": p, "view_image": i, "fps_start": int(rng.integers(1 << 30)),
+            "view_partial": p, "view_image": i, "fps_start": seed >> 33,
             "where": f"{s.source}: sample {s.key}"}
 
 
@@ -239,18 +272,25 @@ def normalise(pairs: list[dict]):
     for q, s in zip(pairs, scale):
         if not s > 0:
             raise SampleError(f"{q['where']}: view {q['view_image']:02d} GT is a single point")
-    normed = [g for G, s in zip(normed, scales) for g in G / s[:, None, None]]
-    # Rotation and normalisation as one affine map per pair, in float64.
-    A = np.stack([q["move"].T for q in pairs]) / scale[:, None, None].astype(np.float64)
-    b = mean.astype(np.float64) / scale[:, None].astype(np.float64)
-    parts = [q["partial"] for q in pairs]
-    if len({len(x) for x in parts}) == 1:
-        P = np.matmul(np.stack(parts), A) - b[:, None]
-        partials = list(P.astype(np.float32))
-    else:
-        partials = [(x @ a - c).astype(np.float32) for x, a, c in zip(parts, A, b)]
+    for G, s in zip(normed, scales):
+        np.divide(G, s[:, None, None], out=G)
+    normed = [g for G in normed for g in G]
+    # Rotation and normalisation as one affine map per pair, x -> (x M^T - mean) / scale, by
+    # cv2.transform (SIMD; numpy's matmul over (N, 3) x (3, 3) runs a scalar loop, ~15x).
+    maps = np.concatenate([np.stack([q["move"] for q in pairs]),
+                           -mean.astype(np.float64)[:, :, None]], axis=2)
+    maps /= scale.astype(np.float64)[:, None, None]
+    partials = [_affine(q["partial"], m) for q, m in zip(pairs, maps)]
     gts = [g if q["gt_index"] is None else g[q["gt_index"]] for g, q in zip(normed, pairs)]
     return partials, gts, mean, scale
+
+
+def _affine(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 -> new (N, 3) float32 ``points @ m[:, :3].T + m[:, 3]`` (m: (3, 4))."""
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    if not len(points):
+        return points.copy()
+    return cv2.transform(points.reshape(-1, 1, 3), m).reshape(-1, 3)
 
 
 def farthest_point_indices(points: torch.Tensor, count: int,
@@ -291,19 +331,18 @@ def farthest_point_indices(points: torch.Tensor, count: int,
 
 
 def _stack_points(clouds: list[np.ndarray], count: int, fps: bool, starts,
-                  shared: bool) -> torch.Tensor:
-    """(B, M, 3): the clouds stacked, or with ``fps`` reduced to ``count`` points each by FPS
-    (clouds of any sizes >= count, padded with copies of their point 0)."""
+                  out: np.ndarray) -> None:
+    """Fill ``out`` (B, M, 3) with the clouds stacked, or with ``fps`` reduced to ``count``
+    points each by FPS (clouds of any sizes >= count, padded with copies of their point 0)."""
     if not fps:
-        out = _empty((len(clouds),) + clouds[0].shape, torch.float32, shared)
-        np.stack(clouds, out=out.numpy())
-        return out
+        np.stack(clouds, out=out)
+        return
     m = max(len(c) for c in clouds)
     padded = np.stack([np.concatenate([c, np.repeat(c[:1], m - len(c), axis=0)]) for c in clouds])
     pts = torch.from_numpy(padded)
     starts = torch.tensor([s % len(c) for s, c in zip(starts, clouds)], dtype=torch.long)
     idx = farthest_point_indices(pts, count, starts)
-    return torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))
+    out[...] = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3)).numpy()
 
 
 def _empty(shape, dtype: torch.dtype, shared: bool) -> torch.Tensor:
@@ -315,8 +354,23 @@ def _empty(shape, dtype: torch.dtype, shared: bool) -> torch.Tensor:
     return torch.empty(0, dtype=dtype).new(storage).view(shape)
 
 
+def transport_fields(batch: int, points: int, gt_points: int, height: int, width: int,
+                     bits: bool = True) -> dict:
+    """{name: (shape, numpy dtype)} of the arrays of a transport batch (:func:`collate_pairs`):
+    ``partial``, ``gt``, ``image`` and, with ``bits``, ``silhouette_bits``."""
+    fields = {"partial": ((batch, points, 3), np.float32),
+              "gt": ((batch, gt_points, 3), np.float32),
+              "image": ((batch, 3, height, width), np.uint8)}
+    if bits:
+        fields["silhouette_bits"] = ((batch, 1, height, -(-width // 8)), np.uint8)
+    return fields
+
+
+_TORCH_DTYPES = {np.float32: torch.float32, np.uint8: torch.uint8}
+
+
 def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
-                  image_dtype: str = "float32") -> dict:
+                  image_dtype: str = "float32", arena=None) -> dict:
     """Stack pairs from :func:`make_pair` into a batch (THE CONTRACT, module docstring).
 
     Args:
@@ -327,33 +381,38 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
             the contract. Inside DataLoader workers the uint8 tensors are made in shared memory
             and the small entries (K, R, t, category, model, view_*) travel by value in one
             ``_small`` entry (:class:`SmallArrays`), which :func:`to_float` unpacks.
+        arena: a :class:`vipcdata.transport.SlotArena`: inside a worker, ``uint8`` batches go
+            into one of its slots when one is free and large enough (``_slot`` entry instead
+            of the tensors; :func:`to_float` reads it with ``arena``).
     """
     cfg = cfg or PairConfig()
     B = len(pairs)
-    shared = image_dtype == "uint8" and torch.utils.data.get_worker_info() is not None
+    worker = torch.utils.data.get_worker_info()
+    shared = image_dtype == "uint8" and worker is not None
     starts = [q["fps_start"] for q in pairs]
     fps_gt = bool(cfg.gt_points) and cfg.sampling == "fps"
     sizes = {len(q["gt"]) if q["gt_index"] is None else len(q["gt_index"]) for q in pairs}
     if not fps_gt and len(sizes) != 1:
         raise SampleError(f"GT sizes differ within a batch ({sorted(sizes)}); set "
                           f"PairConfig.gt_points")
-    parts, gts, mean, scale = normalise(pairs)
-    partial = _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, shared)
-    gt = _stack_points(gts, cfg.gt_points, fps_gt, starts, shared)
-    h, w = pairs[0]["image"].shape[:2]
-    image = _empty((B, 3, h, w), torch.uint8, shared)
-    planes = image.numpy()
-    for b, q in enumerate(pairs):  # BGR(A) -> RGB planes straight into the batch
-        cv2.mixChannels([q["image"]], [planes[b, 0], planes[b, 1], planes[b, 2]],
-                        [2, 0, 1, 1, 0, 2])
-    batch = {"partial": partial, "gt": gt, "image": image}
-    if image_dtype == "uint8":
-        bits = _empty((B, 1, h, -(-w // 8)), torch.uint8, shared)
-        for b, q in enumerate(pairs):
-            bits.numpy()[b, 0] = q["silhouette_bits"] if q.get("silhouette_bits") is not None \
-                else np.packbits(q["silhouette"], axis=-1)
-        batch["silhouette_bits"] = bits
+    h, w = pairs[0]["image"].shape[1:]
+    fields = transport_fields(B, cfg.points, cfg.gt_points if fps_gt else sizes.pop(), h, w,
+                              bits=image_dtype == "uint8")
+    slot = arena.write(worker.id, fields) if arena is not None and shared else None
+    if slot is not None:
+        ref, out = slot
+        batch = {"_slot": ref}
     else:
+        batch = {name: _empty(shape, _TORCH_DTYPES[dtype], shared)
+                 for name, (shape, dtype) in fields.items()}
+        out = {name: t.numpy() for name, t in batch.items()}
+    try:
+        mean, scale = _fill(pairs, cfg, fps_gt, starts, out)
+    except BaseException:
+        if slot is not None:
+            arena.release(ref)
+        raise
+    if image_dtype != "uint8":
         batch["silhouette"] = torch.from_numpy(np.stack([
             q["silhouette"] if q.get("silhouette") is not None
             else np.unpackbits(q["silhouette_bits"], axis=-1, count=w) for q in pairs])[:, None])
@@ -376,6 +435,22 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
     return to_float(batch) if image_dtype == "float32" else batch
 
 
+def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict):
+    """Write the batch's clouds, image planes and packed silhouettes (when ``out`` has
+    ``silhouette_bits``) into ``out``; return the GT means (B, 3) and scales (B,)."""
+    parts, gts, mean, scale = normalise(pairs)
+    _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, out["partial"])
+    _stack_points(gts, cfg.gt_points, fps_gt, starts, out["gt"])
+    for b, q in enumerate(pairs):
+        composite(q["image"], cfg.background, out["image"][b])
+    bits = out.get("silhouette_bits")
+    if bits is not None:
+        for b, q in enumerate(pairs):
+            bits[b, 0] = q["silhouette_bits"] if q.get("silhouette_bits") is not None \
+                else np.packbits(q["silhouette"], axis=-1)
+    return mean, scale
+
+
 class SmallArrays:
     """The small entries of a transport batch (cameras, views, names), pickled by value: as
     tensors each would cost a shared memory segment and a file descriptor handed over a socket
@@ -393,14 +468,33 @@ class SmallArrays:
         self.arrays = state
 
 
-def to_float(batch: dict, device=None, non_blocking: bool = False) -> dict:
+def to_float(batch: dict, device=None, non_blocking: bool = False, arena=None) -> dict:
     """A batch with uint8 ``image`` and ``silhouette`` or ``silhouette_bits`` -> the contract
     (float32, image / 255, silhouette in {0, 1}), optionally moving every tensor to ``device``
-    first (convert on the GPU: 4x less to copy)."""
-    if "_small" in batch:  # the transport form of a DataLoader worker (collate_pairs)
-        batch = dict(batch)
-        batch.update({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
-                      for k, v in batch.pop("_small").arrays.items()})
+    first (convert on the GPU: 4x less to copy). A batch left in a slot of ``arena``
+    (``_slot``, see :func:`collate_pairs`) is read out into new tensors and its slot freed."""
+    batch = dict(batch)
+    ref, small = batch.pop("_slot", None), batch.pop("_small", None)
+    if ref is not None and arena is None:
+        raise ValueError("this batch is in a SlotArena slot: pass the arena to to_float")
+    try:
+        if ref is not None:
+            for k, a in arena.arrays(ref).items():
+                # uint8 fields become new tensors below; the rest is copied out (by numpy:
+                # torch's threaded copy spins against the busy workers).
+                keep = a.dtype == np.uint8 and device is None
+                batch[k] = torch.from_numpy(a if keep else a.copy())
+        if small is not None:  # the transport form of a DataLoader worker (collate_pairs)
+            batch.update({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
+                          for k, v in small.arrays.items()})
+        # A slot is reused once freed: no asynchronous copies out of it.
+        return _to_contract(batch, device, non_blocking and ref is None)
+    finally:
+        if ref is not None:
+            arena.release(ref)
+
+
+def _to_contract(batch: dict, device, non_blocking: bool) -> dict:
     out = {}
     for k, v in batch.items():
         if k == "silhouette_bits":
@@ -410,17 +504,28 @@ def to_float(batch: dict, device=None, non_blocking: bool = False) -> dict:
         if isinstance(v, torch.Tensor) and device is not None:
             v = v.to(device, non_blocking=non_blocking)
         if k in ("image", "silhouette") and v.dtype == torch.uint8:
-            if v.device.type == "cpu":  # numpy's uint8 -> float32 is ~10x torch's on CPU
-                f = np.empty(v.shape, np.float32)
-                if k == "image":
-                    np.divide(v.numpy(), np.float32(255.0), out=f)  # as ToTensor's / 255
-                else:
-                    np.copyto(f, v.numpy())
-                v = torch.from_numpy(f)
-            else:
-                v = v.float().div_(255.0) if k == "image" else v.float()
+            v = uint8_to_float(v, k == "image")
         out[k] = v
     return out
+
+
+def uint8_to_float(a: torch.Tensor, scale: bool = True, block: int = 1 << 17) -> torch.Tensor:
+    """(...) uint8 -> new (...) float32, ``a / 255`` (``scale``; bit-identical to ToTensor's)
+    or ``a``. On CPU: cast, then divide in place, ``block`` elements at a time so each block is
+    still in cache for the division (~1.4x numpy's one-pass cast-and-divide), in numpy, not
+    torch (its intra-op threads spin against the loader's workers) nor cv2.LUT (its thread
+    pool makes every later fork of the process hang)."""
+    if a.device.type != "cpu":
+        out = a.float()
+        return out.div_(255.0) if scale else out
+    out = np.empty(a.shape, np.float32)
+    src, dst = a.numpy().reshape(-1), out.reshape(-1)
+    for start in range(0, src.size, block):
+        d = dst[start:start + block]
+        np.copyto(d, src[start:start + block])
+        if scale:
+            np.divide(d, np.float32(255.0), out=d)
+    return torch.from_numpy(out)
 
 
 @dataclass

@@ -86,6 +86,8 @@ class ShardConfig:
         d["split"] = self.split.to_json()
         if self.image_format == "png":  # the default, absent as before the option existed
             del d["image_format"]
+        else:  # raw layouts changed once: shards of another one are not resumed
+            d["sample_schema_version"] = codec.RAW_SCHEMA_VERSION
         return d
 
 

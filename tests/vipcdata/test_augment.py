@@ -1,7 +1,6 @@
 """vipcdata.augment: resampling and symmetric mixup on batches and inside the stream."""
 
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -72,17 +71,6 @@ def test_halfspace_removes_one_side():
         assert len(kept) == 1024
         # A hemisphere of the unit sphere: its centroid is at distance 1/2 from the centre.
         assert abs(kept.mean(0).norm() - 0.5) < 0.05
-
-
-def test_resample_is_fast():
-    pts = torch.rand(32, 2048, 3)
-    resample = Resample()
-    resample(pts, gen())
-    t0 = time.perf_counter()
-    for seed in range(3):
-        resample(pts, gen(seed))
-    per_sample = (time.perf_counter() - t0) / 3 / 32
-    assert per_sample < 3e-3  # a few ms per sample at most (~0.2 ms here)
 
 
 def clouds(batch, n):

@@ -100,18 +100,23 @@ def test_release_camera_from_metadata(release_shards):
 
 def test_silhouette_fallbacks_for_the_release(release_shards):
     # No stored silhouettes: alpha >= 128; RGB images without alpha: non-black pixels.
-    from vipcdata.pairs import PreparedObject
+    from vipcdata.pairs import PreparedObject, composite
     from vipcdata.hdf5 import HDF5Objects
 
     s = HDF5Objects(release_shards / "train.h5")[0]
-    img = s.image(0)
-    img_a = PreparedObject(s, PairConfig()).view(0)[1]
+    img = s.image(0)  # BGRA
+    planes, img_a, _ = PreparedObject(s, PairConfig()).view(0)
     assert np.array_equal(img_a, (img[..., 3] >= 128).astype(np.uint8))
-    for bg, value in (("black", 0), ("white", 255)):
-        rgb = PreparedObject(s, PairConfig(background=bg)).view(0)[0][..., :3]
-        assert (rgb[img[..., 3] == 0] == value).all()
-    drop = PreparedObject(s, PairConfig(background="drop")).view(0)[0]
-    assert np.array_equal(drop[..., :3], img[..., :3])
+    assert np.array_equal(planes, img[..., [2, 1, 0, 3]].transpose(2, 0, 1))
+    # Compositing against a brute-force float reference: c * a / 255 (+ 255 - a on white).
+    rgb, a = img[..., [2, 1, 0]].transpose(2, 0, 1).astype(np.float64), img[..., 3] / 255.0
+    for bg, base in (("black", 0.0), ("white", 255.0)):
+        got = composite(planes, bg)
+        want = np.round(rgb * a) + np.round(base * (1 - a))
+        assert got.dtype == np.uint8 and np.array_equal(got, want.astype(np.uint8)), bg
+        assert (got[:, img[..., 3] == 0] == base).all()
+    assert np.array_equal(composite(planes, "drop"), planes[:3])
+    assert np.array_equal(composite(planes[:3], "black"), planes[:3])  # no alpha: as stored
 
 
 def nearest(a, b):
@@ -329,7 +334,7 @@ def test_truncated_shard_raises_or_warns(ours_shards, tmp_path, capsys):
 
 
 def test_gt_sizes_must_agree_in_a_batch():
-    pair = {"partial": np.zeros((4, 3), np.float32), "image": np.zeros((2, 2, 3), np.uint8),
+    pair = {"partial": np.zeros((4, 3), np.float32), "image": np.zeros((3, 2, 2), np.uint8),
             "silhouette": np.zeros((2, 2), np.uint8), "K": np.eye(3), "R_world": np.eye(3),
             "t_world": np.zeros(3), "rotation": np.eye(3), "move": np.eye(3), "gt_index": None,
             "category": "x", "model": "m", "view_partial": 0, "view_image": 0, "fps_start": 0,

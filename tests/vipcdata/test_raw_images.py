@@ -43,16 +43,20 @@ def test_raw_round_trip_is_exact(ours_tree, ours_shards, raw_ours):  # noqa: F81
         raw, png = all_shard_samples(raw_ours, split), all_shard_samples(ours_shards, split)
         assert [s.key for s in raw] == [s.key for s in png]
         for r, p in zip(raw, png):
-            assert r.raw and not p.raw and r.meta["schema_version"] == 2
+            assert r.raw and not p.raw and r.meta["schema_version"] == 3
             check_against_tree(r, ours_tree)
             for v in range(r.views):
                 assert np.array_equal(r.image(v), p.image(v))
+                bgra = p.image(v)  # raw stores RGB(A) planes: channel c of plane order
+                assert r.planes(v).shape == (bgra.shape[2],) + bgra.shape[:2]
+                assert np.array_equal(r.planes(v)[0], bgra[..., 2])  # red
+                assert np.array_equal(r.planes(v), p.planes(v))
                 assert np.array_equal(r.silhouette(v), p.silhouette(v))
                 assert np.array_equal(np.unpackbits(r.silhouette_bits(v), axis=-1,
                                                     count=r.image(v).shape[1]),
                                       p.silhouette(v) // 255)
     m = read_manifest(raw_ours / "train.json")
-    assert m["sample_schema_version"] == 2 and m["config"]["image_format"] == "raw"
+    assert m["sample_schema_version"] == 3 and m["config"]["image_format"] == "raw"
     assert "image_format" not in read_manifest(ours_shards / "train.json")["config"]
 
 
@@ -136,8 +140,12 @@ def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
     path = raw_ours / "train-000000.tar"
     raw = next(iter_tar(open(path, "rb"), str(path)))
     meta = json.loads(raw["meta.json"])
-    with pytest.raises(codec.SampleError, match="schema_version 3"):
-        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 3})
+    with pytest.raises(codec.SampleError, match="schema_version 4"):
+        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 4})
+                             .encode()})
+    # Schema 2 (interleaved BGR(A) raw images) is refused with what to do about it.
+    with pytest.raises(codec.SampleError, match="schema_version 2 .*re-run `vipc shard"):
+        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 2})
                              .encode()})
     with pytest.raises(codec.SampleError, match="images.npy"):
         codec.decode_sample({**raw, "images.npy": codec.npy_bytes(np.zeros((1, 2, 2, 3),
@@ -146,3 +154,17 @@ def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
     del broken["silhouettes.npy"]
     with pytest.raises(codec.SampleError, match="missing field 'silhouettes.npy'"):
         codec.decode_sample(broken)
+
+
+def test_raw_shards_of_the_retired_layout_are_not_resumed(ours_tree, raw_ours, tmp_path):  # noqa: F811
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(raw_ours, old)
+    for name in ("train.json", "test.json"):  # as schema 2 wrote them: no layout in the config
+        m = json.loads((old / name).read_text())
+        del m["config"]["sample_schema_version"]
+        m["sample_schema_version"] = 2
+        (old / name).write_text(json.dumps(m))
+    with pytest.raises(ValueError, match="other options.*sample_schema_version"):
+        shard(ours_tree, old, RAW)

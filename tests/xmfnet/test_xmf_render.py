@@ -94,16 +94,14 @@ def test_scale_intrinsics_matches_resized_pixels():
     assert scale_intrinsics(K, (24, 32), (48, 16))[0, 0, 2].item() == pytest.approx(7.5)
 
 
-def test_render_batch_speed_budget():
-    """B=32 x 2048 points at 224x224: forward + backward in ~0.1 s (bench_train.py); the bound
-    only catches a cost that scales with the image instead of the splats."""
-    import time
-
+def test_render_full_size_batch():
+    """B=32 x 2048 points at 224x224 (the training shape; its speed is in bench_train.py)."""
     B = 32
     K, R, t = camera(B, 224)
     pts = (torch.rand(B, 2048, 3) - 0.5).requires_grad_(True)
-    render_silhouette(pts, K, R, t).sum().backward()  # warm-up
-    start = time.perf_counter()
-    render_silhouette(pts, K, R, t).sum().backward()
-    assert time.perf_counter() - start < 5.0  # ~0.1 s idle; generous for shared CI machines
+    sil = render_silhouette(pts, K, R, t)
+    assert sil.shape[0] == B and sil.shape[-2:] == (224, 224)
+    assert 0 <= sil.min() and sil.max() <= 1 and sil.amax(dim=(-2, -1)).min() > 0.5
+    sil.sum().backward()
+    assert (pts.grad.abs().sum(-1) > 0).float().mean() > 0.5  # gradients reach the points
     assert math.isfinite(pts.grad.abs().sum().item())

@@ -179,3 +179,23 @@ def test_unimodal_training_step_without_images():
     del batch["image"]
     tr = Trainer(get_config("small", unimodal=True), TrainConfig(), progress=False)
     assert math.isfinite(tr.train_step(batch)["loss"])
+
+
+@pytest.mark.parametrize("mode", ["supervised", "weak"])
+def test_mixed_precision_path_under_bf16_autocast(mode):
+    # amp="bf16" selects this dtype on CUDA; CPU autocast runs the same code path here.
+    batch = make_batch(4, seed=3)
+    kw = dict(resample=simple_resample, mixup=simple_mixup) if mode == "weak" else {}
+    cfg = weak_config(epochs=1) if mode == "weak" else TrainConfig(epochs=1)
+    tr = Trainer(SMALL_NO_KEEP if mode == "weak" else SMALL, cfg, progress=False, **kw)
+    tr.amp_dtype = torch.bfloat16
+    dtypes = []
+    linear = next(m for m in tr.model.modules() if isinstance(m, torch.nn.Linear))
+    linear.register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
+    assert tr._predict(batch["partial"], batch["image"]).dtype == torch.float32
+    assert dtypes == [torch.bfloat16]  # autocast was on inside the model
+    logs = [tr.train_step(batch) for _ in range(24)]
+    assert all(math.isfinite(r["loss"]) for r in logs)
+    key = "cd_l1" if mode == "supervised" else "wcd"
+    values = [r[key] for r in logs if key in r]
+    assert np.mean(values[-3:]) < 0.8 * np.mean(values[:3])

@@ -1,0 +1,122 @@
+"""Batch transport from DataLoader workers through shared memory slots made before the fork.
+
+A DataLoader worker normally sends each tensor of a batch in a new shared memory segment: the
+worker creates and faults in fresh pages, hands a file descriptor over a socket, and the
+consuming process maps it, reads it once and unmaps it. For the loaders' uint8 transport batches
+(~0.2 MB per pair) that costs about as much CPU as making the pair. :class:`SlotArena` replaces
+it with a fixed set of slots per worker, allocated once and mapped by every process: a worker
+writes a batch into one of its free slots and sends only a :class:`SlotRef` (offsets and shapes,
+a few hundred bytes); the consumer converts the batch out of the slot into new tensors (the
+contract's float32 images need a new buffer anyway) and frees the slot.
+
+Slot states live in a shared (workers, slots) uint8 array: the worker alone sets a slot busy,
+the consumer alone sets it free once it has read it. A worker that finds no free slot, or a
+batch larger than a slot, falls back to the usual per-tensor segments, so the arena only
+changes the speed. Batches the DataLoader drops unread (an epoch abandoned half way) leave
+their slots busy until that worker starts its next pass (:meth:`SlotArena.reset`): by then the
+DataLoader has drained every batch of the previous pass, so nobody reads them any more. That
+holds for persistent workers, the only ones :func:`vipcdata.loaders.make_loader` gives an arena
+(non-persistent ones could outlive their iterator and write into slots a new one uses).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+ALIGN = 64  # bytes: each field starts on a cache line
+
+
+def _aligned(n: int) -> int:
+    return -(-n // ALIGN) * ALIGN
+
+
+def layout_bytes(fields: dict[str, tuple[tuple, np.dtype]]) -> int:
+    """Bytes a slot needs for ``{name: (shape, dtype)}`` (fields aligned to 64 bytes)."""
+    return sum(_aligned(math.prod(shape) * np.dtype(dtype).itemsize)
+               for shape, dtype in fields.values())
+
+
+@dataclass(frozen=True)
+class SlotRef:
+    """Where a worker left a batch: ``fields`` maps names to (byte offset in the slot, shape,
+    dtype string)."""
+
+    worker: int
+    slot: int
+    fields: tuple
+
+
+class SlotArena:
+    """``slots`` shared memory slots of ``slot_bytes`` for each of ``workers`` workers.
+
+    Make it in the consuming process before the DataLoader starts its workers (it pickles to
+    spawned workers as shared memory handles).
+    """
+
+    def __init__(self, workers: int, slots: int, slot_bytes: int):
+        if workers < 1 or slots < 1 or slot_bytes < 1:
+            raise ValueError("workers, slots and slot_bytes must be >= 1")
+        self.workers, self.slots, self.slot_bytes = workers, slots, _aligned(slot_bytes)
+        self._memory = torch.empty(workers * slots * self.slot_bytes,
+                                   dtype=torch.uint8).share_memory_()
+        self._busy = torch.zeros(workers, slots, dtype=torch.uint8).share_memory_()
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k in (
+            "workers", "slots", "slot_bytes", "_memory", "_busy")}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def _view(self, worker: int, slot: int) -> np.ndarray:
+        start = (worker * self.slots + slot) * self.slot_bytes
+        return self._memory.numpy()[start:start + self.slot_bytes]
+
+    def reset(self, worker: int) -> None:
+        """Free all of ``worker``'s slots: call when the worker starts a pass (module doc)."""
+        self._busy.numpy()[worker] = 0
+
+    def write(self, worker: int, fields: dict[str, tuple[tuple, np.dtype]]):
+        """Reserve a free slot of ``worker`` for ``fields`` ({name: (shape, dtype)}).
+
+        Returns:
+            (ref, {name: writable array view into the slot}), or None when no slot is free or
+            the fields do not fit (use other transport then).
+        """
+        if not 0 <= worker < self.workers or layout_bytes(fields) > self.slot_bytes:
+            return None
+        busy = self._busy.numpy()[worker]
+        free = np.flatnonzero(busy == 0)
+        if not len(free):
+            return None
+        slot = int(free[0])
+        busy[slot] = 1
+        memory, offset, specs, arrays = self._view(worker, slot), 0, [], {}
+        for name, (shape, dtype) in fields.items():
+            dtype = np.dtype(dtype)
+            n = math.prod(shape) * dtype.itemsize
+            arrays[name] = memory[offset:offset + n].view(dtype).reshape(shape)
+            specs.append((name, offset, tuple(shape), dtype.str))
+            offset += _aligned(n)
+        return SlotRef(worker, slot, tuple(specs)), arrays
+
+    def release(self, ref: SlotRef) -> None:
+        """Give a slot back to its worker (consumer side, once its contents are read)."""
+        self._busy.numpy()[ref.worker, ref.slot] = 0
+
+    def arrays(self, ref: SlotRef) -> dict[str, np.ndarray]:
+        """{name: array view} of a written slot (valid until :meth:`release`)."""
+        memory, out = self._view(ref.worker, ref.slot), {}
+        for name, offset, shape, dtype in ref.fields:
+            dtype = np.dtype(dtype)
+            n = math.prod(shape) * dtype.itemsize
+            out[name] = memory[offset:offset + n].view(dtype).reshape(shape)
+        return out
+
+    def busy_slots(self, worker: int) -> int:
+        """How many of ``worker``'s slots are reserved (for tests and diagnostics)."""
+        return int(self._busy.numpy()[worker].sum())
