@@ -110,8 +110,9 @@ def main():
 @click.option("--resume/--no-resume", default=True, show_default=True,
               help="Continue from OUT/checkpoints/last.pt when it exists.")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present).")
-@click.option("--amp", default="bf16", show_default=True,
-              type=click.Choice(["none", "bf16", "fp16"]), help="Mixed precision (CUDA only).")
+@click.option("--amp", default="auto", show_default=True,
+              type=click.Choice(["auto", "none", "bf16", "fp16"]),
+              help="Mixed precision: auto = bf16 on CUDA, none on CPU.")
 @click.option("--image-weights", type=click.Path(exists=True, dir_okay=False),
               help="A torchvision resnet18 state dict for the image encoder.")
 @click.option("--seed", default=0, show_default=True, type=int)

@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+AMP_MODES = ("auto", "none", "bf16", "fp16")
+
 
 def _tupled(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
@@ -120,7 +122,9 @@ class TrainConfig(_DictMixin):
         milestone epoch (MultiStepLR stepped once per epoch).
     batch_size: per-process batch the loaders are asked for (informational for the trainer).
     weight_decay, grad_clip: Adam weight decay; optional max gradient norm.
-    amp: "none", "bf16" or "fp16" autocast; only honoured on CUDA.
+    amp: mixed precision: "auto" (bf16 autocast on CUDA, none elsewhere), "none", or
+        "bf16" / "fp16" autocast on any device (fp16 with loss scaling; on CPUs without
+        native half-precision units both run slower than float32).
     beta: weight of the pred -> pseudo-GT term of the weighted Chamfer (eq. 7); the
         pseudo-GT -> pred term gets 1 - beta. 0.25 follows the reference's 0.75 / 0.25
         split with the large weight on covering the (incomplete) pseudo-GT.
@@ -146,7 +150,7 @@ class TrainConfig(_DictMixin):
     gamma: float = 0.1
     weight_decay: float = 0.0
     grad_clip: float | None = None
-    amp: str = "none"
+    amp: str = "auto"
     beta: float = 0.25
     dcd_alpha: float = 40.0
     dcd_squared: bool = False
@@ -164,8 +168,8 @@ class TrainConfig(_DictMixin):
     def __post_init__(self) -> None:
         if self.mode not in ("supervised", "weak"):
             raise ValueError(f"mode must be 'supervised' or 'weak', got {self.mode!r}")
-        if self.amp not in ("none", "bf16", "fp16"):
-            raise ValueError(f"amp must be 'none', 'bf16' or 'fp16', got {self.amp!r}")
+        if self.amp not in AMP_MODES:
+            raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
 

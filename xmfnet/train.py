@@ -77,6 +77,13 @@ def _slice_batch(batch: Batch, sl: slice) -> Batch:
     return {k: (v[sl] if isinstance(v, (torch.Tensor, list, tuple)) else v) for k, v in batch.items()}
 
 
+def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision)."""
+    if amp == "auto":
+        return torch.bfloat16 if device.type == "cuda" else None
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
+
+
 class Trainer:
     """Owns model, optimizer, LR schedule, AMP scaler, augmentation RNG and counters.
 
@@ -129,9 +136,8 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=list(train_config.milestones), gamma=train_config.gamma
         )
-        on_cuda = self.device.type == "cuda"
-        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(train_config.amp) if on_cuda else None
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.amp_dtype = amp_dtype(train_config.amp, self.device)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype == torch.float16)
         self.generator = torch.Generator().manual_seed(train_config.seed + 1_000_003 * (self.ctx.rank + 1))
         self.epoch = 0
         self.step = 0

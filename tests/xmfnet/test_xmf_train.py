@@ -181,21 +181,36 @@ def test_unimodal_training_step_without_images():
     assert math.isfinite(tr.train_step(batch)["loss"])
 
 
-@pytest.mark.parametrize("mode", ["supervised", "weak"])
-def test_mixed_precision_path_under_bf16_autocast(mode):
-    # amp="bf16" selects this dtype on CUDA; CPU autocast runs the same code path here.
+def test_amp_auto_is_off_on_cpu():
+    assert Trainer(SMALL, TrainConfig(), progress=False).amp_dtype is None  # "auto"
+    assert not Trainer(SMALL, TrainConfig(amp="bf16"), progress=False).scaler.is_enabled()
+    with pytest.raises(ValueError, match="amp must be one of"):
+        TrainConfig(amp="fp8")
+
+
+@pytest.mark.parametrize("mode,amp", [("supervised", "bf16"), ("weak", "bf16"),
+                                      ("supervised", "fp16")])
+def test_mixed_precision_training(mode, amp, tmp_path):
+    # The autocast path CUDA runs (here under CPU autocast), with loss scaling for fp16.
     batch = make_batch(4, seed=3)
     kw = dict(resample=simple_resample, mixup=simple_mixup) if mode == "weak" else {}
-    cfg = weak_config(epochs=1) if mode == "weak" else TrainConfig(epochs=1)
-    tr = Trainer(SMALL_NO_KEEP if mode == "weak" else SMALL, cfg, progress=False, **kw)
-    tr.amp_dtype = torch.bfloat16
+    cfg = weak_config(epochs=1, amp=amp) if mode == "weak" else TrainConfig(epochs=1, amp=amp)
+    tr = Trainer(SMALL_NO_KEEP if mode == "weak" else SMALL, cfg, tmp_path, progress=False, **kw)
+    half = torch.bfloat16 if amp == "bf16" else torch.float16
+    assert tr.amp_dtype == half and tr.scaler.is_enabled() == (amp == "fp16")
     dtypes = []
     linear = next(m for m in tr.model.modules() if isinstance(m, torch.nn.Linear))
     linear.register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
     assert tr._predict(batch["partial"], batch["image"]).dtype == torch.float32
-    assert dtypes == [torch.bfloat16]  # autocast was on inside the model
+    assert dtypes == [half]  # autocast was on inside the model
     logs = [tr.train_step(batch) for _ in range(24)]
     assert all(math.isfinite(r["loss"]) for r in logs)
+    assert all(torch.isfinite(p).all() for p in tr.model.parameters())
     key = "cd_l1" if mode == "supervised" else "wcd"
     values = [r[key] for r in logs if key in r]
     assert np.mean(values[-3:]) < 0.8 * np.mean(values[:3])
+    if amp == "fp16":  # the scaler's state goes into the checkpoint and comes back
+        tr.scaler.update(new_scale=1234.0)  # not the initial 65536
+        tr.save_checkpoint(tmp_path / "amp.pt")
+        back = Trainer.from_checkpoint(tmp_path / "amp.pt", tmp_path / "b", progress=False)
+        assert back.scaler.is_enabled() and back.scaler.get_scale() == 1234.0
