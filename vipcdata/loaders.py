@@ -516,15 +516,20 @@ def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int
 
 
 def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bool = True,
-                seed: int = 0, drop_last: bool = True, device=None, **kwargs) -> PairLoader:
+                seed: int = 0, drop_last: bool = True, device=None, shared_slots: bool = True,
+                **kwargs) -> PairLoader:
     """A loader of contract batches for a :class:`ShardStream` (batching is the stream's own)
     or an :class:`HDF5Pairs` (a DistributedSampler under torch.distributed, else a seeded
     shuffle).
 
     Workers send uint8 images and packed silhouettes unless the stream runs batch transforms;
     :class:`PairLoader` converts them (on ``device`` when given, e.g. ``"cuda"``). Workers are
-    persistent by default. ``batch_size``, ``shuffle``, ``seed``, ``drop_last`` apply to
-    HDF5Pairs only; ``kwargs`` go to DataLoader (e.g. ``pin_memory``, ``prefetch_factor``).
+    persistent by default. With ``shared_slots`` (and persistent workers), a stream's workers
+    write their batches into shared memory slots made here (:func:`transport_arena`:
+    (prefetch_factor + 2) x num_workers batches, ~6.6 MB each at batch 32 with 224 px images);
+    False: torch's per-tensor shared memory (slower, allocated as batches go). ``batch_size``,
+    ``shuffle``, ``seed``, ``drop_last`` apply to HDF5Pairs only; ``kwargs`` go to DataLoader
+    (e.g. ``pin_memory``, ``prefetch_factor``).
     """
     kwargs.setdefault("persistent_workers", num_workers > 0)  # no fork and warm-up per epoch
     if isinstance(dataset, ShardStream):
@@ -532,7 +537,7 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
             stream = dataset
         else:
             stream = dataset.with_config(image_dtype="uint8")
-            if kwargs["persistent_workers"]:  # see vipcdata.transport on why only then
+            if shared_slots and kwargs["persistent_workers"]:  # vipcdata.transport: why
                 stream.arena = transport_arena(stream.config, num_workers,
                                                kwargs.get("prefetch_factor") or 2)
         return PairLoader(DataLoader(stream, batch_size=None, num_workers=num_workers,

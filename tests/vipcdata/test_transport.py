@@ -109,3 +109,4 @@ def test_non_persistent_workers_get_no_arena(ours_shards):  # noqa: F811
     loader = make_loader(stream, num_workers=1, persistent_workers=False)
     assert loader.loader.dataset.arena is None
     assert len(list(loader)) == len(list(stream))
+    assert make_loader(stream, num_workers=1, shared_slots=False).loader.dataset.arena is None
