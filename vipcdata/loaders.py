@@ -293,6 +293,7 @@ class ShardStream(IterableDataset):
         """A copy with some :class:`StreamConfig` fields changed (same shards, rank, epoch)."""
         other = copy.copy(self)
         other.config = dataclasses.replace(self.config, **changes)
+        other.arena = None  # slots serve one DataLoader's workers
         return other
 
     @property
