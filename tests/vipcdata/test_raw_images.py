@@ -133,7 +133,8 @@ def test_raw_option_checks_and_cli(ours_tree, tmp_path):  # noqa: F811
                                     "--format", "both", "--image-format", "raw"])
     assert res.exit_code != 0 and "WebDataset shards only" in res.output
     res = CliRunner().invoke(vipc, ["inspect", str(out), "--samples", "0"])
-    assert res.exit_code == 0 and "raw" in res.output, res.output
+    assert res.exit_code == 0 and "(4, 64, 64) x 4 (uint8 RGBA planes)" in res.output, res.output
+    assert "(64, 8) x 4 (uint8 packed bits)" in res.output
 
 
 def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
