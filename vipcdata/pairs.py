@@ -296,53 +296,68 @@ def _affine(points: np.ndarray, m: np.ndarray) -> np.ndarray:
 def farthest_point_indices(points: torch.Tensor, count: int,
                            start: torch.Tensor | None = None,
                            valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Batched farthest point sampling.
+    """Batched farthest point sampling, computed on the CPU in float32 (data loading and
+    augmentation sizes; the model's own FPS is :func:`xmfnet.ops.sample_farthest_points`).
 
     Args:
-        points: (B, M, 3) float, M >= count.
+        points: (B, M, 3) float on any device, M >= count.
         start: (B,) int64 first index per cloud (default 0; must be a valid point).
         valid: (B, M) bool, points that may be chosen (default all). Once every valid point is
             taken, chosen points repeat.
     Returns:
-        (B, count) int64 indices.
+        (B, count) int64 indices, on ``points.device``.
     """
     B, M, _ = points.shape
     if count > M:
         raise ValueError(f"cannot pick {count} of {M} points")
-    rows = torch.arange(B)
-    idx = torch.zeros(B, dtype=torch.long) if start is None else start % M
-    out = torch.empty(B, count, dtype=torch.long)
-    # One contiguous (B, M) plane per axis: elementwise ops on them beat (B, M, 3) reductions.
-    x, y, z = (points[..., k].contiguous() for k in range(3))
-    dist = torch.full((B, M), float("inf"), dtype=points.dtype)
+    pts = points.detach().to("cpu", torch.float32).numpy()
+    rows = np.arange(B)
+    idx = np.zeros(B, np.int64) if start is None else start.cpu().numpy().astype(np.int64) % M
+    out = np.empty((B, count), np.int64)
+    # One contiguous (B, M) plane per axis, numpy ufuncs into preallocated buffers: ~1.6x the
+    # same loop in torch (per-op overhead dominates at these sizes), ~4x (B, M, 3) reductions.
+    x, y, z = (np.ascontiguousarray(pts[..., k]) for k in range(3))
+    dist = np.full((B, M), np.inf, np.float32)
     if valid is not None:
-        dist.masked_fill_(~valid, -1.0)
-    d, tmp = torch.empty_like(dist), torch.empty_like(dist)
+        dist[~valid.cpu().numpy()] = -1.0  # never the farthest
+    d, tmp = np.empty_like(dist), np.empty_like(dist)
     for k in range(count):
         out[:, k] = idx
-        torch.sub(x, x[rows, idx][:, None], out=d)
-        d.mul_(d)
+        np.subtract(x, x[rows, idx][:, None], out=d)
+        np.multiply(d, d, out=d)
         for axis in (y, z):
-            torch.sub(axis, axis[rows, idx][:, None], out=tmp)
-            d.addcmul_(tmp, tmp)
-        torch.minimum(dist, d, out=dist)  # invalid points stay at -1: never the farthest
+            np.subtract(axis, axis[rows, idx][:, None], out=tmp)
+            np.multiply(tmp, tmp, out=tmp)
+            np.add(d, tmp, out=d)
+        np.minimum(dist, d, out=dist)
         idx = dist.argmax(1)
-    return out
+        if valid is not None and k % 32 == 31 and k + 1 < count and dist.max() <= 0:
+            out[:, k + 1:] = idx[:, None]  # every valid point is at distance 0: idx repeats
+            break
+    return torch.from_numpy(out).to(points.device)
 
 
 def _stack_points(clouds: list[np.ndarray], count: int, fps: bool, starts,
                   out: np.ndarray) -> None:
     """Fill ``out`` (B, M, 3) with the clouds stacked, or with ``fps`` reduced to ``count``
-    points each by FPS (clouds of any sizes >= count, padded with copies of their point 0)."""
+    points each by FPS (clouds of any sizes >= count; one of exactly ``count`` points is all
+    of them, kept in its order: FPS would only reorder it)."""
     if not fps:
         np.stack(clouds, out=out)
         return
-    m = max(len(c) for c in clouds)
-    padded = np.stack([np.concatenate([c, np.repeat(c[:1], m - len(c), axis=0)]) for c in clouds])
-    pts = torch.from_numpy(padded)
-    starts = torch.tensor([s % len(c) for s, c in zip(starts, clouds)], dtype=torch.long)
-    idx = farthest_point_indices(pts, count, starts)
-    out[...] = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3)).numpy()
+    big = [b for b, c in enumerate(clouds) if len(c) > count]
+    for b, c in enumerate(clouds):
+        if len(c) == count:
+            out[b] = c
+    if not big:
+        return
+    # Padding with copies of point 0 changes no choice: a copy never beats the original.
+    m = max(len(clouds[b]) for b in big)
+    pts = torch.from_numpy(np.stack([np.concatenate([clouds[b], np.repeat(
+        clouds[b][:1], m - len(clouds[b]), axis=0)]) for b in big]))
+    first = torch.tensor([starts[b] % len(clouds[b]) for b in big], dtype=torch.long)
+    idx = farthest_point_indices(pts, count, first)
+    out[big] = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3)).numpy()
 
 
 def _empty(shape, dtype: torch.dtype, shared: bool) -> torch.Tensor:

@@ -401,3 +401,57 @@ def test_uint8_transport_converts_to_the_same_batch(ours_shards):
         assert set(got) == set(direct)
         for key, value in direct.items():
             assert torch.equal(got[key], value) if torch.is_tensor(value) else got[key] == value
+
+
+def naive_fps(points: np.ndarray, count: int, start: int, valid=None) -> np.ndarray:
+    """Farthest point sampling of one cloud, one point at a time (the reference for the batched
+    one); invalid points are never taken, once the valid ones are all taken they repeat."""
+    nearest = np.where(valid, np.inf, -1.0) if valid is not None else np.full(len(points), np.inf)
+    chosen = [start]
+    for _ in range(count - 1):
+        last = points[chosen[-1]].astype(np.float64)
+        d = ((points.astype(np.float64) - last) ** 2).sum(1)
+        nearest = np.where(nearest < 0, nearest, np.minimum(nearest, d))
+        chosen.append(int(nearest.argmax()))
+    return np.array(chosen)
+
+
+def test_farthest_point_indices_against_the_naive_reference():
+    from vipcdata.pairs import farthest_point_indices
+
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(3, 50, 3, generator=g)
+    start = torch.tensor([0, 17, 49])
+    valid = torch.rand(3, 50, generator=g) > 0.6
+    valid[torch.arange(3), start] = True
+    got = farthest_point_indices(pts, 30, start)
+    masked = farthest_point_indices(pts, 40, start, valid)  # more than the ~20 valid points
+    assert got.dtype == torch.int64 and got.shape == (3, 30)
+    for b in range(3):
+        p = pts[b].numpy()
+        assert np.array_equal(got[b].numpy(), naive_fps(p, 30, int(start[b])))
+        want = naive_fps(p, 40, int(start[b]), valid[b].numpy())
+        assert np.array_equal(masked[b].numpy(), want)
+        n = int(valid[b].sum())
+        assert set(want[:n]) == set(np.flatnonzero(valid[b].numpy()))  # all valid ones first
+    with pytest.raises(ValueError, match="cannot pick 51 of 50"):
+        farthest_point_indices(pts, 51)
+
+
+def test_fps_collation_against_a_naive_reference():
+    from vipcdata.pairs import normalise
+
+    rng = np.random.default_rng(5)
+    base = {"image": np.zeros((3, 2, 2), np.uint8), "silhouette": np.zeros((2, 2), np.uint8),
+            "K": np.eye(3), "R_world": np.eye(3), "t_world": np.zeros(3), "rotation": np.eye(3),
+            "move": np.eye(3), "gt_index": None, "category": "x", "model": "m",
+            "view_partial": 0, "view_image": 0, "where": "test"}
+    sizes = [40, 16, 33, 16]  # clouds of exactly N = 16 points are kept whole, in order
+    pairs = [dict(base, partial=rng.random((n, 3), dtype=np.float32),
+                  gt=rng.random((20, 3), dtype=np.float32), fps_start=int(rng.integers(1000)))
+             for n in sizes]
+    out = collate_pairs(pairs, PairConfig(points=16, sampling="fps"))
+    normed = normalise(pairs)[0]
+    for b, (q, cloud) in enumerate(zip(pairs, normed)):
+        want = cloud if len(cloud) == 16 else cloud[naive_fps(cloud, 16, q["fps_start"] % len(cloud))]
+        assert np.array_equal(out["partial"][b].numpy(), want), b
