@@ -81,7 +81,8 @@ class PairConfig:
     def reference(cls, **overrides) -> "PairConfig":
         """The reference loader's pairing and preprocessing: partial from the listed view, image
         and GT from a random view, partial repeated up to 3,500 points, alpha dropped, no mean/std
-        normalisation. (Its bilinear resize of 137 px images is PIL's; ours is cv2's.)"""
+        normalisation. (137 px images are resized with the reference's filter, Pillow's
+        bilinear: see :func:`vipcdata.tree.resize_image`.)"""
         kw = dict(policy="random", points=REFERENCE_POINTS, sampling="repeat", background="drop")
         kw.update(overrides)
         return cls(**kw)

@@ -99,12 +99,25 @@ class TreeObject:
 
 
 def resize_image(img: np.ndarray, size: int) -> np.ndarray:
-    """Resize a square uint8 (S, S[, C]) image to (size, size); RGBA on premultiplied colour."""
+    """Resize a square uint8 (S, S[, C]) image to (size, size); colour on premultiplied alpha
+    (channel order free, alpha last), so the colour of transparent pixels cannot bleed into
+    edges (and is 0 afterwards).
+
+    Colour images are enlarged with Pillow's bilinear filter, which is what the reference
+    loader's ``transforms.Resize(224)`` applies to the release's 137 px PIL images: the same
+    pixels, so ``PairConfig.reference()`` sees what it sees (Pillow premultiplies RGBA too).
+    Reductions and masks (2-D) use cv2 (area / bilinear), ~5x faster than Pillow.
+    """
     if img.shape[0] == size:
         return img
+    colour = img.ndim == 3 and img.shape[2] in (3, 4)
+    if colour and size > img.shape[0]:
+        from PIL import Image
+
+        out = Image.fromarray(np.ascontiguousarray(img)).resize((size, size), Image.BILINEAR)
+        return np.array(out, dtype=np.uint8)  # RGBA / RGB inferred from the channel count
     interp = cv2.INTER_LINEAR if size > img.shape[0] else cv2.INTER_AREA
-    if img.ndim == 3 and img.shape[2] == 4:
-        # Premultiply so that the colour of transparent pixels cannot bleed into edges.
+    if colour and img.shape[2] == 4:
         premult = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)
         return cv2.cvtColor(cv2.resize(premult, (size, size), interpolation=interp),
                             cv2.COLOR_mRGBA2RGBA)

@@ -455,3 +455,20 @@ def test_fps_collation_against_a_naive_reference():
     for b, (q, cloud) in enumerate(zip(pairs, normed)):
         want = cloud if len(cloud) == 16 else cloud[naive_fps(cloud, 16, q["fps_start"] % len(cloud))]
         assert np.array_equal(out["partial"][b].numpy(), want), b
+
+
+def test_reference_preset_matches_the_reader_on_the_release(release_tree, release_shards):
+    # 137 px images resized at shard time, as the reference resizes them at load time (Pillow's
+    # bilinear filter): the same image pixels; clouds to float rounding.
+    cfg = PairConfig.reference(points=300)
+    b = next(iter(ShardStream(release_shards / "train.json",
+                              StreamConfig(batch_size=12, pairs=cfg, mode="once", shuffle=False))))
+    items = layout.read_list(release_tree / "train_list2.txt")
+    ref = ReferenceTreeDataset(release_tree, items, points=300, image_size=224)
+    keys = {(k.model, v): k for k, v in items}
+    for j in range(12):
+        key = keys[(b["model"][j], int(b["view_partial"][j]))]
+        ref_pair = ref.pair(key, int(b["view_partial"][j]), int(b["view_image"][j]))
+        assert torch.equal(b["image"][j], ref_pair["image"]), j
+        assert torch.allclose(b["partial"][j], ref_pair["partial"], atol=2e-6)
+        assert torch.allclose(b["gt"][j], ref_pair["gt"], atol=2e-6)
