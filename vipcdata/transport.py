@@ -78,7 +78,8 @@ class SlotArena:
 
     def reset(self, worker: int) -> None:
         """Free all of ``worker``'s slots: call when the worker starts a pass (module doc)."""
-        self._busy.numpy()[worker] = 0
+        if 0 <= worker < self.workers:  # a worker beyond the arena has no slots
+            self._busy.numpy()[worker] = 0
 
     def write(self, worker: int, fields: dict[str, tuple[tuple, np.dtype]]):
         """Reserve a free slot of ``worker`` for ``fields`` ({name: (shape, dtype)}).

@@ -46,6 +46,7 @@ def test_slots_round_trip_alignment_and_exhaustion():
     assert arena.busy_slots(1) == 0
     assert arena.write(0, fields(b=3)) is None  # larger than a slot
     assert arena.write(5, fields()) is None  # no such worker
+    arena.reset(5)  # nothing to free, no error
 
 
 def assert_same(got, want):
