@@ -21,6 +21,7 @@ float32 in [0, 1], ``silhouette`` (B, 1, S, S) float32 in {0, 1}, ``K`` (B, 3, 3
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -94,19 +95,16 @@ def derive_seed(*parts) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
-def _draws(n: int, count: int, method: str) -> bool:
-    """Whether :func:`_resample_indices` needs random numbers for these sizes."""
-    return method != "repeat" and (n < count or (n > count and method == "random"))
-
-
-def _resample_indices(n: int, count: int, method: str, rng: np.random.Generator) -> np.ndarray:
+def _resample_indices(n: int, count: int, method: str, rng) -> np.ndarray:
+    """Indices bringing n points to ``count``; ``rng()`` gives the Generator, called only when
+    random numbers are drawn."""
     if method == "repeat":  # the reference: each point repeated in place, then the first N
         return np.repeat(np.arange(n), count // n + 1)[:count] if n < count else np.arange(count)
     if n == count or (n > count and method == "fps"):
         return np.arange(n)
     if n > count:
-        return rng.permutation(n)[:count]
-    return np.concatenate([np.arange(n), rng.integers(0, n, count - n)])
+        return rng().permutation(n)[:count]
+    return np.concatenate([np.arange(n), rng().integers(0, n, count - n)])
 
 
 class PreparedObject:
@@ -222,8 +220,8 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
         dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
         gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
         after normalising, or None), move (3, 3) float64 view p -> view i, image (3|4, S, S)
-        uint8 RGB(A) planes (straight alpha), silhouette (S, S) uint8 {0, 1} (None when silhouette_bits, its
-        (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation (3, 3) and t_world (3,)
+        uint8 RGB(A) planes (straight alpha), silhouette (S, S) uint8 {0, 1} (None when
+        silhouette_bits, its (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation (3, 3) and t_world (3,)
         float64, category, model, view_partial, view_image, fps_start.
     """
     cfg, s = obj.cfg, obj.sample
@@ -231,14 +229,13 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     part = s.partial_view(p)
     n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
     n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
-    resample_gt = bool(cfg.gt_points) and cfg.gt_points != len(gt)
-    # A Generator costs ~12 us to make: only when a draw is needed (fps_start is the seed's).
-    draws = _draws(len(part), n_pre, cfg.sampling) or (
-        resample_gt and _draws(len(gt), n_gt, cfg.sampling))
-    rng = np.random.default_rng(seed) if draws else None
+    # A Generator costs ~12 us to make: made on the first draw (fps_start is the seed's).
+    rng = functools.cache(lambda: np.random.default_rng(seed))
     if len(part) != n_pre:
         part = part[_resample_indices(len(part), n_pre, cfg.sampling, rng)]
-    gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng) if resample_gt else None
+    gt_index = None
+    if cfg.gt_points and cfg.gt_points != len(gt):
+        gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng)
     # Same view: no rotation at all, so aligned pairs keep the stored coordinates.
     move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
     image, sil, bits = obj.view(i)

@@ -65,16 +65,14 @@ class SlotArena:
                                    dtype=torch.uint8).share_memory_()
         self._busy = torch.zeros(workers, slots, dtype=torch.uint8).share_memory_()
 
-    def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k in (
-            "workers", "slots", "slot_bytes", "_memory", "_busy")}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-
     def _view(self, worker: int, slot: int) -> np.ndarray:
         start = (worker * self.slots + slot) * self.slot_bytes
         return self._memory.numpy()[start:start + self.slot_bytes]
+
+    @staticmethod
+    def _field(memory: np.ndarray, offset: int, shape, dtype: np.dtype) -> np.ndarray:
+        n = math.prod(shape) * dtype.itemsize
+        return memory[offset:offset + n].view(dtype).reshape(shape)
 
     def reset(self, worker: int) -> None:
         """Free all of ``worker``'s slots: call when the worker starts a pass (module doc)."""
@@ -99,10 +97,9 @@ class SlotArena:
         memory, offset, specs, arrays = self._view(worker, slot), 0, [], {}
         for name, (shape, dtype) in fields.items():
             dtype = np.dtype(dtype)
-            n = math.prod(shape) * dtype.itemsize
-            arrays[name] = memory[offset:offset + n].view(dtype).reshape(shape)
+            arrays[name] = self._field(memory, offset, shape, dtype)
             specs.append((name, offset, tuple(shape), dtype.str))
-            offset += _aligned(n)
+            offset += _aligned(arrays[name].nbytes)
         return SlotRef(worker, slot, tuple(specs)), arrays
 
     def release(self, ref: SlotRef) -> None:
@@ -111,12 +108,9 @@ class SlotArena:
 
     def arrays(self, ref: SlotRef) -> dict[str, np.ndarray]:
         """{name: array view} of a written slot (valid until :meth:`release`)."""
-        memory, out = self._view(ref.worker, ref.slot), {}
-        for name, offset, shape, dtype in ref.fields:
-            dtype = np.dtype(dtype)
-            n = math.prod(shape) * dtype.itemsize
-            out[name] = memory[offset:offset + n].view(dtype).reshape(shape)
-        return out
+        memory = self._view(ref.worker, ref.slot)
+        return {name: self._field(memory, offset, shape, np.dtype(dtype))
+                for name, offset, shape, dtype in ref.fields}
 
     def busy_slots(self, worker: int) -> int:
         """How many of ``worker``'s slots are reserved (for tests and diagnostics)."""
