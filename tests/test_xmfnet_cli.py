@@ -190,3 +190,91 @@ def test_image_weights_reach_the_image_encoder(shards, tmp_path):
     result = CliRunner().invoke(xmf, args[:-1] + ["--preset", "small", "--out",
                                                   str(tmp_path / "small"), "--no-progress"])
     assert result.exit_code == 2 and "resnet18.pth" in result.output
+
+
+def test_weakly_mode_trains_the_weak_network_of_the_chosen_size(shards, tmp_path):
+    from xmfnet.config import get_config
+
+    run = tmp_path / "weak"
+    _train(shards, run, "--mode", "weakly", "--max-steps", "1")
+    saved = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model_config"]
+    assert saved == get_config("small-weak").to_dict()
+    _train(shards, tmp_path / "uni", "--mode", "weakly", "--unimodal", "--max-steps", "1")
+    saved = torch.load(tmp_path / "uni" / "checkpoints" / "last.pt", weights_only=True)["model_config"]
+    assert saved == get_config("small-weak", unimodal=True).to_dict()
+
+
+def _reference_file(path, preset, seed=0, prefix=""):
+    """A checkpoint in the authors' format (their keys and shapes) of random weights."""
+    from xmfnet.checkpoints import to_reference
+    from xmfnet.config import get_config
+    from xmfnet.nn import XMFnet
+
+    torch.manual_seed(seed)
+    cfg = get_config(preset)
+    state = to_reference(XMFnet(cfg).state_dict(), cfg)
+    torch.save({"epoch": 7, "model_state_dict": {prefix + k: v for k, v in state.items()},
+                "optimizer_state_dict": {}, "loss": torch.tensor(0.5)}, path)
+    return state
+
+
+def test_reference_checkpoint_imports_exports_and_evaluates(shards, tmp_path):
+    ref = tmp_path / "ref.pth"
+    state = _reference_file(ref, "paper", prefix="module.")
+    ours = tmp_path / "ours.pt"
+    result = CliRunner().invoke(xmf, ["import-checkpoint", str(ref), "--out", str(ours)])
+    assert result.exit_code == 0, result.output
+    assert "supervised network as preset paper, epoch 7" in result.output
+    # eval takes the authors' file directly or its import; both give the same table.
+    tables = []
+    for ckpt, name in ((ref, "direct"), (ours, "imported")):
+        result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(ckpt), "--shards", str(shards / "shards"),
+                                          "--workers", "0", "--out", str(tmp_path / name)])
+        assert result.exit_code == 0, result.output
+        tables.append(json.loads((tmp_path / name / "metrics.json").read_text()))
+    assert tables[0] == tables[1]
+    back = tmp_path / "back.pth"
+    result = CliRunner().invoke(xmf, ["export-checkpoint", str(ours), "--out", str(back)])
+    assert result.exit_code == 0, result.output
+    exported = torch.load(back, weights_only=True)
+    assert exported["epoch"] == 7 and list(exported["model_state_dict"]) == list(state)
+    assert all(torch.equal(exported["model_state_dict"][k], v) for k, v in state.items())
+
+
+def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
+    ref = tmp_path / "small.pth"  # the small preset has the authors' structure: it exports to their layout
+    state = _reference_file(ref, "small", seed=3)
+    view_dir = next((shards / "data" / "ShapeNetViPC-View" / "03001627").iterdir())
+    partial = np.load(shards / "data" / "ShapeNetViPC-Partial" / "03001627" / view_dir.name / "partials.npy")[0]
+    np.save(tmp_path / "p.npy", partial)
+    result = CliRunner().invoke(xmf, ["complete", "--checkpoint", str(ref), "--partial", str(tmp_path / "p.npy"),
+                                      "--image", str(view_dir / "rendering" / "00.png"),
+                                      "--out", str(tmp_path / "done.ply")])
+    assert result.exit_code == 0, result.output
+    assert np.asarray(trimesh.load(tmp_path / "done.ply").vertices).shape == (512, 3)
+    # Fine-tuning from it: with lr 0 one step leaves its weights in place.
+    run = tmp_path / "tuned"
+    result = _train(shards, run, "--init-from", str(ref), "--lr", "0", "--max-steps", "1")
+    assert "reference checkpoint" in result.output
+    from xmfnet.checkpoints import to_reference
+    from xmfnet.config import get_config
+
+    model = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model"]
+    tuned = to_reference(model, get_config("small"))
+    assert torch.equal(tuned["decoder.featmap.2.fc3.weight"], state["decoder.featmap.2.fc3.weight"])
+    assert torch.equal(tuned["pc_encoder.conv4.0.weight"], state["pc_encoder.conv4.0.weight"])
+    # Another network than the one trained, or a file that is no checkpoint: one clear error.
+    paper = tmp_path / "paper.pth"
+    _reference_file(paper, "paper")
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a checkpoint")
+    for bad, why in ((paper, "another network"), (junk, "not a readable torch checkpoint")):
+        result = CliRunner().invoke(xmf, ["train", "--shards", str(shards / "shards"), "--out",
+                                          str(tmp_path / f"x{bad.stem}"), "--preset", "small", "--workers", "0",
+                                          "--init-from", str(bad), "--no-progress"])
+        assert result.exit_code == 2 and bad.name in result.output and why in result.output, result.output
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(junk), "--shards", str(shards / "shards")])
+    assert result.exit_code == 2 and "junk.pth" in result.output
+    result = CliRunner().invoke(xmf, ["import-checkpoint", str(ref), "--variant", "weakly", "--out",
+                                      str(tmp_path / "w.pt")])
+    assert result.exit_code == 2 and "small.pth" in result.output and "weakly supervised network" in result.output

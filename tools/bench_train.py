@@ -2,6 +2,12 @@
 
 Usage:
     python tools/bench_train.py [--threads 2] [--repeats 5] [--devices cpu cuda] [--json out.json]
+        [--reference-dir XMFnet]
+
+With ``--reference-dir`` (a checkout of the authors' code, github diegovalsesia/XMFnet, and
+torchvision installed) the authors' supervised network runs beside ours in the same process
+and the same run (their CUDA-only FPS and index offsets replaced by naive PyTorch, see
+tools/reference_code.py), timed and measured the same way, with the ratio ours / theirs.
 
 Every figure is the median over ``--repeats`` timed runs after one warm-up run, and
 is printed beside the device it ran on. Peak memory of the Chamfer distance is
@@ -63,25 +69,38 @@ def timed(fn, device: torch.device, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_model(preset: str, batch: int, device: torch.device, repeats: int) -> float:
-    cfg = get_config(preset)
+def model_step(preset: str, batch: int, device: torch.device, reference_dir: str | None = None):
+    """One training step's forward+backward (L1 Chamfer to a random 2048-point GT) of our
+    network of ``preset``, or of the authors' supervised network when ``reference_dir``."""
     torch.manual_seed(0)
-    model = XMFnet(cfg).to(device).train()
-    partial = torch.rand(batch, cfg.num_points, 3, device=device) - 0.5
+    if reference_dir is None:
+        model = XMFnet(get_config(preset)).to(device).train()
+        forward = model
+    else:
+        sys.path.insert(0, str(ROOT / "tools"))
+        from reference_code import load_reference_network, reference_forward
+
+        model = load_reference_network(reference_dir, "supervised").to(device).train()
+
+        def forward(p, i):
+            return reference_forward(model, p, i)
+    partial = torch.rand(batch, 2048, 3, device=device) - 0.5
     image = torch.rand(batch, 3, 224, 224, device=device)
     gt = torch.rand(batch, 2048, 3, device=device) - 0.5
 
     def step():
         model.zero_grad(set_to_none=True)
-        chamfer_l1(model(partial, image), gt).backward()
+        chamfer_l1(forward(partial, image), gt).backward()
 
-    return timed(step, device, repeats)
+    return step
+
+
+def bench_model(preset: str, batch: int, device: torch.device, repeats: int, reference_dir: str | None = None) -> float:
+    return timed(model_step(preset, batch, device, reference_dir), device, repeats)
 
 
 def bench_chamfer(batch: int, n: int, device: torch.device, repeats: int) -> float:
-    x = torch.rand(batch, n, 3, device=device, requires_grad=True)
-    y = torch.rand(batch, n, 3, device=device)
-    return timed(lambda: chamfer_l1(x, y).backward(), device, repeats)
+    return timed(chamfer_step(batch, n, device), device, repeats)
 
 
 def bench_fps(batch: int, n: int, k: int, device: torch.device, repeats: int) -> float:
@@ -99,48 +118,73 @@ def bench_render(batch: int, n: int, device: torch.device, repeats: int) -> floa
 
 
 _MEMORY_CHILD = r"""
-import resource, sys, torch
-sys.path.insert(0, sys.argv[1])
-from xmfnet.losses import chamfer_l1
-device, batch, n, threads, naive = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6] == "1"
-torch.set_num_threads(threads)
-x = torch.rand(batch, n, 3, device=device, requires_grad=True)
-y = torch.rand(batch, n, 3, device=device)
-def run():
-    if naive:  # full (B, N, M) matrix kept for autograd, for comparison
-        d = torch.cdist(x, y) ** 2
-        (0.5 * (d.min(2).values.sqrt().mean() + d.min(1).values.sqrt().mean())).backward()
-    else:
-        chamfer_l1(x, y).backward()
-def status_kb(key):
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(key))
-if device == "cuda":
-    torch.cuda.synchronize(); base = torch.cuda.memory_allocated(); torch.cuda.reset_peak_memory_stats()
-    run(); torch.cuda.synchronize(); print((torch.cuda.max_memory_allocated() - base) / 2**20)
-else:
-    small = torch.rand(1, 8, 3, requires_grad=True); chamfer_l1(small, small.detach()).backward()  # load kernels
-    try:  # Linux: reset the RSS high-water mark to the current RSS, then read it back
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        base = status_kb("VmRSS:"); run(); print((status_kb("VmHWM:") - base) / 1024)
-    except OSError:  # fall back to the growth of ru_maxrss (a lower bound)
-        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        run(); print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)
+import sys, torch
+sys.path.insert(0, sys.argv[1] + "/tools")
+from bench_train import chamfer_step, model_step, peak_extra_mb
+device = torch.device(sys.argv[2])
+torch.set_num_threads(int(sys.argv[3]))
+chamfer_step(1, 8, device)()  # load the kernels before measuring
+print(peak_extra_mb(eval(sys.argv[4]), device))
 """
+
+
+def _child_peak_mb(step_expr: str, device: torch.device) -> float:
+    """peak_extra_mb of the step ``step_expr`` builds (bench_train names, ``device``), in a fresh
+    process so nothing measured before counts."""
+    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(ROOT), device.type,
+                          str(torch.get_num_threads()), step_expr], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def peak_extra_mb(fn, device: torch.device) -> float:
+    """Peak memory (MiB) fn() takes above what is held when it starts: the CUDA allocator's
+    peak, or on Linux the resident set's high-water mark after resetting it."""
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        fn()
+        torch.cuda.synchronize()
+        return (torch.cuda.max_memory_allocated() - base) / 2**20
+
+    def status_kb(key):
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith(key))
+
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    base = status_kb("VmRSS:")
+    fn()
+    return (status_kb("VmHWM:") - base) / 1024
+
+
+def model_peak_mb(batch: int, device: torch.device, reference_dir: str | None = None) -> float:
+    """Peak extra memory (MiB) of the paper network's first forward+backward (gradients
+    included), in a fresh process."""
+    return _child_peak_mb(f"model_step('paper', {batch}, device, {reference_dir!r})", device)
+
+
+def chamfer_step(batch: int, n: int, device: torch.device, naive: bool = False):
+    """One L1 Chamfer forward+backward; ``naive`` keeps the full (B, N, M) matrix for autograd."""
+    x = torch.rand(batch, n, 3, device=device, requires_grad=True)
+    y = torch.rand(batch, n, 3, device=device)
+
+    def step():
+        if naive:
+            d = torch.cdist(x, y) ** 2
+            (0.5 * (d.min(2).values.sqrt().mean() + d.min(1).values.sqrt().mean())).backward()
+        else:
+            chamfer_l1(x, y).backward()
+
+    return step
 
 
 def chamfer_peak_mb(batch: int, n: int, device: torch.device, naive: bool = False) -> float:
     """Peak extra memory (MiB) of one Chamfer forward+backward, in a fresh process."""
-    out = subprocess.run(
-        [sys.executable, "-c", _MEMORY_CHILD, str(ROOT), device.type, str(batch), str(n),
-         str(torch.get_num_threads()), "1" if naive else "0"],
-        capture_output=True, text=True, check=True,
-    )
-    return float(out.stdout.strip().splitlines()[-1])
+    return _child_peak_mb(f"chamfer_step({batch}, {n}, device, {naive})", device)
 
 
-def run(devices: list[torch.device], repeats: int) -> list[dict]:
+def run(devices: list[torch.device], repeats: int, reference_dir: str | None = None) -> list[dict]:
     rows = []
     for dev in devices:
         name = device_name(dev)
@@ -149,7 +193,15 @@ def run(devices: list[torch.device], repeats: int) -> list[dict]:
             rows.append({"benchmark": what, "value": value, "unit": unit, "device": name})
             print(f"{what:<52s} {value:10.3f} {unit:<4s} [{name}]", flush=True)
 
-        add("model fwd+bwd, paper preset, B=8", bench_model("paper", 8, dev, repeats), "s")
+        ours = bench_model("paper", 8, dev, repeats)
+        add("model fwd+bwd, paper preset, B=8", ours, "s")
+        if reference_dir:
+            theirs = bench_model("paper", 8, dev, repeats, reference_dir)
+            add("  authors' code (naive FPS), B=8", theirs, "s")
+            add("  ratio ours / authors'", ours / theirs, "x")
+        add("model fwd+bwd peak extra memory, paper preset, B=32", model_peak_mb(32, dev), "MiB")
+        if reference_dir:
+            add("  authors' code, B=32", model_peak_mb(32, dev, reference_dir), "MiB")
         add("model fwd+bwd, small preset, B=8", bench_model("small", 8, dev, repeats), "s")
         add("model fwd+bwd, small preset, B=32", bench_model("small", 32, dev, repeats), "s")
         if dev.type == "cuda":
@@ -168,11 +220,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
+    parser.add_argument("--reference-dir", default=None, help="a checkout of diegovalsesia/XMFnet to compare with")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     names = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
-    rows = run([torch.device(n) for n in names], args.repeats)
+    rows = run([torch.device(n) for n in names], args.repeats, args.reference_dir)
     if args.json:
         args.json.write_text(json.dumps({"torch": torch.__version__, "repeats": args.repeats, "rows": rows}, indent=2))
 

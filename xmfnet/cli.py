@@ -90,9 +90,18 @@ def main():
               help="Run folder: checkpoints/, metrics.jsonl, curves.png.")
 @click.option("--mode", default="supervised", show_default=True,
               type=click.Choice(["supervised", "weakly"]))
-@click.option("--preset", default="paper", show_default=True,
-              type=click.Choice(["paper", "small"]))
+@click.option("--preset", type=click.Choice(["paper", "small", "paper-weak", "small-weak"]),
+              help="The network: paper (the authors' supervised network) or small (the same "
+                   "structure scaled down for CPUs); with --mode weakly these mean their weakly "
+                   "supervised networks, paper-weak / small-weak. Default: paper.")
 @click.option("--unimodal", is_flag=True, help="The ablation without the image branch.")
+@click.option("--init", "init", default="default", show_default=True,
+              type=click.Choice(["default", "reference"]),
+              help="Weight initialisation: PyTorch's defaults, or the authors' script's "
+                   "(convolutions N(0, 0.02), BatchNorm N(1, 0.02)).")
+@click.option("--init-from", type=click.Path(exists=True, dir_okay=False),
+              help="Start from these weights: a checkpoint of ours or the authors' (detected); "
+                   "fresh optimizer and schedule. Ignored when resuming.")
 @click.option("--categories", help="Train on these categories only, e.g. airplane,chair.")
 @click.option("--epochs", default=200, show_default=True, type=int)
 @click.option("--batch-size", default=128, show_default=True, type=int,
@@ -118,9 +127,9 @@ def main():
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--save-every", default=10, show_default=True, type=int)
 @click.option("--no-progress", is_flag=True)
-def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, categories, epochs,
-          batch_size, lr, milestones, pairing, workers, steps_per_epoch, max_steps, resume,
-          device, amp, image_weights, seed, save_every, no_progress):
+def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init, init_from,
+          categories, epochs, batch_size, lr, milestones, pairing, workers, steps_per_epoch,
+          max_steps, resume, device, amp, image_weights, seed, save_every, no_progress):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -128,16 +137,20 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, cat
     """
     from vipcdata.loaders import make_loader
 
-    from .config import TrainConfig, get_config
+    from .checkpoints import CheckpointError
+    from .config import TrainConfig, get_config, weak_preset
     from .nn import load_resnet18_weights
     from .train import Trainer
 
+    preset = preset or "paper"
+    if mode == "weakly":
+        preset = weak_preset(preset)
     model_cfg = get_config(preset, unimodal=unimodal)
     try:
         train_cfg = TrainConfig(mode="weak" if mode == "weakly" else "supervised", epochs=epochs,
                                 batch_size=batch_size, lr=lr,
                                 milestones=_ints(milestones, "--milestones"), amp=amp, seed=seed,
-                                save_every=save_every)
+                                save_every=save_every, init=init)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     cats = _categories(categories)
@@ -161,8 +174,14 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, cat
     last = trainer.checkpoint_dir / "last.pt"
     if resume and last.exists():
         trainer.load_checkpoint(last)
-        click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}",
-                   err=True)
+        click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
+                   + (" (--init-from ignored)" if init_from else ""), err=True)
+    elif init_from:
+        try:
+            info = trainer.init_from(init_from)
+        except CheckpointError as e:
+            raise click.BadParameter(str(e), param_hint="--init-from") from None
+        click.echo(f"network {preset}: weights from {init_from} ({info['source']} checkpoint)", err=True)
     elif image_weights:
         try:
             load_resnet18_weights(trainer.model, image_weights)
@@ -210,10 +229,9 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     from vipcdata.loaders import make_loader
 
     from .evaluate import evaluate_model
-    from .inference import load_model
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    model = load_model(checkpoint, device)
+    model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
                      pairs=_pairs(model.config, pairing), categories=_categories(categories),
                      shuffle=False)
@@ -223,6 +241,62 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     paths = report.save(out)
     click.echo(report.to_markdown())
     click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+
+
+def _load_model(checkpoint: str, device):
+    """load_model with a bad file reported as one error naming it."""
+    from .checkpoints import CheckpointError
+    from .inference import load_model
+
+    try:
+        return load_model(checkpoint, device)
+    except CheckpointError as e:
+        raise click.BadParameter(str(e), param_hint="--checkpoint") from None
+
+
+@main.command("import-checkpoint")
+@click.argument("reference", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Our checkpoint file, for xmfnet eval / complete / train --init-from.")
+@click.option("--variant", default="auto", show_default=True,
+              type=click.Choice(["auto", "supervised", "weakly"]),
+              help="Which of the authors' networks the file holds (auto: from its keys).")
+def import_checkpoint(reference, out, variant):
+    """Convert a checkpoint of the authors' code (github diegovalsesia/XMFnet) into ours.
+
+    REFERENCE is their torch.save dict (with model_state_dict) or a bare state dict, with or
+    without a DataParallel 'module.' prefix. Every entry must map to exactly one of ours.
+    """
+    from .checkpoints import CheckpointError, import_reference, save_model_file
+
+    try:
+        config, state, info = import_reference(reference, variant)
+    except CheckpointError as e:
+        raise click.BadParameter(str(e), param_hint="REFERENCE") from None
+    save_model_file(out, config, state, epoch=info["epoch"],
+                    source={"reference": str(reference), "variant": info["variant"]})
+    from .config import PRESETS
+
+    preset = next(name for name, cfg in PRESETS.items() if cfg == config.replace(unimodal=False))
+    epoch = "" if info["epoch"] is None else f", epoch {info['epoch']}"
+    click.echo(f"wrote {out}: the authors' {info['variant']} network as preset {preset}{epoch}", err=True)
+
+
+@main.command("export-checkpoint")
+@click.argument("ours", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="A file the authors' code loads: torch.load(f)['model_state_dict'].")
+def export_checkpoint(ours, out):
+    """Write one of our checkpoints in the authors' format and key names (the paper and
+    paper-weak presets run in their code as is)."""
+    from .checkpoints import CheckpointError, export_reference, load_any
+
+    try:
+        config, state, info = load_any(ours)
+        export_reference(out, config, state, info.get("epoch"))
+    except CheckpointError as e:
+        raise click.BadParameter(str(e), param_hint="OURS") from None
+    click.echo(f"wrote {out} ({len(state)} tensors of ours as the authors' state dict)", err=True)
 
 
 def read_cloud(path: Path):
@@ -311,9 +385,9 @@ def complete(checkpoint, partial, image, camera, view, out, device):
 
     from vipcdata.cameras import reference_rotation
 
-    from .inference import complete as run_complete, load_model
+    from .inference import complete as run_complete
 
-    model = load_model(checkpoint, device or "cpu")
+    model = _load_model(checkpoint, device or "cpu")
     pts = read_cloud(partial).astype(np.float64)
     rotation = np.eye(3)
     if camera is not None:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 AMP_MODES = ("auto", "none", "bf16", "fp16")
+INIT_MODES = ("default", "reference")
 
 
 def _tupled(value: Any) -> Any:
@@ -36,21 +37,27 @@ class _DictMixin:
         return dataclasses.replace(self, **changes)
 
 
+FUSION_BLOCKS = ("self", "cross", "skip")
+SUPERVISED_FUSION = ("cross", "self", "cross", "self", "skip")
+WEAK_FUSION = ("self", "cross", "self", "cross", "self", "skip", "cross", "self")
+
+
 @dataclass(frozen=True)
 class XMFnetConfig(_DictMixin):
-    """Architecture of XMFnet. Defaults are the paper's values (the ``paper`` preset).
+    """Architecture of XMFnet. Defaults are the authors' supervised network (``paper``).
 
     Points:
         num_points: N, points fed to the encoder; larger partials are reduced to N by
-            farthest point sampling (FPS), smaller ones are rejected.
-        keep_points: points of FPS(partial) appended to the decoder output (paper: 1024).
-        Output size = decoder_branches * decoder_points + keep_points (paper: 2048).
-    Point encoder (EdgeConv + self-attention graph pooling, DGCNN-style dynamic graphs):
-        encoder_channels: output channels of the three EdgeConv stages; the last one is
-            the token width F used by fusion and decoder.
+            farthest point sampling (FPS, from index 0), smaller ones are rejected.
+        keep_points: points of FPS(partial) appended to the decoder output (supervised
+            1024, weakly supervised 0). Output size = decoder_branches * decoder_points
+            + keep_points (2048 for both paper networks).
+    Point encoder (DGCNN-style EdgeConvs on dynamic kNN graphs + edge pooling):
+        edge_channels: widths of the four EdgeConvs: two at N points, one after each pooling.
+        token_dim: F, width of the final per-point layer (and of every token).
         encoder_points: points kept by the two pooling stages (2048 -> 512 -> 128).
-        edge_k: neighbours of the EdgeConv at each of the three resolutions.
-        pool_k: neighbours of the graph used to score points in the two pooling stages.
+        edge_k: neighbours of every EdgeConv graph (self included).
+        pool_k: neighbours of the graph that scores points in each pooling stage.
     Image encoder (ResNet18 trunk through layer3, torchvision parameter names):
         image_size: side of the square image the encoder sees; other sizes are resized.
         image_widths: channels of (stem, layer1, layer2, layer3); resnet18 is (64, 64, 128, 256).
@@ -59,29 +66,39 @@ class XMFnetConfig(_DictMixin):
         image_blocks: BasicBlocks per layer (resnet18: 2, 2, 2).
         image_normalize: apply ImageNet mean/std inside the model (useful with
             pretrained torchvision weights; the reference trains from scratch without it).
-    Fusion:
-        num_heads: heads of every multi-head attention (F must be divisible by it).
-        unimodal: drop the image branch; cross-attentions become self-attentions.
-    Decoder (AXform-style branches):
-        decoder_branches: K branches; decoder_points: M points per branch;
-        decoder_dim: F', width of the per-branch token projection.
+    Fusion (each block LayerNorm(q + MultiheadAttention(q, kv, kv))):
+        fusion_blocks: the blocks in order: "self" (kv = the tokens), "cross" (kv = image
+            tokens), "skip" (kv = the output of block ``fusion_skip_from``).
+        fusion_skip_from: index of the block whose output the "skip" blocks attend.
+        num_heads: heads of every attention (F must be divisible by it).
+        unimodal: drop the image branch; "cross" blocks attend the tokens themselves.
+    Decoder (8 independent branches, each a mapping MLP and an attention point generator):
+        decoder_branches: K; decoder_points: M points per branch.
+        decoder_mlp: hidden widths of the per-token mapping MLP F -> ... -> decoder_dim.
+        decoder_dim: width of the mapped tokens Z (the point features).
+        decoder_attention: hidden widths of the 1x1 convs from Z to the M attention rows.
     """
 
     num_points: int = 2048
     keep_points: int = 1024
-    encoder_channels: tuple[int, int, int] = (64, 128, 256)
+    edge_channels: tuple[int, int, int, int] = (64, 64, 128, 256)
+    token_dim: int = 256
     encoder_points: tuple[int, int] = (512, 128)
-    edge_k: tuple[int, int, int] = (20, 16, 6)
+    edge_k: int = 20
     pool_k: tuple[int, int] = (16, 6)
     image_size: int = 224
     image_widths: tuple[int, int, int, int] = (64, 64, 128, 256)
     image_blocks: tuple[int, int, int] = (2, 2, 2)
     image_normalize: bool = False
+    fusion_blocks: tuple[str, ...] = SUPERVISED_FUSION
+    fusion_skip_from: int = 1
     num_heads: int = 4
     unimodal: bool = False
     decoder_branches: int = 8
     decoder_points: int = 128
-    decoder_dim: int = 128
+    decoder_mlp: tuple[int, ...] = (512, 512, 512)
+    decoder_dim: int = 64
+    decoder_attention: tuple[int, ...] = (64, 128)
 
     def __post_init__(self) -> None:
         p1, p2 = self.encoder_points
@@ -89,19 +106,19 @@ class XMFnetConfig(_DictMixin):
             raise ValueError(f"need num_points >= encoder_points[0] >= encoder_points[1]; got {self.num_points}, {self.encoder_points}")
         if not 0 <= self.keep_points <= self.num_points:
             raise ValueError(f"keep_points must be in [0, num_points], got {self.keep_points}")
-        for k, n, name in ((self.edge_k[0], self.num_points, "edge_k[0]"), (self.pool_k[0], self.num_points, "pool_k[0]"),
-                           (self.edge_k[1], p1, "edge_k[1]"), (self.pool_k[1], p1, "pool_k[1]"), (self.edge_k[2], p2, "edge_k[2]")):
+        for k, n, name in ((self.edge_k, p2, "edge_k"), (self.pool_k[0], self.num_points, "pool_k[0]"),
+                           (self.pool_k[1], p1, "pool_k[1]")):
             if not 1 <= k <= n:
                 raise ValueError(f"{name}={k} must be in [1, {n}] (points at that stage)")
         if self.token_dim % self.num_heads:
             raise ValueError(f"token width {self.token_dim} not divisible by num_heads={self.num_heads}")
         if self.image_size % 16:
             raise ValueError(f"image_size must be a multiple of 16 (ResNet stride), got {self.image_size}")
-
-    @property
-    def token_dim(self) -> int:
-        """F, the width of point and image tokens."""
-        return self.encoder_channels[-1]
+        unknown = set(self.fusion_blocks) - set(FUSION_BLOCKS)
+        if unknown or not self.fusion_blocks:
+            raise ValueError(f"fusion_blocks must be a non-empty sequence of {FUSION_BLOCKS}, got {self.fusion_blocks}")
+        if "skip" in self.fusion_blocks and not 0 <= self.fusion_skip_from < self.fusion_blocks.index("skip"):
+            raise ValueError(f"fusion_skip_from={self.fusion_skip_from} must name a block before the first 'skip'")
 
     @property
     def output_points(self) -> int:
@@ -137,6 +154,10 @@ class TrainConfig(_DictMixin):
     render_size: render (and compare silhouettes) at this square size instead of the
         silhouette's own; intrinsics are rescaled. None keeps the input resolution.
     resample_in_image_step: feed resampled partials in the L_I step too (else originals).
+    init: weight initialisation: "default" (PyTorch's per-layer defaults, torchvision's for
+        the ResNet) or "reference" (the authors' training script: every convolution weight
+        N(0, 0.02), BatchNorm weight N(1, 0.02) and bias 0; linear and attention layers keep
+        PyTorch's defaults). See docs/XMFNET.md for the measured comparison.
     seed: seeds model initialisation and the augmentation generator (offset by rank).
     log_every: steps between JSONL records; save_every: epochs between numbered
         checkpoints (``last.pt`` is written every epoch).
@@ -161,6 +182,7 @@ class TrainConfig(_DictMixin):
     edge_band: int = 2
     render_size: int | None = None
     resample_in_image_step: bool = True
+    init: str = "default"
     seed: int = 0
     log_every: int = 1
     save_every: int = 10
@@ -170,30 +192,52 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"mode must be 'supervised' or 'weak', got {self.mode!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
+        if self.init not in INIT_MODES:
+            raise ValueError(f"init must be one of {INIT_MODES}, got {self.init!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
 
 
+def _weak(config: XMFnetConfig, points: int) -> XMFnetConfig:
+    """The weakly supervised network of a supervised one: 8 fusion blocks, no copy of the
+    partial in the output, the decoder alone emitting ``points``."""
+    return config.replace(fusion_blocks=WEAK_FUSION, fusion_skip_from=2, keep_points=0,
+                          decoder_points=points // config.decoder_branches)
+
+
+_PAPER = XMFnetConfig()
+# The same structure scaled down to run in seconds on a CPU: 512 points in and out,
+# 64x64 images (16 tokens), narrower widths, 4 branches.
+_SMALL = XMFnetConfig(
+    num_points=512,
+    keep_points=256,
+    edge_channels=(32, 32, 64, 64),
+    token_dim=64,
+    encoder_points=(128, 32),
+    edge_k=16,
+    pool_k=(12, 6),
+    image_size=64,
+    image_widths=(16, 16, 32, 64),
+    decoder_branches=4,
+    decoder_points=64,
+    decoder_mlp=(128, 128, 128),
+    decoder_dim=32,
+    decoder_attention=(32, 64),
+)
+
 PRESETS: dict[str, XMFnetConfig] = {
-    # The paper's network (section 3 / 4.1).
-    "paper": XMFnetConfig(),
-    # Same topology, scaled down to run in seconds on a CPU: 512 points in and out,
-    # 64x64 images (16 tokens), narrower widths.
-    "small": XMFnetConfig(
-        num_points=512,
-        keep_points=256,
-        encoder_channels=(32, 64, 64),
-        encoder_points=(128, 32),
-        edge_k=(16, 12, 6),
-        pool_k=(12, 6),
-        image_size=64,
-        image_widths=(16, 16, 32, 64),
-        num_heads=4,
-        decoder_branches=4,
-        decoder_points=64,
-        decoder_dim=64,
-    ),
+    # The authors' networks, parameter for parameter (10,039,130 and 10,962,266).
+    "paper": _PAPER,
+    "paper-weak": _weak(_PAPER, 2048),
+    "small": _SMALL,
+    "small-weak": _weak(_SMALL, 512),
 }
+
+
+def weak_preset(preset: str) -> str:
+    """The weakly supervised preset of the same size: "paper" -> "paper-weak"; a weak
+    preset maps to itself."""
+    return preset if preset.endswith("-weak") else f"{preset}-weak"
 
 
 def get_config(preset: str = "paper", **overrides: Any) -> XMFnetConfig:

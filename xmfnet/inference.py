@@ -7,19 +7,22 @@ import os
 import numpy as np
 import torch
 
-from .config import XMFnetConfig
+from .checkpoints import load_any
 from .nn import XMFnet
 
 
 def load_model(checkpoint: str | os.PathLike, device: str | torch.device = "cpu") -> XMFnet:
-    """Model (eval mode) from a training checkpoint or a ``{"model", "model_config"}`` file.
+    """Model (eval mode) from any checkpoint: a training checkpoint or ``{"model",
+    "model_config"}`` file of ours, or the authors' (supervised or weakly supervised,
+    detected from its keys and converted by :mod:`xmfnet.checkpoints`).
 
-    Read with ``torch.load(weights_only=True)``; the architecture comes from the stored
-    config, so no preset needs to be given.
+    Read with ``torch.load(weights_only=True)``; the architecture comes from the file, so no
+    preset needs to be given. Raises ``xmfnet.checkpoints.CheckpointError`` for a file that
+    is neither.
     """
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    model = XMFnet(XMFnetConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
+    config, state, _ = load_any(checkpoint)
+    model = XMFnet(config)
+    model.load_state_dict(state, strict=True)
     return model.to(device).eval()
 
 

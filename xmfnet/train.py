@@ -47,7 +47,7 @@ from tqdm import tqdm
 from .config import TrainConfig, XMFnetConfig
 from .distributed import DistContext, all_reduce_mean, barrier, init_distributed
 from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, weighted_chamfer
-from .nn import XMFnet
+from .nn import XMFnet, reference_init_
 from .plot import plot_training_curves
 from .render import render_silhouette, scale_intrinsics
 
@@ -127,7 +127,10 @@ class Trainer:
         # Same initial weights on every rank, without touching the global RNG.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(train_config.seed)
-            self.model = XMFnet(model_config).to(self.device)
+            self.model = XMFnet(model_config)
+            if train_config.init == "reference":
+                reference_init_(self.model)
+            self.model.to(self.device)
         self.net: torch.nn.Module = self.model
         if self.ctx.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -417,6 +420,23 @@ class Trainer:
             kept = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= self.step]
             self.metrics_path.write_text("".join(ln + "\n" for ln in kept))
         barrier(self.ctx)
+
+    def init_from(self, path: str | os.PathLike) -> dict[str, Any]:
+        """Start from the weights of a checkpoint, ours or the authors' (detected), keeping
+        this trainer's fresh optimizer, schedule and counters (fine-tuning).
+
+        The checkpoint's network must be this trainer's (same config). Returns the
+        checkpoint's info (``xmfnet.checkpoints.load_any``).
+        """
+        from .checkpoints import CheckpointError, load_any
+
+        config, state, info = load_any(path)
+        if config != self.model_config:
+            diff = [f"{k}: {v} (checkpoint) vs {getattr(self.model_config, k)}"
+                    for k, v in config.to_dict().items() if getattr(self.model_config, k) != v]
+            raise CheckpointError(f"{path}: holds another network than the one being trained ({'; '.join(diff)})")
+        self.model.load_state_dict(state, strict=True)
+        return info
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, out_dir: str | os.PathLike | None = None, **kwargs: Any) -> Trainer:

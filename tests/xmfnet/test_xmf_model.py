@@ -95,8 +95,9 @@ def test_point_encoder_stage_sizes():
     enc = PointEncoder(cfg)
     x = torch.rand(3, cfg.num_points, 3)
     h1 = enc.conv1(x)
-    p1, idx1 = enc.pool1(h1)
-    assert h1.shape == (3, 512, 32) and p1.shape == (3, 128, 32) and idx1.shape == (3, 128)
+    h2 = enc.conv2(h1)
+    p1, idx1 = enc.pool1(h2)
+    assert h1.shape == h2.shape == (3, 512, 32) and p1.shape == (3, 128, 32) and idx1.shape == (3, 128)
     assert enc(x).shape == (3, 32, 64)
 
 
@@ -137,12 +138,15 @@ def test_load_torchvision_state_dict_file(tmp_path):
 
 
 def test_config_presets_round_trip_and_validation():
-    assert set(PRESETS) == {"paper", "small"}
+    assert set(PRESETS) == {"paper", "small", "paper-weak", "small-weak"}
     paper = get_config()
-    assert paper.num_points == 2048 and paper.encoder_channels == (64, 128, 256)
-    assert paper.edge_k == (20, 16, 6) and paper.pool_k == (16, 6) and paper.num_heads == 4
+    assert paper.num_points == 2048 and paper.edge_channels == (64, 64, 128, 256) and paper.token_dim == 256
+    assert paper.edge_k == 20 and paper.pool_k == (16, 6) and paper.num_heads == 4
     assert paper.decoder_branches * paper.decoder_points == 1024 and paper.keep_points == 1024
-    for cfg in (paper, get_config("small", unimodal=True), TrainConfig(mode="weak")):
+    weak = get_config("paper-weak")
+    assert weak.decoder_branches * weak.decoder_points == 2048 and weak.keep_points == 0
+    assert len(weak.fusion_blocks) == 8 and weak.fusion_blocks[weak.fusion_skip_from] == "self"
+    for cfg in (paper, weak, get_config("small-weak", unimodal=True), TrainConfig(mode="weak", init="reference")):
         d = cfg.to_dict()
         assert type(cfg).from_dict(d) == cfg
         assert type(cfg).from_dict({k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}) == cfg
@@ -154,6 +158,12 @@ def test_config_presets_round_trip_and_validation():
         TrainConfig(mode="semi")
     with pytest.raises(ValueError):
         XMFnetConfig.from_dict({"not_a_field": 1})
+    with pytest.raises(ValueError):
+        XMFnetConfig(fusion_blocks=("cross", "attend"))
+    with pytest.raises(ValueError):
+        XMFnetConfig(fusion_skip_from=4)  # must come before the skip block
+    with pytest.raises(ValueError):
+        TrainConfig(init="xavier")
     with pytest.raises(KeyError):
         get_config("huge")
 

@@ -11,8 +11,9 @@ from xmfnet import TrainConfig, Trainer, get_config, run_training
 from xmf_helpers import make_batch, simple_mixup, simple_resample
 
 SMALL = get_config("small")
-# All 512 output points come from the decoder, so the rendering term has something to move.
-SMALL_NO_KEEP = get_config("small", keep_points=0, decoder_points=128)
+# The weak network: all 512 output points come from the decoder, so the rendering term has
+# something to move.
+SMALL_WEAK = get_config("small-weak")
 
 
 def weak_config(**kw):
@@ -40,9 +41,9 @@ def test_lr_schedule_reaches_the_optimizer():
 def test_supervised_run_overfits_and_writes_outputs(tmp_path):
     batch = make_batch(4, seed=3)
     tr = Trainer(SMALL, TrainConfig(epochs=1), tmp_path, progress=False)
-    tr.fit([batch] * 40, val_data=[batch])
+    tr.fit([batch] * 80, val_data=[batch])
     steps = [r for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "step"]
-    assert [r["step"] for r in steps] == list(range(1, 41)) and {r["epoch"] for r in steps} == {1}
+    assert [r["step"] for r in steps] == list(range(1, 81)) and {r["epoch"] for r in steps} == {1}
     assert all(r["phase"] == "supervised" and r["samples_per_s"] > 0 and "lr" in r for r in steps)
     first, last = steps[0]["cd_l1"], np.mean([r["cd_l1"] for r in steps[-3:]])
     assert last < 0.5 * first
@@ -59,7 +60,7 @@ def test_supervised_run_overfits_and_writes_outputs(tmp_path):
 def test_weak_run_alternates_and_rendering_loss_falls():
     batch = make_batch(4, seed=0)
     batch["gt"] = torch.full_like(batch["gt"], float("nan"))  # weak mode must never read it
-    tr = Trainer(SMALL_NO_KEEP, weak_config(), resample=simple_resample, mixup=simple_mixup, progress=False)
+    tr = Trainer(SMALL_WEAK, weak_config(), resample=simple_resample, mixup=simple_mixup, progress=False)
     logs = [tr.train_step(batch) for _ in range(60)]
     assert all("wcd" in r for r in logs[0::2]) and all("dcd" in r and "render" in r for r in logs[1::2])
     assert all(math.isfinite(r["loss"]) for r in logs)
@@ -74,7 +75,7 @@ def test_rendering_term_contributes_gradients():
     batch = make_batch(4, seed=1)
     grads = []
     for lam in (0.0, 1.0):
-        tr = Trainer(SMALL_NO_KEEP, weak_config(render_lambda=lam), resample=simple_resample, mixup=simple_mixup,
+        tr = Trainer(SMALL_WEAK, weak_config(render_lambda=lam), resample=simple_resample, mixup=simple_mixup,
                      progress=False)
         tr.step = 1  # odd step: the L_I phase
         loss, logs = tr._image_loss(batch)
@@ -102,7 +103,7 @@ def test_render_size_rescales_camera_and_silhouette(monkeypatch):
     monkeypatch.setattr(train_module, "render_silhouette", spy_render)
     monkeypatch.setattr(train_module, "rendering_loss", spy_loss)
     batch = make_batch(4, seed=2, image_size=64)
-    tr = Trainer(SMALL_NO_KEEP, weak_config(render_size=32), resample=simple_resample, mixup=simple_mixup,
+    tr = Trainer(SMALL_WEAK, weak_config(render_size=32), resample=simple_resample, mixup=simple_mixup,
                  progress=False)
     tr.step = 1
     _, logs = tr._image_loss(batch)
@@ -195,11 +196,11 @@ def test_mixed_precision_training(mode, amp, tmp_path):
     batch = make_batch(4, seed=3)
     kw = dict(resample=simple_resample, mixup=simple_mixup) if mode == "weak" else {}
     cfg = weak_config(epochs=1, amp=amp) if mode == "weak" else TrainConfig(epochs=1, amp=amp)
-    tr = Trainer(SMALL_NO_KEEP if mode == "weak" else SMALL, cfg, tmp_path, progress=False, **kw)
+    tr = Trainer(SMALL_WEAK if mode == "weak" else SMALL, cfg, tmp_path, progress=False, **kw)
     half = torch.bfloat16 if amp == "bf16" else torch.float16
     assert tr.amp_dtype == half and tr.scaler.is_enabled() == (amp == "fp16")
     dtypes = []
-    linear = next(m for m in tr.model.modules() if isinstance(m, torch.nn.Linear))
+    linear = tr.model.point_encoder.head.conv
     linear.register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
     assert tr._predict(batch["partial"], batch["image"]).dtype == torch.float32
     assert dtypes == [half]  # autocast was on inside the model

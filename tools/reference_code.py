@@ -1,0 +1,146 @@
+"""Run the authors' XMFnet networks (a checkout of github diegovalsesia/XMFnet) on a CPU.
+
+Used by ``tools/check_reference_parity.py`` and ``tools/bench_train.py``; nothing of theirs is
+part of this project. Their forward passes need three things a CPU-only machine lacks, and
+this module supplies them without editing their checkout:
+
+* their ``get_graph_feature`` builds index offsets on ``torch.device('cuda')``: the sources are
+  copied to a temporary folder with that device replaced by the input tensor's;
+* the compiled ``fps`` and ``chamfer_distance`` extensions: naive PyTorch stand-ins (FPS
+  from index 0, the CUDA kernel's convention; brute-force nearest neighbours);
+* the weak network imports its PyTorch3D renderer module and plotting / summary libraries
+  (matplotlib, scipy.io, torchsummary), none used by ``forward``: stubs where not installed.
+
+torchvision must be installed (their image encoder is ``torchvision.models.resnet18``).
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+import types
+from pathlib import Path
+
+import torch
+
+# Their modules, relative to the checkout: (source, copied to) per variant.
+_SOURCES = {
+    "supervised": ["model.py", "config.py", "encoder_dgcnn/dgcnn.py", "encoder_image/resnet.py",
+                   "decoder/dec_net.py", "decoder/utils/utils.py"],
+    "weakly": ["weakly_supervised/model.py", "weakly_supervised/config.py", "encoder_dgcnn/dgcnn.py",
+               "encoder_image/resnet.py", "weakly_supervised/decoder/dec_net.py",
+               "weakly_supervised/decoder/utils/utils.py"],
+}
+_THEIR_MODULES = ("model", "config", "encoder_dgcnn", "encoder_image", "decoder", "renderer", "fps",
+                  "chamfer_distance")
+
+
+def naive_fps_indices(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
+    """(B, N, 3) -> (B, npoint) int32 farthest point sampling indices, start at index 0."""
+    B, N, _ = xyz.shape
+    idx = torch.zeros(B, npoint, dtype=torch.long)
+    dist = torch.full((B, N), float("inf"))
+    cur = torch.zeros(B, dtype=torch.long)
+    rows = torch.arange(B)
+    for i in range(npoint):
+        idx[:, i] = cur
+        d = ((xyz - xyz[rows, cur].unsqueeze(1)) ** 2).sum(-1)
+        dist = torch.minimum(dist, d)
+        cur = dist.argmax(1)
+    return idx.int()
+
+
+def _fps_module() -> types.ModuleType:
+    mod = types.ModuleType("fps")
+    mod.furthest_point_sample = lambda xyz, npoint: naive_fps_indices(xyz.detach(), npoint)
+    # (B, C, N) features, (B, npoint) indices -> (B, C, npoint)
+    mod.gather_operation = lambda feat, idx: feat.gather(2, idx.long().unsqueeze(1).expand(-1, feat.shape[1], -1))
+    return mod
+
+
+def _chamfer_module() -> types.ModuleType:
+    class ChamferDistance(torch.nn.Module):
+        """Squared nearest distances both ways, brute force: (B, N, 3), (B, M, 3) -> (B, N), (B, M)."""
+
+        def forward(self, a, b):
+            d = ((a.unsqueeze(2) - b.unsqueeze(1)) ** 2).sum(-1)
+            return d.min(2).values, d.min(1).values
+
+    mod = types.ModuleType("chamfer_distance")
+    mod.ChamferDistance = ChamferDistance
+    return mod
+
+
+def _renderer_module() -> types.ModuleType:
+    mod = types.ModuleType("renderer")
+
+    class Renderer:  # imported by their weak model.py, never used by forward
+        def __init__(self, *args, **kwargs):
+            raise RuntimeError("the reference renderer (PyTorch3D) is not available here")
+
+    mod.Renderer = Renderer
+    return mod
+
+
+_PLOTTING = ("torchsummary", "scipy", "scipy.io", "matplotlib", "matplotlib.pyplot", "matplotlib.cm",
+             "mpl_toolkits", "mpl_toolkits.mplot3d")
+
+
+def _placeholder_module(name: str) -> types.ModuleType:
+    """A module whose every attribute is a do-nothing callable (for imports never used)."""
+    mod = types.ModuleType(name)
+    mod.__path__ = []  # a package, so submodule imports resolve to the other stubs
+    mod.__getattr__ = lambda attr: (lambda *args, **kwargs: None)
+    return mod
+
+
+def _stub_missing_plotting() -> None:
+    import importlib.util
+
+    missing = {name.split(".")[0] for name in _PLOTTING
+               if name.split(".")[0] not in sys.modules and importlib.util.find_spec(name.split(".")[0]) is None}
+    for name in _PLOTTING:
+        if name.split(".")[0] in missing:
+            sys.modules[name] = _placeholder_module(name)
+
+
+def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.Module:
+    """A fresh instance of their ``Network`` ("supervised" or "weakly"), default init.
+
+    Raises FileNotFoundError when the checkout lacks a file, ImportError without torchvision.
+    """
+    root = Path(reference_dir)
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*(pretrained|weights).*", category=UserWarning)
+    try:
+        import torchvision  # noqa: F401
+    except ImportError as e:
+        raise ImportError("the reference image encoder needs torchvision (pip install torchvision)") from e
+    for name in list(sys.modules):
+        if name.split(".")[0] in _THEIR_MODULES:
+            del sys.modules[name]
+    tmp = Path(tempfile.mkdtemp(prefix=f"xmfnet-ref-{variant}-"))
+    for rel in _SOURCES[variant]:
+        src = root / rel
+        if not src.is_file():
+            raise FileNotFoundError(f"{src}: not found; is {root} a checkout of diegovalsesia/XMFnet?")
+        dst = tmp / rel.removeprefix("weakly_supervised/")
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(src.read_text().replace("torch.device('cuda')", "x.device"))
+    sys.modules.update(fps=_fps_module(), chamfer_distance=_chamfer_module(), renderer=_renderer_module())
+    _stub_missing_plotting()
+    sys.path.insert(0, str(tmp))
+    try:
+        import model as their_model
+
+        return their_model.Network()
+    finally:
+        sys.path.remove(str(tmp))
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def reference_forward(net: torch.nn.Module, partial: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Their forward on our layout: partial (B, N, 3), image (B, 3, H, W) -> (B, 2048, 3)."""
+    return net(partial.transpose(1, 2).contiguous(), image)
