@@ -156,12 +156,23 @@ def test_train_under_torchrun_two_processes(shards, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
            "--master_port=29533", "-m", "xmfnet.cli", "train", "--shards",
            str(shards / "shards"), "--out", str(run), "--preset", "small", "--epochs", "1",
-           "--batch-size", "2", "--workers", "0", "--max-steps", "2", "--no-progress"]
+           "--batch-size", "2", "--workers", "2", "--val-shards", str(shards / "shards"), "--no-progress"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert [r["step"] for r in _steps(run)] == [1, 2]
+    assert [r["step"] for r in _steps(run)] == [1, 2, 3]  # 12 pairs / (2 ranks x batch 2)
     assert proc.stderr.count("done: epoch") == 1
+    # Validation covers the whole split (each pair once, both ranks' shares): the same table
+    # a single process computes for the checkpoint.
+    val = next(json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()
+               if json.loads(x)["kind"] == "epoch")
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--shards",
+                                      str(shards / "shards"), "--workers", "0", "--out", str(tmp_path / "ev")])
+    assert result.exit_code == 0, result.output
+    single = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert val["val_pairs"] == single["overall"]["n"] == 6  # 2 test objects x 3 views
+    assert val["val_cd"] == pytest.approx(single["mean"]["cd"], rel=1e-6)
+    assert val["val_fscore"] == pytest.approx(single["mean"]["fscore"], rel=1e-6)
 
 
 def test_image_weights_reach_the_image_encoder(shards, tmp_path):
@@ -278,3 +289,71 @@ def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
     result = CliRunner().invoke(xmf, ["import-checkpoint", str(ref), "--variant", "weakly", "--out",
                                       str(tmp_path / "w.pt")])
     assert result.exit_code == 2 and "small.pth" in result.output and "weakly supervised network" in result.output
+
+
+@pytest.mark.parametrize("mode", ["supervised", "weakly"])
+def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode):
+    """k steps, stop, resume to the end == the same run uninterrupted: weights, optimizer
+    state and the logged losses, for the supervised and the alternating weak schedule."""
+    runs = {}
+    for name, stops in (("straight", ()), ("stopped", ("2", "4"))):
+        run = tmp_path / name
+        for stop in stops:  # 3 batches per epoch: stop within epoch 1, then within epoch 2
+            _train(shards, run, "--mode", mode, "--max-steps", stop)
+        _train(shards, run, "--mode", mode)
+        runs[name] = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    a, b = runs["straight"], runs["stopped"]
+    assert a["step"] == b["step"] > 4
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+    for pid, state in a["optimizer"]["state"].items():
+        assert all(torch.equal(v, b["optimizer"]["state"][pid][k]) for k, v in state.items())
+    loss = [(r["step"], r["loss"]) for r in _steps(tmp_path / "straight")]
+    assert loss == [(r["step"], r["loss"]) for r in _steps(tmp_path / "stopped")]
+
+
+def test_reference_pairing_feeds_fps_of_the_padded_partial(shards, tmp_path):
+    from vipcdata.pairs import REFERENCE_POINTS
+    from xmfnet.cli import _pairs
+    from xmfnet.config import get_config
+    from xmfnet.nn import XMFnet
+    from xmfnet.ops import sample_farthest_points
+
+    cfg = get_config("small")
+    pairs = _pairs(cfg, "reference")
+    assert pairs.points == REFERENCE_POINTS and pairs.sampling == "repeat"
+    assert _pairs(cfg, "random").points == cfg.num_points
+    # The network sees FPS(padded partial, num_points), as the authors' script feeds it.
+    model = XMFnet(cfg).eval()
+    padded = torch.rand(2, REFERENCE_POINTS, 3)
+    image = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(model(padded, image),
+                                   model(sample_farthest_points(padded, cfg.num_points)[0], image))
+    _train(shards, tmp_path / "ref", "--pairing", "reference", "--max-steps", "1")
+    result = CliRunner().invoke(xmf, ["train", "--shards", str(shards / "shards"), "--out", str(tmp_path / "x"),
+                                      "--steps-per-epoch", "5", "--workers", "0"])
+    assert result.exit_code == 2 and "--steps-per-epoch" in result.output
+
+
+def test_resume_refuses_changed_options_unless_allowed(shards, tmp_path):
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "2")
+    args = ["train", "--shards", str(shards / "shards"), "--out", str(run), "--preset", "small", "--epochs", "2",
+            "--workers", "0", "--no-progress", "--lr", "5e-4", "--batch-size", "2", "--milestones", "1"]
+    result = CliRunner().invoke(xmf, args)
+    assert result.exit_code == 2
+    for change in ("lr: 0.001 -> 0.0005", "batch_size: 4 -> 2", "milestones: (25, 125) -> (1,)"):
+        assert change in result.output, result.output
+    assert "--allow-changes" in result.output
+    result = CliRunner().invoke(xmf, [*args[:5], "--preset", "paper", *args[7:]])  # another network
+    assert result.exit_code == 2 and "another network" in result.output and "token_dim: 64 -> 256" in result.output
+    result = CliRunner().invoke(xmf, args + ["--allow-changes", "--max-steps", "3"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    override = [r for r in records if r["kind"] == "override"]
+    assert len(override) == 1 and override[0]["step"] == 2 and "lr: 0.001 -> 0.0005" in override[0]["changes"]
+    step3 = next(r for r in records if r["kind"] == "step" and r["step"] == 3)
+    assert step3["lr"] == pytest.approx(5e-4)  # epoch 1 (0-based 0) is before the new milestone
+    ckpt = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["train_config"]["lr"] == 5e-4 and ckpt["scheduler"]["base_lrs"] == [5e-4]

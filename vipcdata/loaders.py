@@ -19,8 +19,9 @@ Epoch modes (:class:`StreamConfig` ``mode``):
   range holds fewer pairs than its quota goes over its range again (new shuffle and image views):
   it REPEATS; pairs left over once every quota is met are DROPPED (at most about one batch per
   worker plus the rounding of the ranges). No rank waits for another: no DDP hang.
-* ``once``: every pair exactly once per epoch, the last batch of each worker may be short and ranks
-  may differ by a batch or so (evaluation, single process).
+* ``once``: every pair exactly once per epoch over all ranks and workers (also with fewer samples
+  than ranks x workers: the extra slots yield nothing), the last batch of each worker may be short
+  and ranks may differ by a batch or so (evaluation).
 * ``resampled``: shards drawn with replacement, endless (or ``epoch_batches`` per rank).
 
 Shuffling is seeded by (seed, epoch): call :meth:`ShardStream.set_epoch` before each epoch (it
@@ -147,13 +148,14 @@ def shards_from_manifest(path, shard_url: str | None = None,
     return out
 
 
-def slot_segments(shards: list[ShardInfo], order, slot: int, slots: int):
+def slot_segments(shards: list[ShardInfo], order, slot: int, slots: int, wrap: bool = True):
     """The samples of one slot: [(shard index, start, stop)] over the shards laid end to end in
     ``order``, slot k taking samples [k M / S, (k + 1) M / S). With fewer samples than slots,
-    slot k takes sample k mod M (exact mode needs data in every slot)."""
+    slot k takes sample k mod M when ``wrap`` (exact mode needs data in every slot), else sample
+    k for k < M and nothing for the other slots (every sample exactly once)."""
     counts = [shards[j].samples for j in order]
     total = sum(counts)
-    if total == 0:
+    if total == 0 or (not wrap and slot >= total):
         return []
     if total < slots:
         lo = slot % total
@@ -330,7 +332,7 @@ class ShardStream(IterableDataset):
             raise ShardError(f"rank {self.rank}: {empty} shard draws in a row gave no sample")
         order = (np.random.default_rng(derive_seed(cfg.seed, epoch, "shards"))
                  .permutation(len(self.shards)) if cfg.shuffle else np.arange(len(self.shards)))
-        for j, a, b in slot_segments(self.shards, order, slot, slots):
+        for j, a, b in slot_segments(self.shards, order, slot, slots, wrap=cfg.mode == "exact"):
             yield from self._read(self.shards[j], a, b)
 
     def _read(self, info: ShardInfo, start: int, stop: int | None):
@@ -487,6 +489,12 @@ class PairLoader:
 
     def __len__(self) -> int:
         return len(self.loader)
+
+    @property
+    def start_step(self) -> int:
+        """Batches of the epoch this loader skips by itself (a stream resumed with
+        ``set_epoch(epoch, step)``); 0 for map-style datasets, whose consumers skip."""
+        return self.dataset.start_step if isinstance(self.dataset, ShardStream) else 0
 
     def set_epoch(self, epoch: int, step: int = 0) -> None:
         """Set the epoch (and, for streams, the resume step) of the dataset and sampler."""

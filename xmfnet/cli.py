@@ -35,6 +35,9 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
     from vipcdata.loaders import ShardStream, StreamConfig
 
     manifest, urls = _manifest_or_urls(shards, split)
+    if manifest is not None and epoch_batches:
+        raise click.UsageError("--steps-per-epoch is for shard URLs without a manifest; with a "
+                               "manifest an epoch is one pass over its pairs")
     if urls is not None and mode != "resampled":
         mode = "resampled"
         if not epoch_batches:
@@ -51,10 +54,11 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
 def _pairs(model_config, pairing: str):
     from vipcdata.pairs import PairConfig
 
-    kw = dict(points=model_config.num_points, image_size=model_config.image_size)
     if pairing == "reference":
-        return PairConfig.reference(**kw)
-    return PairConfig(policy=pairing, **kw)
+        # The reference's 3,500-point padded partials; the model reduces them to num_points by
+        # FPS, as the authors' training script does before its network.
+        return PairConfig.reference(image_size=model_config.image_size)
+    return PairConfig(policy=pairing, points=model_config.num_points, image_size=model_config.image_size)
 
 
 def _categories(text: str | None) -> tuple[str, ...]:
@@ -114,10 +118,13 @@ def main():
               help="View pairing; 'reference' also copies the reference preprocessing.")
 @click.option("--workers", default=2, show_default=True, type=int, help="Loader processes.")
 @click.option("--steps-per-epoch", default=0, type=int,
-              help="Batches per epoch for manifest-less shard URLs.")
+              help="Batches per epoch for manifest-less shard URLs (an error with a manifest).")
 @click.option("--max-steps", default=0, type=int, help="Stop (with a checkpoint) after N steps.")
 @click.option("--resume/--no-resume", default=True, show_default=True,
-              help="Continue from OUT/checkpoints/last.pt when it exists.")
+              help="Continue from OUT/checkpoints/last.pt when it exists (with the same options).")
+@click.option("--allow-changes", is_flag=True,
+              help="Resume although options differ from the checkpoint's: the new ones apply "
+                   "from its step on, recorded in metrics.jsonl.")
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present).")
 @click.option("--amp", default="auto", show_default=True,
               type=click.Choice(["auto", "none", "bf16", "fp16"]),
@@ -129,7 +136,8 @@ def main():
 @click.option("--no-progress", is_flag=True)
 def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init, init_from,
           categories, epochs, batch_size, lr, milestones, pairing, workers, steps_per_epoch,
-          max_steps, resume, device, amp, image_weights, seed, save_every, no_progress):
+          max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
+          no_progress):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -140,7 +148,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     from .checkpoints import CheckpointError
     from .config import TrainConfig, get_config, weak_preset
     from .nn import load_resnet18_weights
-    from .train import Trainer
+    from .train import ResumeMismatch, Trainer
 
     preset = preset or "paper"
     if mode == "weakly":
@@ -173,9 +181,13 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                       progress=not no_progress)
     last = trainer.checkpoint_dir / "last.pt"
     if resume and last.exists():
-        trainer.load_checkpoint(last)
+        try:
+            changes = trainer.load_checkpoint(last, allow_changes=allow_changes)
+        except ResumeMismatch as e:
+            raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
-                   + (" (--init-from ignored)" if init_from else ""), err=True)
+                   + (" (--init-from ignored)" if init_from else "")
+                   + (f"; changed: {'; '.join(changes)}" if changes else ""), err=True)
     elif init_from:
         try:
             info = trainer.init_from(init_from)

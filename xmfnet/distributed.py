@@ -82,3 +82,13 @@ def all_reduce_mean(values: dict[str, float], ctx: DistContext) -> dict[str, flo
     dist.all_reduce(buf)
     buf /= ctx.world_size
     return dict(zip(keys, buf.tolist()))
+
+
+def gather_lists(items: list, ctx: DistContext) -> list:
+    """The concatenation over ranks of every rank's list of picklable items, in rank order,
+    on every rank (the list itself when not distributed)."""
+    if not ctx.distributed:
+        return list(items)
+    parts: list[list] = [[] for _ in range(ctx.world_size)]
+    dist.all_gather_object(parts, list(items))
+    return [x for part in parts for x in part]

@@ -27,6 +27,8 @@ shard with the same number of batches; only rank 0 writes files.
 
 from __future__ import annotations
 
+import bisect
+import collections
 import contextlib
 import json
 import os
@@ -44,8 +46,8 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from .config import TrainConfig, XMFnetConfig
-from .distributed import DistContext, all_reduce_mean, barrier, init_distributed
+from .config import TrainConfig, XMFnetConfig, _tupled
+from .distributed import DistContext, all_reduce_mean, barrier, gather_lists, init_distributed
 from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, weighted_chamfer
 from .nn import XMFnet, reference_init_
 from .plot import plot_training_curves
@@ -57,6 +59,10 @@ Mixup = Callable[[Batch, torch.Generator], Batch]
 DataSource = Iterable[Batch] | Callable[[int], Iterable[Batch]]
 
 CHECKPOINT_VERSION = 1
+
+
+class ResumeMismatch(ValueError):
+    """A checkpoint written by a run with another network or other options."""
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
@@ -320,15 +326,15 @@ class Trainer:
         return summary
 
     def _validate(self, val_data: DataSource) -> dict[str, float]:
-        from .evaluate import evaluate_model
+        """Every rank scores its share of the validation data (a ``once`` stream gives each
+        pair to exactly one rank); the per-pair results are gathered and summarised together."""
+        from .evaluate import EvalReport, evaluate_model
 
-        out: dict[str, float] = {}
-        if self.ctx.is_main:
-            data = val_data(self.epoch) if callable(val_data) else val_data
-            mean = evaluate_model(self.model, data, device=self.device).summary()["mean"]
-            out = {"val_cd": mean["cd"], "val_fscore": mean["fscore"]}
-        barrier(self.ctx)
-        return out
+        data = val_data(self.epoch) if callable(val_data) else val_data
+        report = evaluate_model(self.model, data, device=self.device)
+        samples = gather_lists(report.samples, self.ctx)
+        mean = EvalReport(samples, report.threshold).summary()["mean"]
+        return {"val_cd": mean["cd"], "val_fscore": mean["fscore"], "val_pairs": len(samples)}
 
     # ------------------------------------------------------------------ files
 
@@ -392,21 +398,50 @@ class Trainer:
         barrier(self.ctx)
         return target
 
-    def load_checkpoint(self, path: str | os.PathLike) -> None:
+    def resume_differences(self, ckpt: dict[str, Any]) -> tuple[list[str], list[str]]:
+        """How a checkpoint's run differs from this trainer: (network differences, which no
+        resume can bridge; option differences, which ``allow_changes`` accepts), each a list of
+        ``"field: checkpoint -> now"``. ``epochs`` (the target a resumed run may extend) and the
+        logging / saving cadence are not compared."""
+        def diff(saved: dict[str, Any], now: dict[str, Any], skip=()) -> list[str]:
+            return [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in now.items()
+                    if k not in skip and _tupled(saved.get(k)) != v]
+
+        network = diff(ckpt["model_config"], self.model_config.to_dict())
+        options = diff(ckpt["train_config"], self.config.to_dict(), skip=("epochs", "log_every", "save_every"))
+        if ckpt.get("world_size", 1) != self.ctx.world_size:
+            options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
+        return network, options
+
+    def load_checkpoint(self, path: str | os.PathLike, allow_changes: bool = False) -> list[str]:
         """Restore a :meth:`save_checkpoint` file (``torch.load(weights_only=True)``).
 
-        The model config must match this trainer's. Metrics records written after the
-        checkpoint's step (by a run that was killed later) are dropped from
+        The network must be this trainer's. Other options (learning rate and schedule, mode,
+        batch size, losses, AMP, seed, world size) must match too unless ``allow_changes``:
+        then this trainer's values apply from the checkpoint's step on (the learning rate is
+        re-derived from the new lr, milestones and gamma at the current epoch) and the changes
+        are recorded in ``metrics.jsonl`` as a ``kind="override"`` record. Metrics records
+        written after the checkpoint's step (by a run that was killed later) are dropped from
         ``metrics.jsonl`` so the log continues cleanly.
+
+        Returns:
+            The accepted option differences (empty unless ``allow_changes``).
+        Raises:
+            ResumeMismatch listing every difference.
         """
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        saved = XMFnetConfig.from_dict(ckpt["model_config"])
-        if saved != self.model_config:
-            raise ValueError(f"checkpoint model config {saved} differs from the trainer's {self.model_config}")
+        network, options = self.resume_differences(ckpt)
+        if network or (options and not allow_changes):
+            what = "another network" if network else "other options"
+            hint = "" if network else " (pass --allow-changes to continue with the new options)"
+            raise ResumeMismatch(f"{path} was written with {what}{hint}: " + "; ".join(network + options))
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        self.scaler.load_state_dict(ckpt["scaler"])
+        if TrainConfig.from_dict(ckpt["train_config"]).amp == self.config.amp:
+            self.scaler.load_state_dict(ckpt["scaler"])
+        if options:
+            self._apply_schedule(ckpt["epoch"])
         self.epoch, self.step, self.batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
         rng = ckpt["rng"]
         torch.set_rng_state(rng["torch"])
@@ -419,7 +454,22 @@ class Trainer:
             lines = self.metrics_path.read_text().splitlines()
             kept = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= self.step]
             self.metrics_path.write_text("".join(ln + "\n" for ln in kept))
+        if options:
+            self._log({"kind": "override", "epoch": self.epoch, "step": self.step, "changes": options})
         barrier(self.ctx)
+        return options
+
+    def _apply_schedule(self, epoch: int) -> None:
+        """Put this config's lr, weight decay, milestones and gamma on the restored optimizer
+        and scheduler, with the learning rate MultiStepLR gives at ``epoch``."""
+        cfg = self.config
+        self.scheduler.milestones = collections.Counter(cfg.milestones)
+        self.scheduler.gamma = cfg.gamma
+        self.scheduler.base_lrs = [cfg.lr for _ in self.optimizer.param_groups]
+        lr = cfg.lr * cfg.gamma ** bisect.bisect_right(sorted(cfg.milestones), epoch)
+        for group in self.optimizer.param_groups:
+            group["lr"], group["initial_lr"], group["weight_decay"] = lr, cfg.lr, cfg.weight_decay
+        self.scheduler._last_lr = [lr for _ in self.optimizer.param_groups]
 
     def init_from(self, path: str | os.PathLike) -> dict[str, Any]:
         """Start from the weights of a checkpoint, ours or the authors' (detected), keeping

@@ -199,6 +199,25 @@ def test_slot_segments_split_samples_evenly():
     covered = sorted((j, x) for s in segs for j, a, b in s for x in range(a, b))
     assert covered == sorted((j, x) for j, sh in enumerate(shards) for x in range(sh.samples))
     assert slot_segments(shards[:1], [0], 5, 8) == [(0, 2, 3)]  # fewer samples than slots
+    # ... in once mode each sample goes to one slot only, the extra slots get nothing.
+    once = [slot_segments(shards[:1], [0], k, 8, wrap=False) for k in range(8)]
+    assert once[:3] == [[(0, 0, 1)], [(0, 1, 2)], [(0, 2, 3)]] and not any(once[3:])
+
+
+@pytest.mark.parametrize("world,workers", [(1, 3), (2, 2)])
+def test_once_mode_yields_each_pair_once_with_more_slots_than_samples(ours_shards, world, workers):
+    """Fewer objects than ranks x workers (one category's objects among 4 slots or more): the
+    union over ranks of what every worker yields holds each pair exactly once."""
+    cfg = StreamConfig(batch_size=2, mode="once", shuffle=False, categories=("03001627",),
+                       pairs=PairConfig(points=64, image_size=32))
+    got = []
+    for rank in range(world):
+        stream = ShardStream(ours_shards / "train.json", cfg, rank=rank, world_size=world)
+        got += pair_ids(batches(stream, workers))
+    full = pair_ids(batches(ShardStream(ours_shards / "train.json", cfg)))
+    assert len(set(full)) == len(full) and sorted(got) == sorted(full)
+    objects = {m for m, _, _ in full}
+    assert len(objects) < world * max(workers, 1)
 
 
 @pytest.mark.parametrize("workers", [0, 2])

@@ -114,6 +114,42 @@ def test_render_size_rescales_camera_and_silhouette(monkeypatch):
     assert 0 < logs["render"] < 1
 
 
+def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
+    """The first half of an image-step batch is mixed, the second holds the original partials:
+    only the second half's predictions, silhouettes and cameras (K, R, t of the image's view,
+    as the loaders deliver them) may reach the rendering loss; NaN in the first half's
+    silhouettes and cameras would make it NaN."""
+    import xmfnet.train as train_module
+
+    seen = {}
+    real_render, real_dcd = train_module.render_silhouette, train_module.density_aware_chamfer
+
+    def spy_render(points, K, R, t, size, radius):
+        seen.update(points=points.detach().clone(), K=K, R=R, t=t)
+        return real_render(points, K, R, t, size, radius)
+
+    def spy_dcd(pred, target, *args):
+        seen.update(pred=pred.detach().clone())
+        return real_dcd(pred, target, *args)
+
+    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(train_module, "density_aware_chamfer", spy_dcd)
+    batch = make_batch(4, seed=4, image_size=64)
+    for key in ("silhouette", "K", "R", "t"):
+        batch[key] = batch[key].clone()
+        batch[key][:2] = float("nan")
+    tr = Trainer(SMALL_WEAK, weak_config(resample_in_image_step=False), resample=simple_resample,
+                 mixup=simple_mixup, progress=False)
+    tr.step = 1
+    _, logs = tr._image_loss(batch)
+    assert math.isfinite(logs["render"]) and logs["render"] > 0
+    for key in ("K", "R", "t"):
+        assert torch.equal(seen[key], batch[key][2:])
+    # The rendered points are the prediction's second half (the originals), the whole prediction
+    # goes to the DCD term.
+    assert torch.equal(seen["points"], seen["pred"][2:])
+
+
 def _params(model):
     return {k: v.clone() for k, v in model.state_dict().items()}
 
