@@ -183,6 +183,33 @@ def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, 
         sys.exit(1)
 
 
+@main.command("repair-pickles")
+@click.argument("tree", type=click.Path(exists=True, file_okay=False, path_type=Path))
+def repair_pickles(tree):
+    """Make a tree's .dat pickles loadable under numpy 1.x too.
+
+    Trees written by earlier versions under numpy >= 2 name numpy._core, which numpy < 1.26
+    (the reference code's environment) cannot import. Each such file is rewritten in place,
+    atomically; the array bytes are unchanged.
+    """
+    from tqdm import tqdm
+
+    files = sorted(p for d in (layout.PARTIAL_DIR, layout.GT_DIR) for p in (tree / d).rglob("*.dat"))
+    if not files:
+        raise click.UsageError(f"{tree}: no .dat files under {layout.PARTIAL_DIR}/ or {layout.GT_DIR}/")
+    fixed = failed = 0
+    for path in tqdm(files, desc="repair", unit="file"):
+        try:
+            fixed += layout.repair_dat(path)
+        except OSError as e:
+            failed += 1
+            click.echo(f"{path}: {e.strerror or e}", err=True)
+    click.echo(f"{fixed} of {len(files)} files rewritten, {len(files) - fixed - failed} already "
+               f"readable by numpy 1.x and 2.x, {failed} failed", err=True)
+    if failed:
+        sys.exit(1)
+
+
 @main.command("inspect")
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
 @click.option("--sheet", type=click.Path(dir_okay=False, path_type=Path),

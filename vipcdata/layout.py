@@ -129,9 +129,42 @@ def read_dat(path) -> np.ndarray:
     return arr
 
 
+# numpy >= 2 pickles its arrays as numpy._core.multiarray._reconstruct, a module numpy < 1.26
+# lacks (the reference code pins 1.22); numpy.core.multiarray resolves under 1.x and 2.x alike.
+_NEW_RECONSTRUCT = b"cnumpy._core.multiarray\n_reconstruct\n"
+_OLD_RECONSTRUCT = b"cnumpy.core.multiarray\n_reconstruct\n"
+
+
 def dat_bytes(points: np.ndarray) -> bytes:
-    """Pickle an (N, 3) float32 cloud the way the public release stores it (protocol 2)."""
-    return pickle.dumps(np.ascontiguousarray(points, dtype=np.float32), protocol=2)
+    """Pickle an (N, 3) float32 cloud the way the public release stores it (protocol 2), naming
+    ``numpy.core.multiarray`` so that numpy 1.x and 2.x both load it."""
+    data = pickle.dumps(np.ascontiguousarray(points, dtype=np.float32), protocol=2)
+    # Protocol 2 writes the reconstructor as the first GLOBAL opcode, right after the PROTO header:
+    # a newline-terminated text field, so the module name can be swapped in place.
+    if data[2:2 + len(_NEW_RECONSTRUCT)] == _NEW_RECONSTRUCT:
+        data = data[:2] + _OLD_RECONSTRUCT + data[2 + len(_NEW_RECONSTRUCT):]
+    return data
+
+
+def repair_dat(path) -> bool:
+    """Rewrite one `.dat` pickle that names ``numpy._core`` (written under numpy >= 2, unreadable
+    by numpy < 1.26) so that it names ``numpy.core``; atomic (a temporary file, then a rename).
+    Only that name changes: the array bytes stay as they are.
+
+    Returns:
+        True when the file was rewritten, False when it needed nothing.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    if data[2:2 + len(_NEW_RECONSTRUCT)] != _NEW_RECONSTRUCT:
+        return False
+    tmp = path.with_name(f".{path.name}.repair{os.getpid()}")
+    try:
+        tmp.write_bytes(data[:2] + _OLD_RECONSTRUCT + data[2 + len(_NEW_RECONSTRUCT):])
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return True
 
 
 def parse_list_line(line: str) -> tuple[ObjectKey, int] | None:
