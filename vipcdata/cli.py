@@ -135,8 +135,9 @@ def preview(target, out, views, objects):
               type=click.Choice(["webdataset", "hdf5", "both"]))
 @click.option("--split-lists", help="List files, comma separated: train_list2.txt,test_list2.txt "
                                     "(split = name before _list) or train=a.txt,test=b.txt. "
-                                    "Default: the tree's train_list.txt/test_list.txt, else "
-                                    "--by-object 0.8.")
+                                    "Default: the tree's train_list.txt/test_list.txt (ours), "
+                                    "else train_list2.txt/test_list2.txt (the public release), "
+                                    "else --by-object 0.8.")
 @click.option("--by-object", type=float, help="Split by object: this fraction per category "
                                                "in train, the rest in test.")
 @click.option("--categories", help="Names or synset ids, comma separated (default: all).")

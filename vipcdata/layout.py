@@ -27,6 +27,9 @@ VIEW_DIR = "ShapeNetViPC-View"
 TREES = (PARTIAL_DIR, GT_DIR, VIEW_DIR)
 TRAIN_LIST = "train_list.txt"
 TEST_LIST = "test_list.txt"
+# The public release's own split (80/20 over (object, view) pairs), used by its benchmarks.
+RELEASE_TRAIN_LIST = "train_list2.txt"
+RELEASE_TEST_LIST = "test_list2.txt"
 
 EXTRA_FILES = {
     "cameras": "cameras.json",            # in ShapeNetViPC-View/<syn>/<model>/

@@ -565,7 +565,7 @@ def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = Tr
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = Summary()
-    for split, items in split_items(src, cfg.split).items():
+    for split, items in split_items(src, cfg.split, log).items():
         s, fails = _shard_split(src, out, split, items, cfg, workers, progress, log)
         summary.splits.append(s)
         summary.failures += fails

@@ -305,15 +305,22 @@ class SplitSpec:
 
 
 def default_split(root) -> SplitSpec:
-    """The tree's own ``train_list.txt``/``test_list.txt`` when present, else by-object 0.8."""
+    """The tree's own lists when present: ours (``train_list.txt``/``test_list.txt``, by object),
+    else the public release's (``train_list2.txt``/``test_list2.txt``, the benchmarks' split);
+    else by object, 0.8 of each category in train."""
     root = Path(root)
-    if (root / layout.TRAIN_LIST).is_file() and (root / layout.TEST_LIST).is_file():
-        return SplitSpec(lists=(("train", layout.TRAIN_LIST), ("test", layout.TEST_LIST)))
+    for train, test in ((layout.TRAIN_LIST, layout.TEST_LIST),
+                        (layout.RELEASE_TRAIN_LIST, layout.RELEASE_TEST_LIST)):
+        if (root / train).is_file() and (root / test).is_file():
+            return SplitSpec(lists=(("train", train), ("test", test)))
     return SplitSpec(by_object=0.8)
 
 
-def split_items(root, spec: SplitSpec) -> dict[str, list[tuple[ObjectKey, list | None]]]:
+def split_items(root, spec: SplitSpec, log=None) -> dict[str, list[tuple[ObjectKey, list | None]]]:
     """{split: [(object, listed views or None for all)]}, objects sorted within a split.
+
+    With lists, ``log`` (if given) gets one line per split: the list used and its objects and
+    pairs, and how many listed objects (and pairs) the tree lacks; those are left out.
 
     Raises:
         FileNotFoundError / ValueError: a list file is missing or malformed (names it).
@@ -334,7 +341,16 @@ def split_items(root, spec: SplitSpec) -> dict[str, list[tuple[ObjectKey, list |
             for key, v in layout.read_list(p):
                 if not keep or key.synset in keep:
                     views.setdefault(key, set()).add(v)
-            out[name] = [(k, sorted(views[k])) for k in sorted(views)]
+            present = {k for k in views if k.dir(root, layout.PARTIAL_DIR).is_dir()}
+            out[name] = [(k, sorted(views[k])) for k in sorted(present)]
+            if log is not None:
+                pairs = sum(len(views[k]) for k in present)
+                line = f"{name}: {p.name}, {len(present)} objects, {pairs} pairs"
+                if len(present) < len(views):
+                    gone = len(views) - len(present)
+                    line += (f"; WARNING: {gone} listed objects ({sum(len(views[k]) for k in views) - pairs} "
+                             f"pairs) are not in the tree, left out")
+                log(line)
         return out
     keys = [k for k in tree_objects(root) if not keep or k.synset in keep]
     train, test = split_objects(keys, 0.8 if spec.by_object is None else spec.by_object,

@@ -298,3 +298,24 @@ def test_parse_size(text, value):
 def test_parse_size_rejects_nonsense():
     with pytest.raises(ValueError, match="not a size"):
         parse_size("lots")
+
+
+def test_release_lists_are_the_default_split_and_missing_objects_are_counted(release_tree, tmp_path):
+    """A tree with train_list2.txt / test_list2.txt (the public release) is split by them without
+    any flag, with the list and its counts said; listed objects the tree lacks are counted in one
+    warning and left out."""
+    tree = tmp_path / "tree"
+    shutil.copytree(release_tree, tree)
+    listed = {name: (tree / name).read_text().split("\n") for name in ("train_list2.txt", "test_list2.txt")}
+    with open(tree / "test_list2.txt", "a") as f:
+        f.write("\n02691156/not_here/03\n02691156/not_here/07")
+    result = CliRunner().invoke(vipc, ["shard", "--src", str(tree), "--out", str(tmp_path / "shards"),
+                                       "--no-progress"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    for split, lines in (("train", listed["train_list2.txt"]), ("test", listed["test_list2.txt"])):
+        objects = len({line.rsplit("/", 1)[0] for line in lines})
+        said = f"{split}: {split}_list2.txt, {objects} objects, {len(lines)} pairs"
+        assert said in result.output
+        assert json.loads((tmp_path / "shards" / f"{split}.json").read_text())["pairs"] == len(lines)
+    assert "test_list2.txt, 2 objects, 4 pairs; WARNING: 1 listed objects (2 pairs) are not in the tree" \
+        in result.output
