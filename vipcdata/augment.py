@@ -163,16 +163,35 @@ class Mixup:
     Attributes:
         alpha: lambda ~ Beta(alpha, alpha) when ``uniform`` is None.
         uniform: (low, high): lambda ~ U[low, high] instead (the reference: (0.4, 0.6)).
+        per_batch: one lambda for the whole batch (the reference) instead of one per sample.
+        partner: ``shift`` (a random cyclic shift of the batch: never oneself) or
+            ``permutation`` (a random permutation, as the reference: may be oneself).
         sampling: subsets of each cloud by ``random`` choice or ``fps`` (FPS prefixes).
+        fps_start: ``random`` start index, or ``first`` (index 0, the reference's CUDA FPS).
+        shuffle_points: permute the mixed points at random (one permutation for every key of
+            the same size, as the reference), instead of own points first, partner's after.
         point_keys: cloud keys mixed when present (each with its own N).
     Adds ``mix_lambda`` (B,) float32 (the share of the sample itself) and ``mix_partner`` (B,)
-    int64; cameras, ids and views stay those of the sample itself.
+    int64; cameras, ids and views stay those of the sample itself. :meth:`reference` is the
+    authors' code's mixup.
     """
 
     alpha: float = 1.0
     uniform: tuple | None = None
+    per_batch: bool = False
+    partner: str = "shift"
     sampling: str = "random"
+    fps_start: str = "random"
+    shuffle_points: bool = False
     point_keys: tuple = POINT_KEYS
+
+    @classmethod
+    def reference(cls, **overrides) -> "Mixup":
+        """The authors' code's mixup: one lambda ~ U[0.4, 0.6] per batch, partners by a random
+        permutation, FPS subsets from index 0, a random point order."""
+        kw = dict(uniform=(0.4, 0.6), per_batch=True, partner="permutation", sampling="fps",
+                  fps_start="first", shuffle_points=True)
+        return cls(**{**kw, **overrides})
 
     def __post_init__(self):
         if self.uniform is None and not self.alpha > 0:
@@ -181,15 +200,24 @@ class Mixup:
             raise ValueError(f"uniform must be 0 <= low <= high <= 1, got {self.uniform}")
         if self.sampling not in ("random", "fps"):
             raise ValueError("sampling must be random or fps")
+        if self.partner not in ("shift", "permutation"):
+            raise ValueError("partner must be shift or permutation")
+        if self.fps_start not in ("random", "first"):
+            raise ValueError("fps_start must be random or first")
 
     def draw(self, batch_size: int, generator: torch.Generator):
-        """(lambda (B,) float64, partner (B,) int64): a random cyclic shift, never oneself."""
+        """(lambda (B,) float64, partner (B,) int64): per sample or one for the batch; partners
+        by a cyclic shift (never oneself) or a permutation."""
         seed = int(torch.randint(0, 2 ** 62, (1,), generator=generator))
         rng = np.random.default_rng(seed)
-        lam = (rng.uniform(*self.uniform, batch_size) if self.uniform is not None
-               else rng.beta(self.alpha, self.alpha, batch_size))
-        shift = int(rng.integers(1, batch_size)) if batch_size > 1 else 0
-        partner = (np.arange(batch_size) + shift) % batch_size
+        n = 1 if self.per_batch else batch_size
+        lam = (rng.uniform(*self.uniform, n) if self.uniform is not None else rng.beta(self.alpha, self.alpha, n))
+        lam = np.broadcast_to(lam, (batch_size,)).copy()
+        if self.partner == "permutation":
+            partner = rng.permutation(batch_size)
+        else:
+            shift = int(rng.integers(1, batch_size)) if batch_size > 1 else 0
+            partner = (np.arange(batch_size) + shift) % batch_size
         return torch.from_numpy(lam), torch.from_numpy(partner)
 
     def _mix_points(self, pts: torch.Tensor, lam: torch.Tensor, partner: torch.Tensor,
@@ -197,7 +225,8 @@ class Mixup:
         B, N, _ = pts.shape
         n_own = (lam * N).round().long()
         if self.sampling == "fps":
-            start = torch.randint(0, N, (B,), generator=generator)
+            start = (torch.randint(0, N, (B,), generator=generator) if self.fps_start == "random"
+                     else torch.zeros(B, dtype=torch.long))
             order = farthest_point_indices(pts.detach().cpu().float(), N, start)
         else:
             order = torch.rand(B, N, generator=generator).argsort(dim=1)
@@ -225,8 +254,14 @@ class Mixup:
             raise KeyError(f"mixup needs one of {self.point_keys} in the batch")
         lam, partner = self.draw(batch[keys[0]].shape[0], generator)
         out = dict(batch)
+        shuffles: dict[int, torch.Tensor] = {}  # one point permutation per cloud size
         for key in keys:
             out[key] = self._mix_points(batch[key], lam, partner, generator)
+            if self.shuffle_points:
+                n = out[key].shape[1]
+                if n not in shuffles:
+                    shuffles[n] = torch.randperm(n, generator=generator).to(out[key].device)
+                out[key] = out[key][:, shuffles[n]]
         if "image" in batch:
             img = batch["image"]
             w = lam.to(img.device, img.dtype)[:, None, None, None]

@@ -99,20 +99,24 @@ def main():
                    "structure scaled down for CPUs); with --mode weakly these mean their weakly "
                    "supervised networks, paper-weak / small-weak. Default: paper.")
 @click.option("--unimodal", is_flag=True, help="The ablation without the image branch.")
-@click.option("--init", "init", default="default", show_default=True,
-              type=click.Choice(["default", "reference"]),
-              help="Weight initialisation: PyTorch's defaults, or the authors' script's "
-                   "(convolutions N(0, 0.02), BatchNorm N(1, 0.02)).")
 @click.option("--init-from", type=click.Path(exists=True, dir_okay=False),
               help="Start from these weights: a checkpoint of ours or the authors' (detected); "
                    "fresh optimizer and schedule. Ignored when resuming.")
 @click.option("--categories", help="Train on these categories only, e.g. airplane,chair.")
-@click.option("--epochs", default=200, show_default=True, type=int)
-@click.option("--batch-size", default=128, show_default=True, type=int,
-              help="Per process (GPU) batch.")
-@click.option("--lr", default=1e-3, show_default=True, type=float)
-@click.option("--milestones", default="25,125", show_default=True,
-              help="Epochs at which the learning rate is divided by 10.")
+@click.option("--recipe", default="paper", show_default=True, type=click.Choice(["paper", "reference-code"]),
+              help="Schedule and weak-mode losses: the paper's, or the authors' code's (which made "
+                   "the published numbers); docs/XMFNET.md lists both.")
+@click.option("--epochs", type=int, help="Default: the recipe's (paper 200).")
+@click.option("--batch-size", type=int,
+              help="Per process (GPU) batch. Default: the recipe's (paper 128).")
+@click.option("--lr", type=float, help="Default: the recipe's (paper 1e-3).")
+@click.option("--milestones",
+              help="Epochs at which the learning rate is divided by 10, e.g. 25,125 ('' for none). "
+                   "Default: the recipe's.")
+@click.option("--init", "init", type=click.Choice(["default", "reference"]),
+              help="Weight initialisation: PyTorch's defaults, or the authors' script's "
+                   "(convolutions N(0, 0.02), BatchNorm N(1, 0.02)). Default: the recipe's "
+                   "(paper: default; reference-code: reference).")
 @click.option("--pairing", default="random", show_default=True,
               type=click.Choice(["random", "aligned", "reference"]),
               help="View pairing; 'reference' also copies the reference preprocessing.")
@@ -134,8 +138,8 @@ def main():
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--save-every", default=10, show_default=True, type=int)
 @click.option("--no-progress", is_flag=True)
-def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init, init_from,
-          categories, epochs, batch_size, lr, milestones, pairing, workers, steps_per_epoch,
+def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init_from,
+          categories, recipe, epochs, batch_size, lr, milestones, init, pairing, workers, steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
           no_progress):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
@@ -146,7 +150,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     from vipcdata.loaders import make_loader
 
     from .checkpoints import CheckpointError
-    from .config import TrainConfig, get_config, weak_preset
+    from .config import RECIPES, get_config, weak_preset
     from .nn import load_resnet18_weights
     from .train import ResumeMismatch, Trainer
 
@@ -154,20 +158,22 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     if mode == "weakly":
         preset = weak_preset(preset)
     model_cfg = get_config(preset, unimodal=unimodal)
+    chosen = RECIPES[recipe]
     try:
-        train_cfg = TrainConfig(mode="weak" if mode == "weakly" else "supervised", epochs=epochs,
-                                batch_size=batch_size, lr=lr,
-                                milestones=_ints(milestones, "--milestones"), amp=amp, seed=seed,
-                                save_every=save_every, init=init)
+        train_cfg = chosen.train_config(
+            "weak" if mode == "weakly" else "supervised", epochs=epochs, batch_size=batch_size, lr=lr,
+            milestones=None if milestones is None else _ints(milestones, "--milestones"), amp=amp,
+            seed=seed, save_every=save_every, init=init)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
+    batch_size = train_cfg.batch_size
     cats = _categories(categories)
     pairs = _pairs(model_cfg, pairing)
     resample = mixup = None
     if train_cfg.mode == "weak":
         from vipcdata.augment import Mixup, Resample
 
-        resample, mixup = Resample(), Mixup()
+        resample, mixup = Resample(), Mixup(**chosen.mixup_config())
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch)
     loader = make_loader(stream, num_workers=workers, device=device)

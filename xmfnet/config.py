@@ -142,22 +142,31 @@ class TrainConfig(_DictMixin):
     amp: mixed precision: "auto" (bf16 autocast on CUDA, none elsewhere), "none", or
         "bf16" / "fp16" autocast on any device (fp16 with loss scaling; on CPUs without
         native half-precision units both run slower than float32).
+    recipe: the name of the recipe these values came from (``RECIPES``; informational).
     beta: weight of the pred -> pseudo-GT term of the weighted Chamfer (eq. 7); the
         pseudo-GT -> pred term gets 1 - beta. 0.25 follows the reference's 0.75 / 0.25
         split with the large weight on covering the (incomplete) pseudo-GT.
+    wcd_squared: squared distances in the weighted Chamfer (the authors' code).
     dcd_alpha: alpha of the density-aware Chamfer (reference code: 40); dcd_squared
         uses squared distances inside the exponential (the DCD authors' code) instead
-        of Euclidean ones (the DCD paper's formula).
+        of Euclidean ones (the DCD paper's formula). dcd_count_power, dcd_target_weight,
+        dcd_size_factor, dcd_count_eps: see ``xmfnet.losses.density_aware_chamfer``.
+    render_error: "l1" on the LoG edge band (the paper's eq. 8) or "mse" with the authors'
+        code's 11 x 11 LoG threshold mask (``xmfnet.losses.rendering_loss_mse``,
+        threshold ``render_log_threshold``).
     render_lambda, render_eps, render_radius: rendering loss weight, edge-band weight
         and splat radius (normalised units, see ``xmfnet.render``).
-    log_sigma, edge_band: LoG sigma and band half-width, in pixels of the render.
+    log_sigma, edge_band: LoG sigma and band half-width, in pixels of the render ("l1").
+    weak_batch: "half" (L_PC on the mixed batch; L_I on [first half mixed; second half
+        original]) or "doubled" (the authors' code: every step on [mixed batch; original
+        batch], 2 x the loader's batch, the rendering term on the original half).
     render_size: render (and compare silhouettes) at this square size instead of the
         silhouette's own; intrinsics are rescaled. None keeps the input resolution.
     resample_in_image_step: feed resampled partials in the L_I step too (else originals).
     init: weight initialisation: "default" (PyTorch's per-layer defaults, torchvision's for
         the ResNet) or "reference" (the authors' training script: every convolution weight
         N(0, 0.02), BatchNorm weight N(1, 0.02) and bias 0; linear and attention layers keep
-        PyTorch's defaults). See docs/XMFNET.md for the measured comparison.
+        PyTorch's defaults). Measured side by side (docs/XMFNET.md), the defaults did no worse.
     seed: seeds model initialisation and the augmentation generator (offset by rank).
     log_every: steps between JSONL records; save_every: epochs between numbered
         checkpoints (``last.pt`` is written every epoch).
@@ -172,14 +181,23 @@ class TrainConfig(_DictMixin):
     weight_decay: float = 0.0
     grad_clip: float | None = None
     amp: str = "auto"
+    recipe: str = "paper"
     beta: float = 0.25
+    wcd_squared: bool = False
     dcd_alpha: float = 40.0
     dcd_squared: bool = False
+    dcd_count_power: float = 1.0
+    dcd_target_weight: float = 0.5
+    dcd_size_factor: bool = False
+    dcd_count_eps: float = 0.0
+    render_error: str = "l1"
+    render_log_threshold: float = 0.02
     render_lambda: float = 0.15
     render_eps: float = 0.4
     render_radius: float = 0.025
     log_sigma: float = 1.0
     edge_band: int = 2
+    weak_batch: str = "half"
     render_size: int | None = None
     resample_in_image_step: bool = True
     init: str = "default"
@@ -196,6 +214,68 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"init must be one of {INIT_MODES}, got {self.init!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if self.render_error not in ("l1", "mse"):
+            raise ValueError(f"render_error must be 'l1' or 'mse', got {self.render_error!r}")
+        if self.weak_batch not in ("half", "doubled"):
+            raise ValueError(f"weak_batch must be 'half' or 'doubled', got {self.weak_batch!r}")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A training recipe: the schedule of each mode and the weak mode's losses and mixup.
+
+    name: key in ``RECIPES``.
+    supervised, weak: ``TrainConfig`` field values of each mode (the rest: the defaults).
+    mixup: ``vipcdata.augment.Mixup`` field values of the weak mode.
+    Not (yet) part of the reference-code recipe: the authors' PyTorch3D renderer (both recipes
+    use ``xmfnet.render``), their range-image resampling (both use ``vipcdata.augment.Resample``)
+    and their epoch layout (a full L_PC pass, then a full L_I pass; both recipes alternate steps).
+    """
+
+    name: str
+    supervised: tuple[tuple[str, Any], ...]
+    weak: tuple[tuple[str, Any], ...]
+    mixup: tuple[tuple[str, Any], ...]
+
+    def train_config(self, mode: str, **overrides: Any) -> TrainConfig:
+        """The ``TrainConfig`` of ``mode`` ("supervised" or "weak"), with overrides (None skipped)."""
+        base = dict(self.supervised if mode == "supervised" else self.weak)
+        base.update({k: v for k, v in overrides.items() if v is not None})
+        return TrainConfig(mode=mode, recipe=self.name, **base)
+
+    def mixup_config(self) -> dict[str, Any]:
+        return dict(self.mixup)
+
+
+RECIPES: dict[str, Recipe] = {
+    # The paper (sections 3.2, 4.1): Adam 1e-3 / 10 at epochs 25 and 125, 200 epochs, batch 128, for
+    # both modes; weighted Chamfer and DCD on Euclidean distances, the L1 rendering loss on the LoG
+    # edge band (lambda 0.15, eps 0.4), mixup with lambda ~ Beta(1, 1) per sample.
+    "paper": Recipe(
+        name="paper",
+        supervised=(("lr", 1e-3), ("milestones", (25, 125)), ("epochs", 200), ("batch_size", 128)),
+        weak=(("lr", 1e-3), ("milestones", (25, 125)), ("epochs", 200), ("batch_size", 128)),
+        mixup=(("alpha", 1.0),),
+    ),
+    # The authors' code (github diegovalsesia/XMFnet, train.py and weakly_supervised/train.py), which
+    # made the published numbers: their initialisation; supervised at a constant 1e-3 for 161 epochs (range(0, 161); its
+    # lower lr never reaches the optimizer); weak at a constant 1e-4 for 201 epochs, batch 32
+    # doubled to 64 as [mixed; original], squared distances, DCD with n^-0.5 count weights and
+    # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, and its
+    # mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
+    "reference-code": Recipe(
+        name="reference-code",
+        supervised=(("lr", 1e-3), ("milestones", ()), ("epochs", 161), ("batch_size", 128), ("init", "reference")),
+        weak=(("lr", 1e-4), ("milestones", ()), ("epochs", 201), ("batch_size", 32), ("init", "reference"),
+              ("weak_batch", "doubled"), ("wcd_squared", True), ("beta", 0.25),
+              ("dcd_squared", True), ("dcd_alpha", 40.0), ("dcd_count_power", 0.5),
+              ("dcd_target_weight", 0.75), ("dcd_size_factor", True), ("dcd_count_eps", 1e-6),
+              ("render_error", "mse"), ("render_lambda", 0.10), ("render_eps", 0.4),
+              ("render_log_threshold", 0.02)),
+        mixup=(("uniform", (0.4, 0.6)), ("per_batch", True), ("partner", "permutation"),
+               ("sampling", "fps"), ("fps_start", "first"), ("shuffle_points", True)),
+    ),
+}
 
 
 def _weak(config: XMFnetConfig, points: int) -> XMFnetConfig:

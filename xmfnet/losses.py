@@ -28,43 +28,54 @@ def chamfer_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return weighted_chamfer(pred, target, beta=0.5)
 
 
-def weighted_chamfer(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.25) -> torch.Tensor:
-    """Weighted L1 Chamfer, paper eq. 7 (the weakly supervised L_PC).
+def weighted_chamfer(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.25,
+                     squared: bool = False) -> torch.Tensor:
+    """Weighted Chamfer, paper eq. 7 (the weakly supervised L_PC).
 
         WCD = beta / |P| sum_{p in P} d(p, T) + (1 - beta) / |T| sum_{t in T} d(t, P)
 
     beta weighs pred -> target (precision), 1 - beta target -> pred (coverage); beta = 0.5
     gives :func:`chamfer_l1`. With a partial pseudo-GT, a small beta avoids penalising
-    predicted points where the pseudo-GT has no points.
+    predicted points where the pseudo-GT has no points. ``squared`` uses d^2 (the authors'
+    code: 0.75 mean d(t, P)^2 + 0.25 mean d(p, T)^2, i.e. beta = 0.25).
 
     Args:
         pred: (B, N, 3) float, target: (B, M, 3) float, beta in [0, 1].
+        squared: squared instead of Euclidean distances.
     Returns:
         () float.
     """
     nn = nearest_neighbours(pred, target)
-    per_cloud = beta * safe_sqrt(nn.dist_xy).mean(1) + (1.0 - beta) * safe_sqrt(nn.dist_yx).mean(1)
+    d_pt, d_tp = (nn.dist_xy, nn.dist_yx) if squared else (safe_sqrt(nn.dist_xy), safe_sqrt(nn.dist_yx))
+    per_cloud = beta * d_pt.mean(1) + (1.0 - beta) * d_tp.mean(1)
     return per_cloud.mean()
 
 
 def density_aware_chamfer(
-    pred: torch.Tensor, target: torch.Tensor, alpha: float = 40.0, squared: bool = False
+    pred: torch.Tensor, target: torch.Tensor, alpha: float = 40.0, squared: bool = False,
+    count_power: float = 1.0, target_weight: float = 0.5, size_factor: bool = False, count_eps: float = 0.0,
 ) -> torch.Tensor:
     """Density-aware Chamfer distance (DCD, Wu et al. 2021), the weakly supervised L_I term.
 
-        DCD = 1/2 ( 1/|P| sum_{p in P} (1 - exp(-alpha d(p, T)) / n_T(t_p))
-                  + 1/|T| sum_{t in T} (1 - exp(-alpha d(t, P)) / n_P(p_t)) )
+        DCD = (1 - w) / |P| sum_{p in P} (1 - exp(-alpha d(p, T)) c_PT / (n_T(t_p)^k + e))
+            +      w  / |T| sum_{t in T} (1 - exp(-alpha d(t, P)) c_TP / (n_P(p_t)^k + e))
 
     where t_p is the nearest neighbour of p in T and n_T(t_p) is the number of points of
-    P whose nearest neighbour in T is t_p (its query count, >= 1), symmetrically for
-    n_P. The counts are constants (no gradient). ``squared=True`` uses d^2 inside the
-    exponential, as the DCD authors' code does; the default follows their paper.
-    The result lies in [0, 1); 0 needs matching points with one-to-one neighbours.
+    P whose nearest neighbour in T is t_p (its query count, >= 1), symmetrically for n_P; the
+    counts are constants (no gradient). The defaults are the DCD paper's form (Euclidean d,
+    k = 1, w = 1/2, e = 0, c = 1). The authors' code (``xmfnet.config.RECIPES["reference-code"]``)
+    uses ``squared=True`` (d^2 in the exponential), ``count_power=0.5``, ``target_weight=0.75``
+    (on target -> pred), ``count_eps=1e-6`` and ``size_factor=True``: c_PT = |P| / |T| and
+    c_TP = |T| / |P| (1 for clouds of equal size).
 
     Args:
         pred: (B, N, 3) float, target: (B, M, 3) float.
         alpha: temperature of the exponential.
         squared: use squared instead of Euclidean distances.
+        count_power: k, the power of the query counts.
+        target_weight: w, the weight of the target -> pred term.
+        size_factor: scale each term by the size ratio of the clouds.
+        count_eps: e, added to the powered counts.
     Returns:
         () float.
     """
@@ -73,9 +84,10 @@ def density_aware_chamfer(
     d_tp = nn.dist_yx if squared else safe_sqrt(nn.dist_yx)
     n_t = _query_counts(nn.idx_xy, target.shape[1]).gather(1, nn.idx_xy)  # (B, N)
     n_p = _query_counts(nn.idx_yx, pred.shape[1]).gather(1, nn.idx_yx)  # (B, M)
-    term_p = (1.0 - torch.exp(-alpha * d_pt) / n_t).mean(1)
-    term_t = (1.0 - torch.exp(-alpha * d_tp) / n_p).mean(1)
-    return (0.5 * (term_p + term_t)).mean()
+    c_pt, c_tp = (pred.shape[1] / target.shape[1], target.shape[1] / pred.shape[1]) if size_factor else (1.0, 1.0)
+    term_p = (1.0 - torch.exp(-alpha * d_pt) * c_pt / (n_t ** count_power + count_eps)).mean(1)
+    term_t = (1.0 - torch.exp(-alpha * d_tp) * c_tp / (n_p ** count_power + count_eps)).mean(1)
+    return ((1.0 - target_weight) * term_p + target_weight * term_t).mean()
 
 
 def _query_counts(idx: torch.Tensor, size: int) -> torch.Tensor:
@@ -181,3 +193,47 @@ def rendering_loss(
     target = (target >= 0.5).to(rendered.dtype)
     weight = torch.where(silhouette_edge_band(target, sigma, band), eps, 1.0).to(rendered.dtype)
     return (weight * (rendered - target).abs()).mean()
+
+
+def sampled_log_kernel(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """The continuous Laplacian of Gaussian sampled on a size x size grid, unnormalised:
+    ``(x^2 + y^2 - 2 sigma^2) / sigma^4 * exp(-(x^2 + y^2) / (2 sigma^2)) / (2 pi sigma^2)``.
+    With the defaults it is the 11 x 11 kernel the authors' code uses (negative at the centre,
+    so its response is positive just outside a bright silhouette).
+
+    Returns:
+        (size, size) float32.
+    """
+    r = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    yy, xx = torch.meshgrid(r, r, indexing="ij")
+    rr = xx * xx + yy * yy
+    k = (rr - 2 * sigma**2) / sigma**4 * torch.exp(-rr / (2 * sigma**2)) / (2 * math.pi * sigma**2)
+    return k.float()
+
+
+def rendering_loss_mse(
+    rendered: torch.Tensor,
+    silhouette: torch.Tensor,
+    eps: float = 0.4,
+    threshold: float = 0.02,
+    size: int = 11,
+    sigma: float = 1.5,
+) -> torch.Tensor:
+    """The authors' code's rendering loss: mean over pixels of ``(M . (R(Y) - S))^2``, with
+    S the binary silhouette and M = eps where the response of S to :func:`sampled_log_kernel`
+    (zero padding) exceeds ``threshold`` (a band just outside the contour), 1 elsewhere.
+
+    Args:
+        rendered: (B, H, W) float.
+        silhouette: (B, 1, H, W) or (B, H, W) float in {0, 1}, same H, W.
+    Returns:
+        () float.
+    """
+    target = silhouette if silhouette.dim() == 3 else silhouette[:, 0]
+    if target.shape != rendered.shape:
+        raise ValueError(f"rendered {tuple(rendered.shape)} and silhouette {tuple(target.shape)} differ")
+    target = target.to(rendered.dtype)
+    k = sampled_log_kernel(size, sigma).to(target.device, target.dtype)
+    response = F.conv2d(target.unsqueeze(1), k.view(1, 1, size, size), padding=size // 2)[:, 0]
+    weight = torch.where(response > threshold, eps, 1.0).to(rendered.dtype)
+    return ((weight * (rendered - target)) ** 2).mean()

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from .config import TrainConfig, XMFnetConfig, _tupled
 from .distributed import DistContext, all_reduce_mean, barrier, gather_lists, init_distributed
-from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, weighted_chamfer
+from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, rendering_loss_mse, weighted_chamfer
 from .nn import XMFnet, reference_init_
 from .plot import plot_training_curves
 from .render import render_silhouette, scale_intrinsics
@@ -179,37 +179,52 @@ class Trainer:
         loss = chamfer_l1(pred, self._to(batch["gt"]))
         return loss, {"cd_l1": loss.item()}
 
+    def _weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
+        """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original
+        samples start in them: ``weak_batch="half"`` mixes the first B // 2 samples among
+        themselves and keeps the rest; ``"doubled"`` puts the whole mixed batch before the whole
+        original batch (2B samples, originals from B on)."""
+        partial = batch["partial"]
+        inp, pseudo = self.resample(partial, self.generator) if resample else (partial, partial)
+        image = batch.get("image")
+        doubled = self.config.weak_batch == "doubled"
+        h = partial.shape[0] if doubled else partial.shape[0] // 2
+        if h == 0:
+            return inp, pseudo, image, 0
+        first = batch if doubled else _slice_batch(batch, slice(0, h))
+        mixed = self.mixup(dict(first, partial=inp[:h], gt=pseudo[:h]), self.generator)
+        rest = slice(0, None) if doubled else slice(h, None)
+        inp = torch.cat([mixed["partial"], inp[rest]])
+        pseudo = torch.cat([mixed["gt"], pseudo[rest]])
+        if image is not None:
+            image = torch.cat([mixed["image"], image[rest]])
+        return inp, pseudo, image, h
+
     def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        """L_PC: weighted Chamfer to the pseudo-GT, resampling + mixup on the whole batch."""
-        inp, pseudo = self.resample(batch["partial"], self.generator)
-        mixed = self.mixup(dict(batch, partial=inp, gt=pseudo), self.generator)
-        pred = self._predict(mixed["partial"], mixed.get("image"))
-        loss = weighted_chamfer(pred, self._to(mixed["gt"]), self.config.beta)
+        """L_PC: weighted Chamfer to the pseudo-GT with resampling and mixup: on the whole batch
+        mixed (``weak_batch="half"``) or on [mixed batch; original batch] ("doubled")."""
+        cfg = self.config
+        if cfg.weak_batch == "doubled":
+            inp, pseudo, image, _ = self._weak_inputs(batch)
+        else:
+            inp, pseudo = self.resample(batch["partial"], self.generator)
+            mixed = self.mixup(dict(batch, partial=inp, gt=pseudo), self.generator)
+            inp, pseudo, image = mixed["partial"], mixed["gt"], mixed.get("image")
+        pred = self._predict(inp, image)
+        loss = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
         return loss, {"wcd": loss.item()}
 
     def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        """L_I: DCD on the whole batch (first half mixed, second half original) plus
-        lambda * rendering loss on the original half."""
+        """L_I: DCD on the whole step's batch plus lambda * the rendering loss of the original
+        samples' predictions against their own silhouettes and cameras (see _weak_inputs)."""
         cfg = self.config
-        partial = batch["partial"]
-        if cfg.resample_in_image_step:
-            inp, pseudo = self.resample(partial, self.generator)
-        else:
-            inp, pseudo = partial, partial
-        h = partial.shape[0] // 2
-        first = _slice_batch(batch, slice(0, h))
-        mixed = self.mixup(dict(first, partial=inp[:h], gt=pseudo[:h]), self.generator) if h else None
-        if mixed is not None:
-            inp = torch.cat([mixed["partial"], inp[h:]])
-            pseudo = torch.cat([mixed["gt"], pseudo[h:]])
-            image = torch.cat([mixed["image"], batch["image"][h:]]) if "image" in batch else None
-        else:
-            image = batch.get("image")
+        inp, pseudo, image, h = self._weak_inputs(batch, cfg.resample_in_image_step)
         pred = self._predict(inp, image)
-        dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared)
-
-        sil = self._to(batch["silhouette"][h:])
-        K, R, t = (self._to(batch[k][h:]) for k in ("K", "R", "t"))
+        dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
+                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
+        originals = slice(0, None) if cfg.weak_batch == "doubled" else slice(h, None)
+        sil = self._to(batch["silhouette"][originals])
+        K, R, t = (self._to(batch[k][originals]) for k in ("K", "R", "t"))
         size = tuple(sil.shape[-2:])
         if cfg.render_size is not None and size != (cfg.render_size, cfg.render_size):
             new = (cfg.render_size, cfg.render_size)
@@ -217,7 +232,10 @@ class Trainer:
             sil = (F.interpolate(sil_4d.float(), size=new, mode="area") >= 0.5).float()
             K, size = scale_intrinsics(K, size, new), new
         rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius)
-        render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
+        if cfg.render_error == "mse":
+            render = rendering_loss_mse(rendered, sil, cfg.render_eps, cfg.render_log_threshold)
+        else:
+            render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
         loss = dcd + cfg.render_lambda * render
         return loss, {"dcd": dcd.item(), "render": render.item()}
 

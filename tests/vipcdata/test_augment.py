@@ -119,6 +119,42 @@ def test_mixup_lambda_distributions_and_seeds():
     assert not torch.equal(a[0], Mixup().draw(16, gen(2))[0])
 
 
+def naive_fps_prefix(points, count):
+    """Farthest point sampling from index 0, written out: the first ``count`` picks."""
+    chosen, d = [0], ((points - points[0]) ** 2).sum(-1)
+    while len(chosen) < count:
+        chosen.append(int(d.argmax()))
+        d = torch.minimum(d, ((points - points[chosen[-1]]) ** 2).sum(-1))
+    return points[chosen]
+
+
+def test_reference_mixup_one_lambda_fps_prefixes_and_one_shuffle():
+    """Mixup.reference(): one lambda in [0.4, 0.6] for the batch, partners a permutation, each
+    cloud the FPS-from-index-0 prefixes of itself (round(lambda N)) and of its partner (the
+    rest), shuffled by one permutation shared by the clouds of equal size."""
+    B, N = 5, 120
+    batch = {"partial": clouds(B, N), "gt": clouds(B, N) + 0.5, "image": torch.rand(B, 3, 4, 4, generator=gen(2))}
+    out = Mixup.reference()(batch, gen(3))
+    lam, partner = out["mix_lambda"], out["mix_partner"]
+    assert torch.all(lam == lam[0]) and 0.4 <= float(lam[0]) <= 0.6
+    assert sorted(partner.tolist()) == list(range(B))
+    n_own = round(float(lam.double()[0]) * N)
+    for key in ("partial", "gt"):
+        for b in range(B):
+            expect = torch.cat([naive_fps_prefix(batch[key][b], n_own),
+                                naive_fps_prefix(batch[key][int(partner[b])], N - n_own)])
+            got = out[key][b]
+            assert torch.equal(torch.sort(got, dim=0).values, torch.sort(expect, dim=0).values)
+    # One shuffle for both clouds: point j of partial and of gt come from the same slot.
+    own_partial = out["partial"][..., 0].floor() == torch.arange(B)[:, None]
+    own_gt = (out["gt"][..., 0] - 0.5).floor() == torch.arange(B)[:, None]
+    assert torch.equal(own_partial | (partner[:, None] == torch.arange(B)[:, None]),
+                       own_gt | (partner[:, None] == torch.arange(B)[:, None]))
+    assert not torch.equal(own_partial[0], torch.arange(N) < n_own) or partner[0] == 0  # shuffled
+    w = lam.float()[:, None, None, None]
+    assert torch.allclose(out["image"], w * batch["image"] + (1 - w) * batch["image"][partner])
+
+
 def test_trainer_callables():
     pts = torch.rand(4, 128, 3)
     x, pseudo = augment.resample(pts, gen())

@@ -8,6 +8,8 @@ from xmfnet.losses import (
     density_aware_chamfer,
     log_kernel,
     rendering_loss,
+    rendering_loss_mse,
+    sampled_log_kernel,
     silhouette_edge_band,
     weighted_chamfer,
 )
@@ -40,6 +42,51 @@ def test_dcd_hand_value():
     term_t_sq = ((1 - 1 / 2) + (1 - math.exp(-alpha * 4.0) / 2)) / 2
     got = density_aware_chamfer(P, T, alpha=alpha, squared=True).item()
     assert got == pytest.approx((term_p + term_t_sq) / 2, rel=1e-6)
+
+
+def test_reference_code_loss_forms_hand_values():
+    """The authors' code's forms: squared weighted Chamfer (0.75 on target -> pred), and DCD with
+    squared d, n^-0.5 count weights (+1e-6), 0.75 on target -> pred and the size factors."""
+    assert weighted_chamfer(P, T, beta=0.25, squared=True).item() == pytest.approx(0.25 * 0.5 + 0.75 * 2.0)
+    # A target of 1 point: p0, p1 both have t0 as neighbour (count 2); t0's neighbour is p0 (count 1).
+    pred = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]])
+    target = torch.tensor([[[0.0, 0.0, 0.05]]])
+    a = 40.0
+    d_p = (0.0025, 0.0125)  # squared distances p -> t0
+    term_p = sum(1 - math.exp(-a * d) * (2 / 1) / (2 ** 0.5 + 1e-6) for d in d_p) / 2
+    term_t = 1 - math.exp(-a * 0.0025) * (1 / 2) / (1 ** 0.5 + 1e-6)
+    got = density_aware_chamfer(pred, target, alpha=a, squared=True, count_power=0.5, target_weight=0.75,
+                                size_factor=True, count_eps=1e-6).item()
+    assert got == pytest.approx(0.25 * term_p + 0.75 * term_t, rel=1e-6)
+
+
+def test_sampled_log_kernel_values():
+    k = sampled_log_kernel(11, 1.5).double()
+    s2 = 1.5 ** 2
+    assert k.shape == (11, 11) and torch.equal(k, k.t()) and torch.equal(k, k.flip(0))
+    assert k[5, 5].item() == pytest.approx(-2 / s2 / (2 * math.pi * s2), rel=1e-6)  # centre: -2 s^2 / s^4
+    r2 = 25 + 25  # corner
+    assert k[0, 0].item() == pytest.approx((r2 - 2 * s2) / s2 ** 2 * math.exp(-r2 / (2 * s2)) / (2 * math.pi * s2),
+                                           rel=1e-5)
+
+
+def test_rendering_loss_mse_hand_value():
+    """A 9 x 9 square silhouette: pixels whose LoG response exceeds 0.02 weigh 0.4, the squared
+    error is averaged over pixels."""
+    sil = torch.zeros(1, 24, 24)
+    sil[0, 8:17, 8:17] = 1.0
+    response = torch.nn.functional.conv2d(sil[:, None], sampled_log_kernel()[None, None], padding=5)[0, 0]
+    band = response > 0.02
+    assert band.any() and not band[12, 12] and not band[0, 0]
+    assert band[7, 12] and not band[8, 12]  # just outside the contour, not inside
+    rendered = torch.full((1, 24, 24), 0.8) * sil  # the silhouette at 0.8: an error of 0.2 inside only
+    assert rendering_loss_mse(rendered, sil).item() == pytest.approx(81 * 0.2 ** 2 / 576, rel=1e-6)
+    halo = sil.clone()
+    halo[0, 7, 12] = 1.0  # one wrong pixel in the band: weight 0.4, squared error 0.16
+    assert rendering_loss_mse(halo, sil).item() == pytest.approx(0.16 / 576, rel=1e-6)
+    assert rendering_loss_mse(sil.clone(), sil).item() == 0.0
+    with pytest.raises(ValueError):
+        rendering_loss_mse(rendered[:, :10], sil)
 
 
 def test_dcd_is_zero_for_matching_clouds_and_batch_mean():
