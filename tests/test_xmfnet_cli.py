@@ -291,16 +291,18 @@ def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
     assert result.exit_code == 2 and "small.pth" in result.output and "weakly supervised network" in result.output
 
 
-@pytest.mark.parametrize("mode", ["supervised", "weakly"])
-def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode):
+@pytest.mark.parametrize("mode,recipe", [("supervised", "paper"), ("weakly", "paper"), ("weakly", "reference-code")])
+def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode, recipe):
     """k steps, stop, resume to the end == the same run uninterrupted: weights, optimizer
-    state and the logged losses, for the supervised and the alternating weak schedule."""
+    state and the logged losses, for the supervised, the alternating weak and the weak schedule
+    of two passes per epoch (stopped inside the L_PC pass, then inside the L_I pass)."""
     runs = {}
+    opts = ("--mode", mode, "--recipe", recipe)
     for name, stops in (("straight", ()), ("stopped", ("2", "4"))):
         run = tmp_path / name
-        for stop in stops:  # 3 batches per epoch: stop within epoch 1, then within epoch 2
-            _train(shards, run, "--mode", mode, "--max-steps", stop)
-        _train(shards, run, "--mode", mode)
+        for stop in stops:  # 3 batches per pass: within epoch 1 (its L_PC pass), then epoch 2 (or the L_I pass)
+            _train(shards, run, *opts, "--max-steps", stop)
+        _train(shards, run, *opts)
         runs[name] = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     a, b = runs["straight"], runs["stopped"]
     assert a["step"] == b["step"] > 4
@@ -357,3 +359,21 @@ def test_resume_refuses_changed_options_unless_allowed(shards, tmp_path):
     assert step3["lr"] == pytest.approx(5e-4)  # epoch 1 (0-based 0) is before the new milestone
     ckpt = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     assert ckpt["train_config"]["lr"] == 5e-4 and ckpt["scheduler"]["base_lrs"] == [5e-4]
+
+
+def test_reference_code_recipe_runs_its_schedule(shards, tmp_path):
+    """--recipe reference-code in weak mode: a full L_PC pass, then a full L_I pass per epoch, at
+    a constant 1e-4, the authors' initialisation, doubled batches and their loss forms."""
+    run = tmp_path / "ref"
+    _train(shards, run, "--mode", "weakly", "--recipe", "reference-code", "--epochs", "1", "--batch-size", "4")
+    steps = _steps(run)
+    assert [r["phase"] for r in steps] == ["pc"] * 3 + ["image"] * 3
+    assert all(r["lr"] == pytest.approx(1e-4) for r in steps)
+    cfg = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["train_config"]
+    assert (cfg["recipe"], cfg["weak_batch"], cfg["weak_schedule"], cfg["init"], cfg["render_error"]) == \
+        ("reference-code", "doubled", "passes", "reference", "mse")
+    assert cfg["milestones"] == () and cfg["wcd_squared"] and cfg["dcd_count_power"] == 0.5
+    paper = tmp_path / "paper"
+    _train(shards, paper, "--epochs", "1")
+    cfg = torch.load(paper / "checkpoints" / "last.pt", weights_only=True)["train_config"]
+    assert (cfg["recipe"], cfg["lr"], cfg["milestones"], cfg["init"]) == ("paper", 1e-3, (25, 125), "default")

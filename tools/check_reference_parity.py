@@ -11,6 +11,10 @@ it strictly into ours, and compares on unit-sphere clouds:
   * eval mode: outputs;
   * train mode (BatchNorm on batch statistics): outputs, the updated running statistics, and
     the gradients of a random linear function of the output with respect to every parameter.
+It then compares the weakly supervised losses of the reference-code recipe with the authors'
+own functions on the same clouds (their ``L2_ChamferLoss_weighted`` and ``calc_dcd``, with the
+naive Chamfer stand-in) and our LoG kernel and squared-error rendering loss with the matrix
+and expression written in their weak ``train.py``.
 Exits 1 when an output differs by more than --tolerance (default 1e-4).
 """
 
@@ -28,8 +32,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
-from reference_code import load_reference_network, reference_forward  # noqa: E402
+from reference_code import load_reference_losses, load_reference_network, reference_forward  # noqa: E402
 from xmfnet.checkpoints import from_reference, reference_config  # noqa: E402
+from xmfnet.config import RECIPES  # noqa: E402
+from xmfnet.losses import density_aware_chamfer, rendering_loss_mse, sampled_log_kernel, weighted_chamfer  # noqa: E402
 from xmfnet.nn import XMFnet  # noqa: E402
 
 
@@ -127,6 +133,32 @@ def compare(reference_dir: Path, variant: str, batch: int, seed: int, dtype: tor
     return result
 
 
+def compare_losses(reference_dir: Path, seed: int) -> list[tuple[str, float, float]]:
+    """(name, theirs, ours) for each weak-mode loss of the reference-code recipe."""
+    theirs, kernel = load_reference_losses(reference_dir)
+    cfg = RECIPES["reference-code"].train_config("weak")
+    g = torch.Generator().manual_seed(seed)
+    pred = unit_sphere_clouds(4, 2048, g)
+    target = unit_sphere_clouds(4, 2048, g)
+    small = unit_sphere_clouds(4, 1500, g)  # unequal sizes: the size factors matter
+    rows = [("weighted Chamfer (squared, 0.75 / 0.25)", theirs.L2_ChamferLoss_weighted()(target, pred).item(),
+             weighted_chamfer(pred, target, cfg.beta, cfg.wcd_squared).item())]
+    for name, t in (("DCD, equal sizes", target), ("DCD, 2048 vs 1500 points", small)):
+        ours = density_aware_chamfer(pred, t, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
+                                     cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
+        rows.append((name, theirs.calc_dcd(pred, t)[0].mean().item(), ours.item()))
+    rows.append(("11x11 LoG kernel (max abs difference)", 0.0, (sampled_log_kernel() - kernel).abs().max().item()))
+    mask = torch.zeros(4, 224, 224)
+    mask[:, 60:170, 80:150] = 1.0
+    proj = (0.8 * mask + 0.3 * torch.rand(4, 224, 224, generator=g)).clamp(0, 1)
+    # Their expression, with their matrix: mean(((proj - mask) * where(LoG(mask) > tau, 0.4, 1))^2).
+    edge = torch.nn.functional.conv2d(mask.unsqueeze(1), kernel[None, None], padding="same").squeeze(1)
+    theirs_render = torch.mean(((proj - mask) * torch.where(edge > cfg.render_log_threshold, 0.4, 1.0)) ** 2)
+    rows.append(("rendering loss (squared error, LoG mask)", theirs_render.item(),
+                 rendering_loss_mse(proj, mask, cfg.render_eps, cfg.render_log_threshold).item()))
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference-dir", required=True, type=Path, help="checkout of diegovalsesia/XMFnet")
@@ -150,9 +182,14 @@ def main() -> int:
               f"| {r['running_stats_max_abs_diff']:.2e} | {r['grad_max_rel_diff']:.2e} ({r['grad_worst_parameter']}) |")
     for r in rows:
         print(f"{r['variant']}: gradients zero in exact arithmetic (not compared): {', '.join(r['grad_skipped_zero'])}")
+    losses = compare_losses(args.reference_dir, args.seed)
+    print("\n| reference-code loss | theirs | ours | abs diff |\n|---|---|---|---|")
+    for name, a, b in losses:
+        print(f"| {name} | {a:.8g} | {b:.8g} | {abs(a - b):.2e} |")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        args.json.write_text(json.dumps({"networks": rows, "losses": losses}, indent=2))
     bad = [r["variant"] for r in rows if max(r["eval_max_abs_diff"], r["train_max_abs_diff"]) > args.tolerance]
+    bad += [name for name, a, b in losses if abs(a - b) > args.tolerance * max(1.0, abs(a))]
     if bad:
         print(f"FAIL: outputs differ by more than {args.tolerance} for {', '.join(bad)}")
         return 1

@@ -61,11 +61,13 @@ def _fps_module() -> types.ModuleType:
 
 def _chamfer_module() -> types.ModuleType:
     class ChamferDistance(torch.nn.Module):
-        """Squared nearest distances both ways, brute force: (B, N, 3), (B, M, 3) -> (B, N), (B, M)."""
+        """Squared nearest distances both ways and their indices, brute force, as the CUDA
+        extension returns them: (B, N, 3), (B, M, 3) -> (B, N), (B, M), (B, N), (B, M)."""
 
         def forward(self, a, b):
             d = ((a.unsqueeze(2) - b.unsqueeze(1)) ** 2).sum(-1)
-            return d.min(2).values, d.min(1).values
+            (d1, i1), (d2, i2) = d.min(2), d.min(1)
+            return d1, d2, i1.int(), i2.int()
 
     mod = types.ModuleType("chamfer_distance")
     mod.ChamferDistance = ChamferDistance
@@ -139,6 +141,26 @@ def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.
     finally:
         sys.path.remove(str(tmp))
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_reference_losses(reference_dir: str | Path):
+    """The weak training code's loss module (``weakly_supervised/decoder/utils/utils.py``:
+    ``calc_dcd``, ``L2_ChamferLoss_weighted``, ...) with the naive Chamfer stand-in, and the
+    11 x 11 LoG matrix written in ``weakly_supervised/train.py``, as (module, (11, 11) tensor)."""
+    import importlib.util
+    import re
+
+    root = Path(reference_dir)
+    sys.modules.update(fps=_fps_module(), chamfer_distance=_chamfer_module())
+    _stub_missing_plotting()
+    spec = importlib.util.spec_from_file_location("xmfnet_reference_losses",
+                                                  root / "weakly_supervised/decoder/utils/utils.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    text = (root / "weakly_supervised/train.py").read_text()
+    rows = re.search(r"np\.mat\('([^']*)'\)", text).group(1).split(";")
+    kernel = torch.tensor([[float(v) for v in row.split(",")] for row in rows])
+    return module, kernel
 
 
 def reference_forward(net: torch.nn.Module, partial: torch.Tensor, image: torch.Tensor) -> torch.Tensor:

@@ -210,7 +210,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                                      param_hint="--image-weights") from None
 
     def epoch_data(epoch: int):
-        loader.set_epoch(epoch, trainer.batch_in_epoch if epoch == trainer.epoch else 0)
+        loader.set_epoch(epoch, trainer.batch_in_epoch if epoch == trainer.data_epoch else 0)
         return loader
 
     def val_data(epoch: int):

@@ -160,6 +160,9 @@ class TrainConfig(_DictMixin):
     weak_batch: "half" (L_PC on the mixed batch; L_I on [first half mixed; second half
         original]) or "doubled" (the authors' code: every step on [mixed batch; original
         batch], 2 x the loader's batch, the rendering term on the original half).
+    weak_schedule: "alternate" (L_PC on even steps, L_I on odd ones) or "passes" (the authors'
+        code: each epoch a full pass of L_PC steps, then a full pass of L_I steps; the data
+        source is asked for epoch 2e, then 2e + 1).
     render_size: render (and compare silhouettes) at this square size instead of the
         silhouette's own; intrinsics are rescaled. None keeps the input resolution.
     resample_in_image_step: feed resampled partials in the L_I step too (else originals).
@@ -198,6 +201,7 @@ class TrainConfig(_DictMixin):
     log_sigma: float = 1.0
     edge_band: int = 2
     weak_batch: str = "half"
+    weak_schedule: str = "alternate"
     render_size: int | None = None
     resample_in_image_step: bool = True
     init: str = "default"
@@ -218,6 +222,8 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"render_error must be 'l1' or 'mse', got {self.render_error!r}")
         if self.weak_batch not in ("half", "doubled"):
             raise ValueError(f"weak_batch must be 'half' or 'doubled', got {self.weak_batch!r}")
+        if self.weak_schedule not in ("alternate", "passes"):
+            raise ValueError(f"weak_schedule must be 'alternate' or 'passes', got {self.weak_schedule!r}")
 
 
 @dataclass(frozen=True)
@@ -228,8 +234,7 @@ class Recipe:
     supervised, weak: ``TrainConfig`` field values of each mode (the rest: the defaults).
     mixup: ``vipcdata.augment.Mixup`` field values of the weak mode.
     Not (yet) part of the reference-code recipe: the authors' PyTorch3D renderer (both recipes
-    use ``xmfnet.render``), their range-image resampling (both use ``vipcdata.augment.Resample``)
-    and their epoch layout (a full L_PC pass, then a full L_I pass; both recipes alternate steps).
+    use ``xmfnet.render``) and their range-image resampling (both use ``vipcdata.augment.Resample``).
     """
 
     name: str
@@ -261,13 +266,13 @@ RECIPES: dict[str, Recipe] = {
     # made the published numbers: their initialisation; supervised at a constant 1e-3 for 161 epochs (range(0, 161); its
     # lower lr never reaches the optimizer); weak at a constant 1e-4 for 201 epochs, batch 32
     # doubled to 64 as [mixed; original], squared distances, DCD with n^-0.5 count weights and
-    # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, and its
-    # mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
+    # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, each
+    # epoch a full L_PC pass then a full L_I pass, and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
     "reference-code": Recipe(
         name="reference-code",
         supervised=(("lr", 1e-3), ("milestones", ()), ("epochs", 161), ("batch_size", 128), ("init", "reference")),
         weak=(("lr", 1e-4), ("milestones", ()), ("epochs", 201), ("batch_size", 32), ("init", "reference"),
-              ("weak_batch", "doubled"), ("wcd_squared", True), ("beta", 0.25),
+              ("weak_batch", "doubled"), ("weak_schedule", "passes"), ("wcd_squared", True), ("beta", 0.25),
               ("dcd_squared", True), ("dcd_alpha", 40.0), ("dcd_count_power", 0.5),
               ("dcd_target_weight", 0.75), ("dcd_size_factor", True), ("dcd_count_eps", 1e-6),
               ("render_error", "mse"), ("render_lambda", 0.10), ("render_eps", 0.4),

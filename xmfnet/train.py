@@ -105,7 +105,8 @@ class Trainer:
     Attributes:
         model: the bare :class:`XMFnet` (unwrapped; what checkpoints store).
         epoch: completed epochs; step: optimizer steps taken; batch_in_epoch: batches of
-            the current epoch already consumed (non-zero only after a mid-epoch stop).
+            the current epoch (pass) already consumed (non-zero only after a mid-epoch stop);
+            pass_in_epoch: 0, or 1 in the L_I pass of ``weak_schedule="passes"``.
     """
 
     def __init__(
@@ -151,6 +152,7 @@ class Trainer:
         self.epoch = 0
         self.step = 0
         self.batch_in_epoch = 0
+        self.pass_in_epoch = 0
 
     # ------------------------------------------------------------------ helpers
 
@@ -241,10 +243,24 @@ class Trainer:
 
     # ------------------------------------------------------------------ steps
 
+    @property
+    def passes_per_epoch(self) -> int:
+        """2 for the weak mode's ``weak_schedule="passes"`` (an L_PC pass, then an L_I pass)."""
+        return 2 if self.config.mode == "weak" and self.config.weak_schedule == "passes" else 1
+
+    @property
+    def data_epoch(self) -> int:
+        """The epoch the data source is asked for: the epoch, or with two passes per epoch,
+        2 x epoch + pass (each pass its own shuffle)."""
+        return self.epoch * self.passes_per_epoch + self.pass_in_epoch
+
     def phase(self, step: int | None = None) -> str:
-        """Loss used at a step: "supervised", or "pc" (even steps) / "image" (odd) in weak mode."""
+        """Loss used at a step: "supervised", or in weak mode "pc" / "image": by step parity
+        (even / odd) with ``weak_schedule="alternate"``, by the current pass with "passes"."""
         if self.config.mode == "supervised":
             return "supervised"
+        if self.passes_per_epoch == 2:
+            return "pc" if self.pass_in_epoch == 0 else "image"
         return "pc" if (self.step if step is None else step) % 2 == 0 else "image"
 
     def train_step(self, batch: Batch) -> dict[str, float]:
@@ -292,45 +308,49 @@ class Trainer:
         if max_steps is not None and self.step >= max_steps:
             return summary
         while self.epoch < epochs:
-            batches = data(self.epoch) if callable(data) else data
             sums: dict[str, float] = defaultdict(float)
             counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
             t_epoch = time.perf_counter()
-            total = len(batches) + getattr(batches, "start_step", 0) if hasattr(batches, "__len__") else None
-            bar = tqdm(total=total, initial=self.batch_in_epoch, desc=f"epoch {self.epoch + 1}/{epochs}",
-                       disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True, leave=False)
-            t_prev = time.perf_counter()
-            # A loader that resumes mid-epoch by itself (vipcdata's, after set_epoch(epoch,
-            # step)) says so with start_step; anything else is skipped through here.
-            for i, batch in enumerate(batches, start=getattr(batches, "start_step", 0)):
-                if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
-                    continue
-                logs = self.train_step(batch)
-                now = time.perf_counter()
-                # throughput over all ranks, data loading included
-                rate = batch["partial"].shape[0] * self.ctx.world_size / max(now - t_prev, 1e-9)
-                t_prev = now
-                self.batch_in_epoch = i + 1
-                for k, v in logs.items():
-                    sums[k] += v
-                    counts[k] += 1
-                bar.update(1)
-                bar.set_postfix(loss=f"{logs['loss']:.4f}", samples_s=f"{rate:.1f}")
-                if self.step % self.config.log_every == 0:
-                    self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step, "phase": self.phase(self.step - 1),
-                               "lr": self.lr, "samples_per_s": rate, **logs})
-                if max_steps is not None and self.step >= max_steps:
-                    bar.close()
-                    self.save_checkpoint()
-                    return summary
-            bar.close()
+            while self.pass_in_epoch < self.passes_per_epoch:
+                batches = data(self.data_epoch) if callable(data) else data
+                total = len(batches) + getattr(batches, "start_step", 0) if hasattr(batches, "__len__") else None
+                desc = f"epoch {self.epoch + 1}/{epochs}" + (f" {self.phase()} pass" if self.passes_per_epoch > 1 else "")
+                bar = tqdm(total=total, initial=self.batch_in_epoch, desc=desc,
+                           disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True, leave=False)
+                t_prev = time.perf_counter()
+                # A loader that resumes mid-epoch by itself (vipcdata's, after set_epoch(epoch,
+                # step)) says so with start_step; anything else is skipped through here.
+                for i, batch in enumerate(batches, start=getattr(batches, "start_step", 0)):
+                    if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
+                        continue
+                    logs = self.train_step(batch)
+                    now = time.perf_counter()
+                    # throughput over all ranks, data loading included
+                    rate = batch["partial"].shape[0] * self.ctx.world_size / max(now - t_prev, 1e-9)
+                    t_prev = now
+                    self.batch_in_epoch = i + 1
+                    for k, v in logs.items():
+                        sums[k] += v
+                        counts[k] += 1
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{logs['loss']:.4f}", samples_s=f"{rate:.1f}")
+                    if self.step % self.config.log_every == 0:
+                        self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step,
+                                   "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate, **logs})
+                    if max_steps is not None and self.step >= max_steps:
+                        bar.close()
+                        self.save_checkpoint()
+                        return summary
+                bar.close()
+                self.pass_in_epoch += 1
+                self.batch_in_epoch = 0
+            self.pass_in_epoch = 0
             with warnings.catch_warnings():
                 # A run resumed at the end of an epoch steps the schedule before any optimizer
                 # step of this process: correct here, though torch warns about it.
                 warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
                 self.scheduler.step()
             self.epoch += 1
-            self.batch_in_epoch = 0
             means = all_reduce_mean({k: v / counts[k] for k, v in sums.items()}, self.ctx)
             summary = means
             record = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "lr": self.lr,
@@ -392,6 +412,7 @@ class Trainer:
             "epoch": self.epoch,
             "step": self.step,
             "batch_in_epoch": self.batch_in_epoch,
+            "pass_in_epoch": self.pass_in_epoch,
             "model_config": self.model_config.to_dict(),
             "train_config": self.config.to_dict(),
             "world_size": self.ctx.world_size,
@@ -461,6 +482,7 @@ class Trainer:
         if options:
             self._apply_schedule(ckpt["epoch"])
         self.epoch, self.step, self.batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
+        self.pass_in_epoch = ckpt.get("pass_in_epoch", 0)
         rng = ckpt["rng"]
         torch.set_rng_state(rng["torch"])
         if rng["cuda"] and torch.cuda.is_available():

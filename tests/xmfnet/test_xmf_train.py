@@ -251,3 +251,36 @@ def test_mixed_precision_training(mode, amp, tmp_path):
         tr.save_checkpoint(tmp_path / "amp.pt")
         back = Trainer.from_checkpoint(tmp_path / "amp.pt", tmp_path / "b", progress=False)
         assert back.scaler.is_enabled() and back.scaler.get_scale() == 1234.0
+
+
+def test_doubled_weak_batches_put_the_mixed_batch_before_the_originals(monkeypatch):
+    """weak_batch="doubled" (the authors' code): both phases run on [mixed batch; original batch],
+    2B samples; the rendering term sees the B originals' predictions with their own cameras."""
+    import xmfnet.train as train_module
+
+    seen = {}
+    real_render, real_predict = train_module.render_silhouette, Trainer._predict
+
+    def spy_render(points, K, R, t, size, radius):
+        seen.update(render_points=points.detach().clone(), K=K)
+        return real_render(points, K, R, t, size, radius)
+
+    def spy_predict(self, partial, image):
+        seen.update(inputs=partial.clone(), images=image.clone())
+        out = real_predict(self, partial, image)
+        seen.update(pred=out.detach().clone())
+        return out
+
+    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(Trainer, "_predict", spy_predict)
+    batch = make_batch(4, seed=6, image_size=64)
+    tr = Trainer(SMALL_WEAK, weak_config(weak_batch="doubled", resample_in_image_step=False),
+                 resample=simple_resample, mixup=simple_mixup, progress=False)
+    for step in (0, 1):  # L_PC, then L_I
+        tr.step = step
+        (tr._pc_loss if step == 0 else tr._image_loss)(batch)
+        assert seen["inputs"].shape[0] == 8
+        assert torch.equal(seen["images"][4:], batch["image"])  # the originals, after the mixed batch
+    assert torch.equal(seen["inputs"][4:], batch["partial"])  # L_I without resampling: the partials themselves
+    assert not torch.equal(seen["inputs"][:4], batch["partial"])
+    assert torch.equal(seen["render_points"], seen["pred"][4:]) and torch.equal(seen["K"], batch["K"])
