@@ -373,6 +373,7 @@ def test_reference_code_recipe_runs_its_schedule(shards, tmp_path):
     assert (cfg["recipe"], cfg["weak_batch"], cfg["weak_schedule"], cfg["init"], cfg["render_error"]) == \
         ("reference-code", "doubled", "passes", "reference", "mse")
     assert cfg["milestones"] == () and cfg["wcd_squared"] and cfg["dcd_count_power"] == 0.5
+    assert (cfg["render_profile"], cfg["render_points_per_pixel"], cfg["render_value"]) == ("linear", 16, 0.8)
     paper = tmp_path / "paper"
     _train(shards, paper, "--epochs", "1")
     cfg = torch.load(paper / "checkpoints" / "last.pt", weights_only=True)["train_config"]

@@ -156,6 +156,10 @@ class TrainConfig(_DictMixin):
         threshold ``render_log_threshold``).
     render_lambda, render_eps, render_radius: rendering loss weight, edge-band weight
         and splat radius (normalised units, see ``xmfnet.render``).
+    render_profile, render_points_per_pixel, render_value: the splat profile ("smooth" or
+        "linear"), how many points nearest in depth each pixel composites (0: all) and the
+        value of a covered pixel; the authors' code's PyTorch3D points renderer is "linear",
+        16, 0.8 (see ``xmfnet.render.render_silhouette``).
     log_sigma, edge_band: LoG sigma and band half-width, in pixels of the render ("l1").
     weak_batch: "half" (L_PC on the mixed batch; L_I on [first half mixed; second half
         original]) or "doubled" (the authors' code: every step on [mixed batch; original
@@ -198,6 +202,9 @@ class TrainConfig(_DictMixin):
     render_lambda: float = 0.15
     render_eps: float = 0.4
     render_radius: float = 0.025
+    render_profile: str = "smooth"
+    render_points_per_pixel: int = 0
+    render_value: float = 1.0
     log_sigma: float = 1.0
     edge_band: int = 2
     weak_batch: str = "half"
@@ -233,8 +240,8 @@ class Recipe:
     name: key in ``RECIPES``.
     supervised, weak: ``TrainConfig`` field values of each mode (the rest: the defaults).
     mixup: ``vipcdata.augment.Mixup`` field values of the weak mode.
-    Not (yet) part of the reference-code recipe: the authors' PyTorch3D renderer (both recipes
-    use ``xmfnet.render``) and their range-image resampling (both use ``vipcdata.augment.Resample``).
+    Not (yet) part of the reference-code recipe: their range-image resampling (both recipes use
+    ``vipcdata.augment.Resample``).
     """
 
     name: str
@@ -267,7 +274,8 @@ RECIPES: dict[str, Recipe] = {
     # lower lr never reaches the optimizer); weak at a constant 1e-4 for 201 epochs, batch 32
     # doubled to 64 as [mixed; original], squared distances, DCD with n^-0.5 count weights and
     # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, each
-    # epoch a full L_PC pass then a full L_I pass, and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
+    # epoch a full L_PC pass then a full L_I pass, its renderer's splats (PyTorch3D points: linear
+    # weights, 16 per pixel, value 0.8) and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
     "reference-code": Recipe(
         name="reference-code",
         supervised=(("lr", 1e-3), ("milestones", ()), ("epochs", 161), ("batch_size", 128), ("init", "reference")),
@@ -276,7 +284,8 @@ RECIPES: dict[str, Recipe] = {
               ("dcd_squared", True), ("dcd_alpha", 40.0), ("dcd_count_power", 0.5),
               ("dcd_target_weight", 0.75), ("dcd_size_factor", True), ("dcd_count_eps", 1e-6),
               ("render_error", "mse"), ("render_lambda", 0.10), ("render_eps", 0.4),
-              ("render_log_threshold", 0.02)),
+              ("render_log_threshold", 0.02), ("render_profile", "linear"), ("render_points_per_pixel", 16),
+              ("render_value", 0.8)),
         mixup=(("uniform", (0.4, 0.6)), ("per_batch", True), ("partner", "permutation"),
                ("sampling", "fps"), ("fps_start", "first"), ("shuffle_points", True)),
     ),

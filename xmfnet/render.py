@@ -15,10 +15,15 @@ Each point contributes, to every pixel centre p within its radius, an opacity
     alpha(p) = (1 - |p - uv|^2 / r_px^2)^2        (0 outside the disk)
 
 which is 1 at the centre and falls to 0 at the rim with zero slope (C1, so gradients
-are continuous in the point position). Pixels composite as ``1 - prod_i (1 - alpha_i)``,
+are continuous in the point position); ``profile="linear"`` uses ``1 - |p - uv|^2 / r_px^2``,
+PyTorch3D's point weights. Pixels composite as ``value * (1 - prod_i (1 - alpha_i))``, over
+every point that covers the pixel or, with ``points_per_pixel=K``, over the K nearest in depth
+(PyTorch3D's rasteriser keeps K per pixel; its alpha compositing of points that all carry the
+feature ``value`` gives exactly this; the authors' code renders with K = 16, value 0.8);
 evaluated as ``1 - exp(sum_i log(1 - alpha_i))`` with one ``scatter_add`` over a window
 of pixels around every point: no loop over points or pixels, and the work is
-O(B N r_px^2), independent of the image size.
+O(B N r_px^2), independent of the image size (plus two sorts of the (point, pixel) pairs
+for ``points_per_pixel``).
 """
 
 from __future__ import annotations
@@ -102,6 +107,9 @@ def render_silhouette(
     image_size: tuple[int, int] = (224, 224),
     radius: float = DEFAULT_RADIUS,
     znear: float = 1e-3,
+    profile: str = "smooth",
+    points_per_pixel: int = 0,
+    value: float = 1.0,
 ) -> torch.Tensor:
     """Soft silhouette of a batch of point clouds (see the module docstring).
 
@@ -112,11 +120,16 @@ def render_silhouette(
         image_size: (H, W) in pixels.
         radius: splat radius in normalised units (shorter side spans [-1, 1]).
         znear: points with camera depth <= znear are not drawn.
+        profile: "smooth" ((1 - d^2 / r^2)^2) or "linear" (1 - d^2 / r^2, PyTorch3D's).
+        points_per_pixel: composite only the K nearest covering points in depth (0: all).
+        value: the silhouette's value where fully covered (PyTorch3D: the points' feature).
 
     Returns:
-        (B, H, W) float in [0, 1], differentiable w.r.t. ``points`` (and the camera).
+        (B, H, W) float in [0, value], differentiable w.r.t. ``points`` (and the camera).
         Computed in float32 (float64 inputs stay float64), autocast disabled.
     """
+    if profile not in ("smooth", "linear"):
+        raise ValueError(f"profile must be 'smooth' or 'linear', got {profile!r}")
     if points.dim() != 3 or points.shape[-1] != 3:
         raise ValueError(f"expected (B, N, 3) points, got {tuple(points.shape)}")
     H, W = int(image_size[0]), int(image_size[1])
@@ -135,11 +148,40 @@ def render_silhouette(
         pix = centre.unsqueeze(2) + off  # (B, N, P, 2)
         d2 = ((pix.to(dtype) - uv.unsqueeze(2)) ** 2).sum(-1)  # (B, N, P)
         s = (1.0 - d2 / (r_px * r_px)).clamp_min(0.0)
-        alpha = (s * s).clamp_max(_MAX_ALPHA)
+        alpha = (s * s if profile == "smooth" else s).clamp_max(_MAX_ALPHA)
         px, py = pix[..., 0], pix[..., 1]
         valid = (px >= 0) & (px < W) & (py >= 0) & (py < H) & (depth > znear).unsqueeze(-1)
-        log_t = torch.where(valid, torch.log1p(-alpha), torch.zeros_like(alpha))
         batch = torch.arange(B, device=device).view(B, 1, 1)
         flat = torch.where(valid, (batch * H + py) * W + px, torch.zeros_like(px))
+        if points_per_pixel > 0:
+            valid = valid & _nearest_in_depth(flat, valid & (d2 < r_px * r_px), depth.detach(), points_per_pixel)
+        log_t = torch.where(valid, torch.log1p(-alpha), torch.zeros_like(alpha))
         acc = torch.zeros(B * H * W, dtype=dtype, device=device).scatter_add(0, flat.reshape(-1), log_t.reshape(-1))
-        return -torch.expm1(acc).view(B, H, W)
+        return -value * torch.expm1(acc).view(B, H, W)
+
+
+@torch.no_grad()
+def _nearest_in_depth(flat: torch.Tensor, covers: torch.Tensor, depth: torch.Tensor, k: int) -> torch.Tensor:
+    """Which (point, pixel) pairs are among the k nearest in depth of the points covering
+    their pixel.
+
+    Args:
+        flat: (B, N, P) int64 pixel index of each pair; covers: (B, N, P) bool, the pair's
+            point covers that pixel; depth: (B, N) camera depth of the points.
+    Returns:
+        (B, N, P) bool.
+    """
+    big = flat.numel() + 1
+    key_pix = torch.where(covers, flat, torch.full_like(flat, big)).reshape(-1)
+    key_depth = depth.unsqueeze(-1).expand_as(flat).reshape(-1)
+    order = torch.sort(key_depth, stable=True).indices  # by depth, then (stably) by pixel
+    order = order[torch.sort(key_pix[order], stable=True).indices]
+    pix_sorted = key_pix[order]
+    pos = torch.arange(pix_sorted.numel(), device=flat.device)
+    starts = torch.ones_like(pix_sorted, dtype=torch.bool)
+    starts[1:] = pix_sorted[1:] != pix_sorted[:-1]
+    first = torch.cummax(torch.where(starts, pos, torch.zeros_like(pos)), 0).values
+    keep_sorted = (pos - first < k) & (pix_sorted != big)
+    keep = torch.zeros_like(keep_sorted)
+    keep[order] = keep_sorted
+    return keep.view_as(flat)

@@ -233,7 +233,8 @@ class Trainer:
             sil_4d = sil if sil.dim() == 4 else sil.unsqueeze(1)
             sil = (F.interpolate(sil_4d.float(), size=new, mode="area") >= 0.5).float()
             K, size = scale_intrinsics(K, size, new), new
-        rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius)
+        rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius, profile=cfg.render_profile,
+                                     points_per_pixel=cfg.render_points_per_pixel, value=cfg.render_value)
         if cfg.render_error == "mse":
             render = rendering_loss_mse(rendered, sil, cfg.render_eps, cfg.render_log_threshold)
         else:

@@ -56,6 +56,33 @@ def test_compositing_and_culling():
     assert render_silhouette(behind, K, R, t, (9, 9), 0.6).abs().sum() == 0
 
 
+def test_pytorch3d_style_points_against_a_per_pixel_loop():
+    """profile="linear", points_per_pixel=K, value=v (the authors' renderer settings): each pixel
+    is v (1 - prod (1 - alpha)) over the K covering points nearest in depth, alpha = 1 - d^2 / r^2;
+    compared with an explicit loop over pixels and points."""
+    g = torch.Generator().manual_seed(0)
+    H = W = 14
+    K, R, t = pinhole(40.0, 6.5, 6.5, dtype=torch.float64)
+    pts = torch.cat([(torch.rand(1, 40, 2, generator=g, dtype=torch.float64) - 0.5) * 0.25,
+                     1.0 + torch.rand(1, 40, 1, generator=g, dtype=torch.float64)], -1)
+    pts[..., :2] *= pts[..., 2:]  # spread in the image whatever the depth
+    radius, k, value = 0.4, 3, 0.8
+    img = render_silhouette(pts, K, R, t, (H, W), radius, profile="linear", points_per_pixel=k, value=value)
+    uv, depth = project_points(pts, K, R, t)
+    r2 = radius_in_pixels(radius, (H, W)) ** 2
+    most = 0
+    for row in range(H):
+        for col in range(W):
+            cover = sorted((float(depth[0, n]), 1 - float(((uv[0, n] - torch.tensor([col, row])) ** 2).sum()) / r2)
+                           for n in range(40) if float(((uv[0, n] - torch.tensor([col, row])) ** 2).sum()) < r2)
+            most = max(most, len(cover))
+            through = math.prod(1 - min(a, 1 - 1e-4) for _, a in cover[:k])
+            assert img[0, row, col].item() == pytest.approx(value * (1 - through), abs=1e-9), (row, col)
+    assert most > k  # some pixels had more covering points than are kept
+    full = render_silhouette(pts, K, R, t, (H, W), radius, profile="linear")
+    assert (full >= img / value - 1e-12).all() and (full > img / value + 1e-6).any()
+
+
 def test_renderer_gradcheck():
     K, R, t = pinhole(6.0, 3.5, 3.5, dtype=torch.float64)
     pts = torch.tensor([[[0.05, -0.02, 1.0], [-0.13, 0.11, 1.1], [0.2, 0.21, 0.9]]], dtype=torch.float64,

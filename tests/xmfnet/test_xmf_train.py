@@ -92,9 +92,9 @@ def test_render_size_rescales_camera_and_silhouette(monkeypatch):
     seen = {}
     real_render, real_loss = train_module.render_silhouette, train_module.rendering_loss
 
-    def spy_render(points, K, R, t, size, radius):
+    def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(K=K, size=size, n=points.shape[0])
-        return real_render(points, K, R, t, size, radius)
+        return real_render(points, K, R, t, size, radius, **kw)
 
     def spy_loss(rendered, sil, *args):
         seen.update(rendered=rendered.shape, sil=sil)
@@ -124,9 +124,9 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
     seen = {}
     real_render, real_dcd = train_module.render_silhouette, train_module.density_aware_chamfer
 
-    def spy_render(points, K, R, t, size, radius):
+    def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(points=points.detach().clone(), K=K, R=R, t=t)
-        return real_render(points, K, R, t, size, radius)
+        return real_render(points, K, R, t, size, radius, **kw)
 
     def spy_dcd(pred, target, *args):
         seen.update(pred=pred.detach().clone())
@@ -261,9 +261,9 @@ def test_doubled_weak_batches_put_the_mixed_batch_before_the_originals(monkeypat
     seen = {}
     real_render, real_predict = train_module.render_silhouette, Trainer._predict
 
-    def spy_render(points, K, R, t, size, radius):
+    def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(render_points=points.detach().clone(), K=K)
-        return real_render(points, K, R, t, size, radius)
+        return real_render(points, K, R, t, size, radius, **kw)
 
     def spy_predict(self, partial, image):
         seen.update(inputs=partial.clone(), images=image.clone())
