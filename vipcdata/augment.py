@@ -156,6 +156,114 @@ class Resample:
         return out
 
 
+def _rotation_xyz(angles: torch.Tensor) -> torch.Tensor:
+    """(B, 3) angles -> (B, 3, 3) Rx(a) @ Ry(b) @ Rz(c)."""
+    c, s = angles.cos(), angles.sin()
+    one, zero = torch.ones_like(c[:, 0]), torch.zeros_like(c[:, 0])
+    rx = torch.stack([one, zero, zero, zero, c[:, 0], -s[:, 0], zero, s[:, 0], c[:, 0]], 1).view(-1, 3, 3)
+    ry = torch.stack([c[:, 1], zero, s[:, 1], zero, one, zero, -s[:, 1], zero, c[:, 1]], 1).view(-1, 3, 3)
+    rz = torch.stack([c[:, 2], -s[:, 2], zero, s[:, 2], c[:, 2], zero, zero, zero, one], 1).view(-1, 3, 3)
+    return rx @ ry @ rz
+
+
+@dataclass(frozen=True)
+class RangeImageResample:
+    """The authors' code's resampling: a planar range image of the partial from a random pose,
+    back-projected to new points (their C++/PCL ``randpartial``, made seeded and batched).
+
+    Per cloud: a sensor rotated by Rx(a) Ry(b) Rz(c), a, b, c ~ U[0, 2 pi), placed at unit
+    distance from the origin looking at it (position -R e_z, viewing along R e_z); a
+    ``width`` x ``height`` image with focal length ``focal`` (pixels) and the principal point at
+    the image centre. Each point in front of the sensor lands on its nearest pixel, which keeps
+    the smallest range of the points landing there; a pixel no point lands on takes the
+    smallest range of the points whose 2 x 2 pixel neighbourhood (floor / ceil of the exact
+    image position) covers it (PCL's z-buffer of ``RangeImagePlanar``). Every pixel with a
+    range becomes a point on its pixel centre's ray at that range; ``points`` of them are kept
+    in a random order, repeated at random when there are fewer. At this resolution (about a
+    thousandth of the unit sphere per pixel) few points hide others: the result is mostly the
+    partial itself, quantised to the pixel grid, slightly thickened by the neighbour fill.
+
+    ``resample(partial (B, N, 3), generator) -> (input (B, points, 3), pseudo_gt = partial)``.
+    """
+
+    width: int = 1600
+    height: int = 1200
+    focal: float = 1000.0
+    points: int = 2048
+
+    def __call__(self, partial: torch.Tensor, generator: torch.Generator):
+        pts = partial.detach().cpu().to(torch.float64)
+        B = pts.shape[0]
+        R = _rotation_xyz(torch.rand(B, 3, generator=generator, dtype=torch.float64) * (2 * np.pi))
+        world, cloud = self.range_image_points(pts, R, -R[:, :, 2])  # sensor at -R e_z: unit distance
+        out = torch.empty(B, self.points, 3, dtype=torch.float64)
+        for b in range(B):  # per cloud: a random order of its pixels, cycled or cut to `points`
+            mine = world[cloud == b]
+            if len(mine) == 0:
+                raise ValueError(f"cloud {b} has no point in front of the sensor")
+            order = torch.randperm(len(mine), generator=generator)
+            if len(mine) < self.points:
+                extra = torch.randint(len(mine), (self.points - len(mine),), generator=generator)
+                order = torch.cat([order, extra])
+            out[b] = mine[order[: self.points]]
+        return out.to(partial.device, partial.dtype), partial.clone()
+
+    def range_image_points(self, pts: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
+        """The back-projected range image of every cloud from a given sensor pose.
+
+        Args:
+            pts: (B, N, 3) float64; R: (B, 3, 3) sensor -> world rotation; t: (B, 3) the
+                sensor's position (sensor -> world: p = R q + t; the sensor looks along +z).
+        Returns:
+            points: (M, 3) float64, one per pixel with a range, clouds one after another;
+            cloud: (M,) int64, the cloud each comes from.
+        """
+        B = pts.shape[0]
+        cam = (pts - t[:, None]) @ R  # R^T (p - t)
+        W, H, f = self.width, self.height, float(self.focal)
+        cx, cy = W / 2.0, H / 2.0
+        z = cam[..., 2]
+        front = z > 0
+        zs = torch.where(front, z, torch.ones_like(z))
+        xr, yr = cx + f * cam[..., 0] / zs, cy + f * cam[..., 1] / zs
+        rng = cam.norm(dim=-1)
+        base = (torch.arange(B) * (W * H))[:, None]
+
+        def pixel_ids(x, y, ok):  # (B, N) int64 -> flat ids, -1 where not usable
+            inside = ok & (x >= 0) & (x < W) & (y >= 0) & (y < H)
+            return torch.where(inside, base + y * W + x, torch.full_like(x, -1))
+
+        x, y = torch.round(xr).long(), torch.round(yr).long()
+        direct = pixel_ids(x, y, front)
+        fx, cx_ = torch.floor(xr).long(), torch.ceil(xr).long()
+        fy, cy_ = torch.floor(yr).long(), torch.ceil(yr).long()
+        around = torch.stack([pixel_ids(nx, ny, front & ~((nx == x) & (ny == y)) & (direct >= 0))
+                              for nx, ny in ((fx, fy), (fx, cy_), (cx_, fy), (cx_, cy_))], -1)
+
+        def smallest(ids, ranges):  # unique pixel ids and the smallest range landing on each
+            keep = ids >= 0
+            uniq, inv = torch.unique(ids[keep], return_inverse=True)
+            best = torch.full((len(uniq),), float("inf"), dtype=ranges.dtype)
+            return uniq, best.scatter_reduce(0, inv, ranges[keep], "amin")
+
+        d_ids, d_rng = smallest(direct, rng)
+        n_ids, n_rng = smallest(around, rng[..., None].expand_as(around))
+        filled = ~torch.isin(n_ids, d_ids)
+        ids = torch.cat([d_ids, n_ids[filled]])
+        ranges = torch.cat([d_rng, n_rng[filled]])
+        cloud, local = ids // (W * H), ids % (W * H)
+        i, j = (local // W).to(torch.float64), (local % W).to(torch.float64)
+        zc = f * ranges / torch.sqrt((cy - i) ** 2 + (cx - j) ** 2 + f * f)
+        back = torch.stack([(j - cx) * zc / f, (i - cy) * zc / f, zc], -1)  # camera frame
+        return (R[cloud] @ back[..., None])[..., 0] + t[cloud], cloud
+
+    def batch(self, batch: dict, generator: torch.Generator) -> dict:
+        """Batch-dict form (a stream transform), as :meth:`Resample.batch`."""
+        out = dict(batch)
+        out["partial"], out["pseudo_gt"] = self(batch["partial"], generator)
+        return out
+
+
 @dataclass(frozen=True)
 class Mixup:
     """Symmetric mixup of a batch dict.

@@ -171,9 +171,11 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     pairs = _pairs(model_cfg, pairing)
     resample = mixup = None
     if train_cfg.mode == "weak":
-        from vipcdata.augment import Mixup, Resample
+        from vipcdata.augment import Mixup, RangeImageResample, Resample
 
-        resample, mixup = Resample(), Mixup(**chosen.mixup_config())
+        resample = (RangeImageResample(points=model_cfg.num_points) if chosen.resample == "range-image"
+                    else Resample())
+        mixup = Mixup(**chosen.mixup_config())
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch)
     loader = make_loader(stream, num_workers=workers, device=device)

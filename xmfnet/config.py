@@ -240,14 +240,16 @@ class Recipe:
     name: key in ``RECIPES``.
     supervised, weak: ``TrainConfig`` field values of each mode (the rest: the defaults).
     mixup: ``vipcdata.augment.Mixup`` field values of the weak mode.
-    Not (yet) part of the reference-code recipe: their range-image resampling (both recipes use
-    ``vipcdata.augment.Resample``).
+    resample: the weak mode's further partialisation: "occlusion" (``vipcdata.augment.Resample``,
+        the paper's "remove random portions") or "range-image" (``RangeImageResample``, the
+        authors' code's).
     """
 
     name: str
     supervised: tuple[tuple[str, Any], ...]
     weak: tuple[tuple[str, Any], ...]
     mixup: tuple[tuple[str, Any], ...]
+    resample: str = "occlusion"
 
     def train_config(self, mode: str, **overrides: Any) -> TrainConfig:
         """The ``TrainConfig`` of ``mode`` ("supervised" or "weak"), with overrides (None skipped)."""
@@ -275,7 +277,7 @@ RECIPES: dict[str, Recipe] = {
     # doubled to 64 as [mixed; original], squared distances, DCD with n^-0.5 count weights and
     # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, each
     # epoch a full L_PC pass then a full L_I pass, its renderer's splats (PyTorch3D points: linear
-    # weights, 16 per pixel, value 0.8) and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
+    # weights, 16 per pixel, value 0.8), its range-image resampling and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
     "reference-code": Recipe(
         name="reference-code",
         supervised=(("lr", 1e-3), ("milestones", ()), ("epochs", 161), ("batch_size", 128), ("init", "reference")),
@@ -288,6 +290,7 @@ RECIPES: dict[str, Recipe] = {
               ("render_value", 0.8)),
         mixup=(("uniform", (0.4, 0.6)), ("per_batch", True), ("partner", "permutation"),
                ("sampling", "fps"), ("fps_start", "first"), ("shuffle_points", True)),
+        resample="range-image",
     ),
 }
 

@@ -1,5 +1,6 @@
 """vipcdata.augment: resampling and symmetric mixup on batches and inside the stream."""
 
+import math
 import sys
 from pathlib import Path
 
@@ -177,3 +178,56 @@ def test_augmentations_inside_the_stream(ours_shards):
         assert torch.equal(a["partial"], c["partial"]) and torch.equal(a["image"], c["image"])
     with pytest.raises(ValueError, match="float32"):
         StreamConfig(transforms=(augment.mixup,), image_dtype="uint8")
+
+
+def naive_range_image(points, R, t, width, height, focal):
+    """The z-buffer as a loop over points, in their order (PCL's RangeImagePlanar rules): a
+    point's own pixel takes it if no point hit that pixel yet or if it is nearer; the other
+    pixels of its floor/ceil 2 x 2 neighbourhood that no point hit yet keep the smallest range
+    offered; then each pixel with a range is back-projected through its centre."""
+    cx, cy = width / 2, height / 2
+    hit, offered = {}, {}
+    for p in points:
+        q = R.T @ (p - t)
+        if q[2] <= 0:
+            continue
+        r = float(q.norm())
+        xr, yr = cx + focal * float(q[0] / q[2]), cy + focal * float(q[1] / q[2])
+        x, y = round(xr), round(yr)
+        if not (0 <= x < width and 0 <= y < height):
+            continue
+        for nx in {math.floor(xr), math.ceil(xr)}:
+            for ny in {math.floor(yr), math.ceil(yr)}:
+                if (nx, ny) != (x, y) and 0 <= nx < width and 0 <= ny < height and (nx, ny) not in hit:
+                    offered[(nx, ny)] = min(offered.get((nx, ny), math.inf), r)
+        hit[(x, y)] = min(hit.get((x, y), math.inf), r)
+    ranges = {**{k: v for k, v in offered.items() if k not in hit}, **hit}
+    front = sum(1 for p in points if (R.T @ (p - t))[2] > 0)
+    out = []
+    for (x, y), r in ranges.items():
+        z = focal * r / math.sqrt((cy - y) ** 2 + (cx - x) ** 2 + focal ** 2)
+        out.append(R @ torch.tensor([(x - cx) * z / focal, (y - cy) * z / focal, z], dtype=torch.float64) + t)
+    return torch.stack(out), len(hit), front
+
+
+def test_range_image_resampling_against_a_naive_z_buffer():
+    """Small image (occlusions and neighbour fills happen): the vectorised range image equals a
+    point-by-point z-buffer; the resampled cloud is made of those points, seeded."""
+    g = torch.Generator().manual_seed(4)
+    pts = sphere(2, 300, seed=3).double() * 0.6
+    res = augment.RangeImageResample(width=40, height=30, focal=25.0, points=256)
+    R = augment._rotation_xyz(torch.rand(2, 3, generator=g, dtype=torch.float64) * 6.283)
+    t = -R[:, :, 2]
+    world, cloud = res.range_image_points(pts, R, t)
+    for b in range(2):
+        expect, direct, front = naive_range_image(pts[b], R[b], t[b], 40, 30, 25.0)
+        got = world[cloud == b]
+        assert len(got) == len(expect) and direct < front < len(got)  # points merged in pixels, and fills
+        assert torch.allclose(torch.sort(got, 0).values, torch.sort(expect, 0).values, atol=1e-9)
+    out, pseudo = res(pts.float(), gen(1))
+    assert out.shape == (2, 256, 3) and torch.equal(pseudo, pts.float())
+    again, _ = res(pts.float(), gen(1))
+    assert torch.equal(out, again) and not torch.equal(out, res(pts.float(), gen(2))[0])
+    # At the authors' resolution few points are hidden: the result hugs the partial.
+    full, _ = augment.RangeImageResample()(pts.float(), gen(0))
+    assert full.shape == (2, 2048, 3) and dist(full[0], pts[0].float()).min(1).values.max() < 5e-3
