@@ -378,3 +378,28 @@ def test_reference_code_recipe_runs_its_schedule(shards, tmp_path):
     _train(shards, paper, "--epochs", "1")
     cfg = torch.load(paper / "checkpoints" / "last.pt", weights_only=True)["train_config"]
     assert (cfg["recipe"], cfg["lr"], cfg["milestones"], cfg["init"]) == ("paper", 1e-3, (25, 125), "default")
+
+
+def test_torchrun_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path):
+    """Under torchrun (2 ranks, gloo): stopped after 1 of the 3 steps of epoch 1 and resumed, the
+    run ends with the weights and optimizer state of the uninterrupted one."""
+    import os
+    import subprocess
+    import sys
+
+    def torchrun(out, port, *extra):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
+               "-m", "xmfnet.cli", "train", "--shards", str(shards / "shards"), "--out", str(out), "--preset", "small",
+               "--mode", "weakly", "--epochs", "2", "--batch-size", "2", "--workers", "1", "--no-progress", *extra]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        assert proc.returncode == 0, proc.stderr[-3000:]
+
+    torchrun(tmp_path / "straight", 29541)
+    torchrun(tmp_path / "stopped", 29542, "--max-steps", "1")
+    torchrun(tmp_path / "stopped", 29543)
+    a, b = (torch.load(tmp_path / n / "checkpoints" / "last.pt", weights_only=True) for n in ("straight", "stopped"))
+    assert a["step"] == b["step"] == 6 and a["world_size"] == b["world_size"] == 2
+    assert all(torch.equal(v, b["model"][k]) for k, v in a["model"].items())
+    assert all(torch.equal(v, b["optimizer"]["state"][p][k]) for p, s in a["optimizer"]["state"].items()
+               for k, v in s.items())
+    assert [r["loss"] for r in _steps(tmp_path / "straight")] == [r["loss"] for r in _steps(tmp_path / "stopped")]
