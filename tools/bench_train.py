@@ -84,7 +84,8 @@ def model_step(preset: str, batch: int, device: torch.device, reference_dir: str
 
         def forward(p, i):
             return reference_forward(model, p, i)
-    partial = torch.rand(batch, 2048, 3, device=device) - 0.5
+    points = 2048 if reference_dir is not None else get_config(preset).num_points
+    partial = torch.rand(batch, points, 3, device=device) - 0.5
     image = torch.rand(batch, 3, 224, 224, device=device)
     gt = torch.rand(batch, 2048, 3, device=device) - 0.5
 
