@@ -103,19 +103,13 @@ def _query_counts(idx: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def log_kernel(sigma: float) -> torch.Tensor:
-    """Laplacian-of-Gaussian kernel, zero-sum, side 2 ceil(3 sigma) + 1.
-
-    LoG(x, y) is proportional to (x^2 + y^2 - 2 sigma^2) exp(-(x^2 + y^2) / (2 sigma^2)); the
-    mean is subtracted so flat regions respond exactly 0.
+    """Laplacian-of-Gaussian kernel, zero-sum, side 2 ceil(3 sigma) + 1: :func:`sampled_log_kernel`
+    with its mean subtracted, so flat regions respond exactly 0.
 
     Returns:
         (S, S) float32.
     """
-    half = int(math.ceil(3.0 * sigma))
-    r = torch.arange(-half, half + 1, dtype=torch.float64)
-    yy, xx = torch.meshgrid(r, r, indexing="ij")
-    rr = (xx * xx + yy * yy) / (2.0 * sigma * sigma)
-    k = (rr - 1.0) * torch.exp(-rr)
+    k = sampled_log_kernel(2 * int(math.ceil(3.0 * sigma)) + 1, sigma).double()
     return (k - k.mean()).float()
 
 
@@ -187,10 +181,7 @@ def rendering_loss(
     Returns:
         () float.
     """
-    target = silhouette if silhouette.dim() == 3 else silhouette[:, 0]
-    if target.shape != rendered.shape:
-        raise ValueError(f"rendered {tuple(rendered.shape)} and silhouette {tuple(target.shape)} differ")
-    target = (target >= 0.5).to(rendered.dtype)
+    target = (_silhouette_like(rendered, silhouette) >= 0.5).to(rendered.dtype)
     weight = torch.where(silhouette_edge_band(target, sigma, band), eps, 1.0).to(rendered.dtype)
     return (weight * (rendered - target).abs()).mean()
 
@@ -229,11 +220,16 @@ def rendering_loss_mse(
     Returns:
         () float.
     """
-    target = silhouette if silhouette.dim() == 3 else silhouette[:, 0]
-    if target.shape != rendered.shape:
-        raise ValueError(f"rendered {tuple(rendered.shape)} and silhouette {tuple(target.shape)} differ")
-    target = target.to(rendered.dtype)
+    target = _silhouette_like(rendered, silhouette).to(rendered.dtype)
     k = sampled_log_kernel(size, sigma).to(target.device, target.dtype)
     response = F.conv2d(target.unsqueeze(1), k.view(1, 1, size, size), padding=size // 2)[:, 0]
     weight = torch.where(response > threshold, eps, 1.0).to(rendered.dtype)
     return ((weight * (rendered - target)) ** 2).mean()
+
+
+def _silhouette_like(rendered: torch.Tensor, silhouette: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) view of a (B, 1, H, W) or (B, H, W) silhouette, checked against the render's shape."""
+    target = silhouette if silhouette.dim() == 3 else silhouette[:, 0]
+    if target.shape != rendered.shape:
+        raise ValueError(f"rendered {tuple(rendered.shape)} and silhouette {tuple(target.shape)} differ")
+    return target
