@@ -65,6 +65,12 @@ class ResumeMismatch(ValueError):
     """A checkpoint written by a run with another network or other options."""
 
 
+def config_differences(saved: dict[str, Any], now: dict[str, Any], skip: tuple[str, ...] = ()) -> list[str]:
+    """``"field: saved -> now"`` for every field of ``now`` whose value differs from ``saved``'s
+    (a config's ``to_dict``; lists read back from a file compare equal to tuples)."""
+    return [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in now.items() if k not in skip and _tupled(saved.get(k)) != v]
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save`` to ``path`` via a temporary file in the same folder and ``os.replace``,
     so a crash never leaves a truncated checkpoint behind."""
@@ -443,12 +449,9 @@ class Trainer:
         resume can bridge; option differences, which ``allow_changes`` accepts), each a list of
         ``"field: checkpoint -> now"``. ``epochs`` (the target a resumed run may extend) and the
         logging / saving cadence are not compared."""
-        def diff(saved: dict[str, Any], now: dict[str, Any], skip=()) -> list[str]:
-            return [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in now.items()
-                    if k not in skip and _tupled(saved.get(k)) != v]
-
-        network = diff(ckpt["model_config"], self.model_config.to_dict())
-        options = diff(ckpt["train_config"], self.config.to_dict(), skip=("epochs", "log_every", "save_every"))
+        network = config_differences(ckpt["model_config"], self.model_config.to_dict())
+        options = config_differences(ckpt["train_config"], self.config.to_dict(),
+                                     skip=("epochs", "log_every", "save_every"))
         if ckpt.get("world_size", 1) != self.ctx.world_size:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
         return network, options
@@ -523,9 +526,9 @@ class Trainer:
 
         config, state, info = load_any(path)
         if config != self.model_config:
-            diff = [f"{k}: {v} (checkpoint) vs {getattr(self.model_config, k)}"
-                    for k, v in config.to_dict().items() if getattr(self.model_config, k) != v]
-            raise CheckpointError(f"{path}: holds another network than the one being trained ({'; '.join(diff)})")
+            diff = config_differences(config.to_dict(), self.model_config.to_dict())
+            raise CheckpointError(f"{path}: holds another network than the one being trained "
+                                  f"(checkpoint -> now: {'; '.join(diff)})")
         self.model.load_state_dict(state, strict=True)
         return info
 
