@@ -288,6 +288,7 @@ def import_checkpoint(reference, out, variant):
     without a DataParallel 'module.' prefix. Every entry must map to exactly one of ours.
     """
     from .checkpoints import CheckpointError, import_reference, save_model_file
+    from .config import PRESETS
 
     try:
         config, state, info = import_reference(reference, variant)
@@ -295,8 +296,6 @@ def import_checkpoint(reference, out, variant):
         raise click.BadParameter(str(e), param_hint="REFERENCE") from None
     save_model_file(out, config, state, epoch=info["epoch"],
                     source={"reference": str(reference), "variant": info["variant"]})
-    from .config import PRESETS
-
     preset = next(name for name, cfg in PRESETS.items() if cfg == config.replace(unimodal=False))
     epoch = "" if info["epoch"] is None else f", epoch {info['epoch']}"
     click.echo(f"wrote {out}: the authors' {info['variant']} network as preset {preset}{epoch}", err=True)
