@@ -1,11 +1,11 @@
 """XMFnet: image-guided point cloud completion (Aiello et al., NeurIPS 2022) in pure PyTorch.
 
-Modules: ``ops`` (kNN, Chamfer, FPS), ``nn`` (the network), ``config`` (dataclasses and
-presets), ``losses``, ``render`` (soft-silhouette point renderer), ``train``,
+Modules: ``ops`` (kNN, Chamfer, FPS), ``nn`` (the network), ``config`` (dataclasses,
+presets and recipes), ``checkpoints`` (the authors' checkpoints in and out), ``losses``, ``render`` (soft-silhouette point renderer), ``train``,
 ``evaluate`` / ``metrics`` (the ShapeNet-ViPC protocol), ``inference``. See docs/XMFNET.md.
 """
 
-from .config import PRESETS, TrainConfig, XMFnetConfig, get_config
+from .config import PRESETS, RECIPES, Recipe, TrainConfig, XMFnetConfig, get_config
 from .evaluate import EvalReport, evaluate_model
 from .inference import complete, load_model
 from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, silhouette_edge_band, weighted_chamfer
@@ -16,7 +16,7 @@ from .render import project_points, render_silhouette
 from .train import Trainer, run_training
 
 __all__ = [
-    "PRESETS", "TrainConfig", "XMFnetConfig", "get_config",
+    "PRESETS", "RECIPES", "Recipe", "TrainConfig", "XMFnetConfig", "get_config",
     "EvalReport", "evaluate_model", "complete", "load_model",
     "chamfer_l1", "density_aware_chamfer", "rendering_loss", "silhouette_edge_band", "weighted_chamfer",
     "completion_metrics", "XMFnet", "load_resnet18_weights",
