@@ -87,7 +87,8 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     if preview_count > 0:
-        _write_preview(out, layout.complete_objects(out)[:preview_count], out / "preview.png")
+        _write_preview(out, layout.categories_first(layout.complete_objects(out))[:preview_count],
+                       out / "preview.png")
     if summary.done + summary.skipped == 0:
         sys.exit(1)
 
@@ -109,12 +110,12 @@ def _write_preview(root: Path, keys, path: Path, views: int = 6) -> None:
                    "for one object).")
 @click.option("--views", default=6, show_default=True, type=int)
 @click.option("--objects", default=4, show_default=True, type=int,
-              help="Objects shown when TARGET is a dataset root.")
+              help="Objects shown when TARGET is a dataset root: one per category first.")
 def preview(target, out, views, objects):
     """Contact sheet of DIR/OBJECT (a model folder in any of the trees) or of a dataset root."""
     target = target.resolve()
     if (target / layout.VIEW_DIR).is_dir():
-        root, keys = target, layout.complete_objects(target)[:objects]
+        root, keys = target, layout.categories_first(layout.complete_objects(target))[:objects]
     else:
         tree_dir = target.parent.parent
         if tree_dir.name not in layout.TREES:

@@ -225,6 +225,17 @@ def atomic_write_bytes(path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def categories_first(keys: list[ObjectKey]) -> list[ObjectKey]:
+    """``keys`` (sorted) reordered round-robin over their synsets: the first object of every
+    category, then the second of every category, ... (a preview of N objects then shows
+    min(N, categories) categories)."""
+    by_synset: dict[str, list[ObjectKey]] = {}
+    for key in sorted(keys):
+        by_synset.setdefault(key.synset, []).append(key)
+    rounds = max((len(v) for v in by_synset.values()), default=0)
+    return [v[i] for i in range(rounds) for v in by_synset.values() if i < len(v)]
+
+
 def complete_objects(root) -> list[ObjectKey]:
     """Objects whose View folder exists (the generator moves it into place last)."""
     view_root = Path(root) / VIEW_DIR

@@ -256,13 +256,27 @@ def test_split_is_by_object_seeded_and_stratified():
     assert split_objects(keys, 0.8, seed=1) != (train, test)
 
 
-def test_cli_end_to_end_with_preview(tmp_path):
+def test_categories_first_orders_round_robin():
+    keys = [layout.ObjectKey(s, m) for s, m in (("b", "1"), ("a", "2"), ("a", "1"), ("a", "3"), ("c", "1"))]
+    assert [(k.synset, k.model) for k in layout.categories_first(keys)] == \
+        [("a", "1"), ("b", "1"), ("c", "1"), ("a", "2"), ("a", "3")]
+    assert layout.categories_first([]) == []
+
+
+def test_cli_end_to_end_with_preview(tmp_path, monkeypatch):
+    import vipcdata.preview
+
+    shown = []
+    real_sheet = vipcdata.preview.dataset_sheet
+    monkeypatch.setattr(vipcdata.preview, "dataset_sheet",
+                        lambda root, keys, views: shown.append(list(keys)) or real_sheet(root, keys, views))
     out = tmp_path / "data"
     result = CliRunner().invoke(vipc, ["generate", "--procedural", "airplane:2,watercraft:2",
                                        "--out", str(out), "--workers", "2", "--save-meshes",
                                        "--preview", "2", *TINY_ARGS])
     assert result.exit_code == 0, result.output
     assert "done 4" in result.output
+    assert {k.synset for k in shown[0]} == {"02691156", "04530566"}  # one per category, not two airplanes
     sheet = cv2.imread(str(out / "preview.png"))
     assert sheet is not None and sheet.shape[0] > 400 and sheet.std() > 10
     meshes = sorted((out / "meshes").rglob("*.ply"))
