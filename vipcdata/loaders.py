@@ -513,15 +513,25 @@ class PairLoader:
 
 
 def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int = 2,
-                    gt_points: int = 2048) -> SlotArena:
+                    gt_points: int = 2048, allocate: bool = True) -> SlotArena:
     """Slots for the uint8 batches of ``num_workers`` workers: each worker can have
     ``prefetch_factor`` batches queued, one being read and one being written. Sized for
     ``config``'s batches with GTs of ``gt_points`` (when ``gt_points`` is not set) and
-    224 px images (when ``image_size`` is 0); larger batches take the slower path."""
+    224 px images (when ``image_size`` is 0); larger batches take the slower path. With
+    ``allocate=False`` nothing is allocated yet (see :meth:`SlotArena.allocate`)."""
     p = config.pairs
     size = p.image_size or 224
     fields = transport_fields(config.batch_size, p.points, p.gt_points or gt_points, size, size)
-    return SlotArena(num_workers, prefetch_factor + 2, layout_bytes(fields))
+    return SlotArena(num_workers, prefetch_factor + 2, layout_bytes(fields), allocate=allocate)
+
+
+def shared_memory_free(path: str = "/dev/shm") -> int | None:
+    """Bytes free in the shared memory filesystem (None where there is none, e.g. not Linux)."""
+    try:
+        st = os.statvfs(path)
+    except (OSError, AttributeError):
+        return None
+    return st.f_bavail * st.f_frsize
 
 
 def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bool = True,
@@ -547,8 +557,17 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
         else:
             stream = dataset.with_config(image_dtype="uint8")
             if shared_slots and kwargs["persistent_workers"]:  # vipcdata.transport: why
-                stream.arena = transport_arena(stream.config, num_workers,
-                                               kwargs.get("prefetch_factor") or 2)
+                arena = transport_arena(stream.config, num_workers, kwargs.get("prefetch_factor") or 2,
+                                        allocate=False)
+                free = shared_memory_free()
+                if free is not None and arena.total_bytes > free:
+                    # Writing past a full /dev/shm kills a worker with SIGBUS: fall back before
+                    # any worker starts (Docker gives 64 MB by default; --shm-size raises it).
+                    _warn(f"/dev/shm has {free / 2**20:.0f} MB free, the batch slots need "
+                          f"{arena.total_bytes / 2**20:.0f} MB: using per-tensor shared memory "
+                          "instead (slower; raise /dev/shm, e.g. docker run --shm-size=1g)")
+                else:
+                    stream.arena = arena.allocate()
         return PairLoader(DataLoader(stream, batch_size=None, num_workers=num_workers,
                                      **kwargs), dataset, device)
     rank, world = dist_info()

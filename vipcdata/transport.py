@@ -57,13 +57,25 @@ class SlotArena:
     spawned workers as shared memory handles).
     """
 
-    def __init__(self, workers: int, slots: int, slot_bytes: int):
+    def __init__(self, workers: int, slots: int, slot_bytes: int, allocate: bool = True):
         if workers < 1 or slots < 1 or slot_bytes < 1:
             raise ValueError("workers, slots and slot_bytes must be >= 1")
         self.workers, self.slots, self.slot_bytes = workers, slots, _aligned(slot_bytes)
-        self._memory = torch.empty(workers * slots * self.slot_bytes,
-                                   dtype=torch.uint8).share_memory_()
-        self._busy = torch.zeros(workers, slots, dtype=torch.uint8).share_memory_()
+        self._memory = self._busy = None
+        if allocate:
+            self.allocate()
+
+    @property
+    def total_bytes(self) -> int:
+        """Shared memory the slots take."""
+        return self.workers * self.slots * self.slot_bytes
+
+    def allocate(self) -> "SlotArena":
+        """Allocate the shared memory (once; ``allocate=False`` lets a caller check the size first)."""
+        if self._memory is None:
+            self._memory = torch.empty(self.total_bytes, dtype=torch.uint8).share_memory_()
+            self._busy = torch.zeros(self.workers, self.slots, dtype=torch.uint8).share_memory_()
+        return self
 
     def _view(self, worker: int, slot: int) -> np.ndarray:
         start = (worker * self.slots + slot) * self.slot_bytes

@@ -111,3 +111,23 @@ def test_non_persistent_workers_get_no_arena(ours_shards):  # noqa: F811
     assert loader.loader.dataset.arena is None
     assert len(list(loader)) == len(list(stream))
     assert make_loader(stream, num_workers=1, shared_slots=False).loader.dataset.arena is None
+
+
+def test_too_small_dev_shm_is_detected_before_the_workers_start(ours_shards, monkeypatch, capsys):  # noqa: F811
+    """Less free shared memory than the slots need (Docker's 64 MB default at paper batch sizes):
+    one warning naming both sizes, no arena, and the same batches through per-tensor memory."""
+    import vipcdata.loaders as loaders
+
+    stream = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=3, pairs=PAIRS),
+                         rank=0, world_size=1)
+    want = list(make_loader(stream, num_workers=2))
+    need = transport_arena(stream.config, 2, allocate=False).total_bytes
+    monkeypatch.setattr(loaders, "shared_memory_free", lambda path="/dev/shm": need - 1)
+    capsys.readouterr()
+    loader = make_loader(stream, num_workers=2)
+    err = capsys.readouterr().err
+    assert err.count("vipcdata.loaders:") == 1 and f"need {need / 2**20:.0f} MB" in err and "per-tensor" in err
+    assert loader.loader.dataset.arena is None
+    assert_same(list(loader), want)
+    monkeypatch.setattr(loaders, "shared_memory_free", lambda path="/dev/shm": need)
+    assert make_loader(stream, num_workers=2).loader.dataset.arena is not None
