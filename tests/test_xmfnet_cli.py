@@ -134,6 +134,11 @@ def test_bad_inputs_get_one_clear_error(shards, tmp_path):
                                       str(run / "checkpoints" / "last.pt"), "--partial", str(bad),
                                       "--out", str(tmp_path / "o.ply")])
     assert result.exit_code == 2 and "nan.npy" in result.output and "NaN" in result.output
+    junk = tmp_path / "scan.ply"
+    junk.write_bytes(b"\x00\x01garbage" * 50)
+    result = CliRunner().invoke(xmf, ["complete", "--checkpoint", str(run / "checkpoints" / "last.pt"),
+                                      "--partial", str(junk), "--out", str(tmp_path / "o.ply")])
+    assert result.exit_code == 2 and "scan.ply: not a valid PLY file" in result.output
     for args in (["train", "--shards", str(tmp_path / "none.json"), "--out", str(tmp_path / "x")],
                  ["train", "--shards", str(shards / "shards"), "--out", str(tmp_path / "x"),
                   "--mode", "semi"],

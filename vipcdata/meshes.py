@@ -126,13 +126,81 @@ def find_meshes(spec: str, category: str | None = None) -> list[MeshSource]:
     return out
 
 
+_FORMAT_NAMES = {".obj": "OBJ", ".ply": "PLY", ".stl": "STL", ".off": "OFF", ".glb": "GLB", ".gltf": "glTF"}
+_TEXT_FORMATS = (".obj", ".off", ".gltf")
+
+
+def _looks_binary(head: bytes) -> bool:
+    """NUL bytes, or more than 1% control characters other than whitespace."""
+    if b"\x00" in head:
+        return True
+    control = sum(1 for b in head if b < 32 and b not in b"\t\n\r\f\v")
+    return control > 0.01 * max(len(head), 1)
+
+
+def _magic_format(head: bytes) -> str | None:
+    """The format a file's first bytes announce, for formats with a signature."""
+    if head.startswith(b"ply"):
+        return ".ply"
+    if head.startswith(b"glTF"):
+        return ".glb"
+    return None
+
+
+def diagnose_mesh_file(path: Path) -> str | None:
+    """Why a mesh file cannot be loaded, found from its size and first bytes before any parser
+    runs (so the reason is the file's, not a parser's internal error), or None if it looks fine.
+
+    Catches: unreadable (permission denied, ...), empty, another format under this extension,
+    binary data in a text format, a PLY header that never ends, a binary STL shorter than the
+    triangle count its header announces, a GLB without its signature.
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except PermissionError:
+        return "permission denied (the file cannot be read)"
+    except OSError as e:
+        return f"cannot be read ({e.strerror or e})"
+    if size == 0:
+        return "empty file (0 bytes)"
+    suffix = path.suffix.lower()
+    name = _FORMAT_NAMES.get(suffix, suffix)
+    actual = _magic_format(head)
+    if actual is not None and actual != suffix and not (actual == ".glb" and suffix == ".gltf"):
+        return f"a {_FORMAT_NAMES[actual]} file named {suffix}: give it the {actual} extension"
+    if suffix in _TEXT_FORMATS and _looks_binary(head):
+        return f"not a valid {name} file: binary data where {name} is a text format"
+    if suffix == ".ply":
+        if not head.startswith(b"ply"):
+            return "not a valid PLY file (it does not start with 'ply')"
+        if b"end_header" not in head:
+            return "truncated or corrupt PLY file: its header never ends (no end_header)"
+    if suffix == ".stl" and not head.lstrip().startswith(b"solid"):
+        if size < 84:
+            return f"truncated STL file: {size} bytes, a binary STL has at least 84"
+        triangles = int.from_bytes(head[80:84], "little")
+        if size < 84 + 50 * triangles:
+            return (f"truncated STL file: {size} bytes, its header announces {triangles} triangles "
+                    f"({84 + 50 * triangles} bytes)")
+    if suffix == ".glb" and actual != ".glb":
+        return "not a valid GLB file (no glTF signature)"
+    return None
+
+
 def load_parts(path: Path) -> list[trimesh.Trimesh]:
     """Load any supported file as a list of triangle meshes in one frame (scene graph
     transforms applied), each keeping its own visual."""
+    path = Path(path)
+    reason = diagnose_mesh_file(path)
+    if reason is not None:
+        raise MeshError(f"{path}: {reason}")
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as e:  # trimesh raises many types for bad files
-        raise MeshError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+        name = _FORMAT_NAMES.get(path.suffix.lower(), path.suffix)
+        raise MeshError(f"{path}: truncated or corrupt {name} data ({type(e).__name__}: {e})") from None
     geometry = loaded.dump(concatenate=False)
     parts = [g for g in geometry if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     if not parts:

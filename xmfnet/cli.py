@@ -322,7 +322,12 @@ def read_cloud(path: Path):
     """(N, 3) float32 from .npy, .ply (or any trimesh-readable mesh/cloud) or .pcd."""
     import numpy as np
 
+    from vipcdata.meshes import MESH_SUFFIXES, diagnose_mesh_file
+
     suffix = path.suffix.lower()
+    reason = diagnose_mesh_file(path) if suffix in MESH_SUFFIXES else None
+    if reason is not None:
+        raise click.BadParameter(f"{path}: {reason}", param_hint="--partial")
     try:
         if suffix == ".npy":
             pts = np.load(path, allow_pickle=False)

@@ -115,8 +115,17 @@ def _write_bad_meshes(folder: Path):
     huge = trimesh.creation.box((1, 1, 1))
     huge.vertices *= 1e9
     huge.export(folder / "huge.stl")
-    return {"garbage": "unreadable", "empty": "empty", "nan": "NaN or infinite",
-            "nofaces": "no faces", "flat": "zero surface area", "huge": "absurd size"}
+    (folder / "binary.obj").write_bytes(np.random.default_rng(0).integers(0, 256, 4000, dtype=np.uint8).tobytes())
+    ply = good.export(file_type="ply")
+    (folder / "misnamed.obj").write_bytes(ply)  # a PLY file under .obj
+    (folder / "cutply.ply").write_bytes(ply[:-40])  # header complete, data short
+    stl = good.export(file_type="stl")
+    (folder / "cutstl.stl").write_bytes(stl[:-30])
+    return {"garbage": "PLY file: its header never ends", "empty": "empty file (0 bytes)",
+            "nan": "NaN or infinite", "nofaces": "no faces", "flat": "zero surface area", "huge": "absurd size",
+            "binary": "not a valid OBJ file: binary data", "misnamed": "a PLY file named .obj",
+            "cutply": "truncated or corrupt PLY data", "cutstl": "truncated STL file: 654 bytes, its header "
+            "announces 12 triangles (684 bytes)"}
 
 
 def test_each_kind_of_bad_mesh_is_reported_and_the_run_goes_on(tmp_path):
@@ -134,10 +143,28 @@ def test_each_kind_of_bad_mesh_is_reported_and_the_run_goes_on(tmp_path):
         # One line per failure on the console, naming the file.
         assert any(f"{model}." in ln and reason in ln for ln in result.output.splitlines())
     assert layout.complete_objects(out) == [layout.ObjectKey("02933112", "good")]
-    assert "done 1" in result.output and "failed 6" in result.output
+    assert "done 1" in result.output and f"failed {len(expected)}" in result.output
     # Nothing half-written for the failed ones.
     for tree in layout.TREES:
         assert sorted(p.name for p in (out / tree / "02933112").iterdir()) == ["good"]
+
+
+def test_permission_denied_is_said(tmp_path, monkeypatch):
+    """An unreadable file (tests may run as root, who reads anything: the denial is simulated)."""
+    import builtins
+
+    path = tmp_path / "locked.obj"
+    trimesh.creation.box((1, 1, 1)).export(path)
+    real_open = builtins.open
+
+    def guarded(file, *args, **kwargs):
+        if Path(file) == path:
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", guarded)
+    with pytest.raises(MeshError, match=r"locked\.obj: permission denied"):
+        load_object(path)
 
 
 def test_exit_status_when_nothing_succeeds(tmp_path):
