@@ -408,3 +408,46 @@ def test_torchrun_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path
     assert all(torch.equal(v, b["optimizer"]["state"][p][k]) for p, s in a["optimizer"]["state"].items()
                for k, v in s.items())
     assert [r["loss"] for r in _steps(tmp_path / "straight")] == [r["loss"] for r in _steps(tmp_path / "stopped")]
+
+
+def test_one_category_vocabulary_from_generate_to_eval(tmp_path):
+    """A custom category with an underscore and capitals, and a ViPC name in another case, are
+    the same categories in vipc generate, vipc shard, xmfnet train and xmfnet eval."""
+    from vipcdata import layout
+    from vipcdata.cli import main as vipc
+
+    meshes = tmp_path / "scans"
+    meshes.mkdir()
+    for i, extents in enumerate([(1, 2, 0.5), (1, 1, 1), (2, 0.5, 0.5), (0.4, 1, 2)]):
+        trimesh.creation.box(extents).export(meshes / f"scan{i}.obj")
+    tiny = ["--views", "3", "--size", "64", "--points", "256", "--workers", "1", "--no-progress"]
+    data = tmp_path / "data"
+    result = CliRunner().invoke(vipc, ["generate", "--meshes", str(meshes), "--category", "My_Chairs",
+                                       "--out", str(data), *tiny])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(vipc, ["generate", "--procedural", "Chair:2", "--out", str(tmp_path / "proc"), *tiny])
+    assert result.exit_code == 0, result.output
+    assert {k.synset for k in layout.complete_objects(data)} == {"my_chairs"}
+    assert layout.category_id("CHAIR") == layout.category_id("03001627") == "03001627"
+    assert layout.category_id("Plane") == "02691156" and layout.category_id(" MY_chairs ") == "my_chairs"
+    shards = tmp_path / "shards"
+    result = CliRunner().invoke(vipc, ["shard", "--src", str(data), "--out", str(shards), "--categories", "MY_CHAIRS",
+                                       "--image-size", "0", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((shards / "train.json").read_text())
+    assert set(manifest["categories"]) == {"my_chairs"}
+    run = tmp_path / "run"
+    result = CliRunner().invoke(xmf, ["train", "--shards", str(shards), "--out", str(run), "--preset", "small",
+                                      "--categories", "my_Chairs", "--epochs", "1", "--batch-size", "2",
+                                      "--workers", "0", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--shards",
+                                      str(shards), "--categories", "My_Chairs", "--workers", "0",
+                                      "--out", str(tmp_path / "ev")])
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["overall"]["n"] > 0
+    for cmd in (["train", "--shards", str(shards), "--out", str(tmp_path / "x"), "--categories", "chair"],
+                ["eval", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--shards", str(shards),
+                 "--categories", "lamp"]):
+        result = CliRunner().invoke(xmf, cmd)
+        assert result.exit_code == 2 and "no objects of" in result.output and "my_chairs" in result.output

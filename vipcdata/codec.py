@@ -15,6 +15,7 @@ import functools
 import io
 import json
 import math
+import urllib.parse
 from dataclasses import dataclass, field
 
 import cv2
@@ -41,12 +42,23 @@ class SampleError(ValueError):
     """A sample lacks a field or holds an undecodable payload (message names both)."""
 
 
-def sample_key(synset: str, model: str) -> str:
-    """A dot-free, slash-free, reversible key: WebDataset splits member names at the first dot."""
-    def esc(s: str) -> str:
-        return s.replace("%", "%25").replace(".", "%2E").replace("/", "%2F")
+def _escape(s: str, chars: str) -> str:
+    s = s.replace("%", "%25")
+    for c in chars:
+        s = s.replace(c, f"%{ord(c):02X}")
+    return s
 
-    return f"{esc(synset)}_{esc(model)}"
+
+def sample_key(synset: str, model: str) -> str:
+    """A dot-free, slash-free, reversible key ``<synset>_<model>``: WebDataset splits member
+    names at the first dot, and the synset part escapes ``_`` too, so custom category names
+    with underscores split back correctly (:func:`key_synset`)."""
+    return f"{_escape(synset, './_')}_{_escape(model, './')}"
+
+
+def key_synset(key: str) -> str:
+    """The synset (category folder) of a :func:`sample_key`."""
+    return urllib.parse.unquote(key.split("_", 1)[0])
 
 
 def image_field(view: int) -> str:

@@ -47,6 +47,37 @@ SYNSETS = {
     "cellphone": "04401088",
 }
 CATEGORY_NAMES = {v: k for k, v in SYNSETS.items()}
+# Other names of the same categories (the reference code says plane and couch).
+CATEGORY_ALIASES = {"plane": "airplane", "couch": "sofa"}
+
+
+def category_label(synset: str) -> str:
+    """``"airplane (02691156)"`` for a ViPC synset, the folder name itself for a custom category."""
+    return f"{CATEGORY_NAMES[synset]} ({synset})" if synset in CATEGORY_NAMES else synset
+
+
+def missing_categories(wanted, present, where: str) -> None:
+    """Raise ValueError naming the ``wanted`` category ids not in ``present`` and listing what
+    ``where`` holds; nothing when all are there."""
+    missing = sorted(set(wanted) - set(present))
+    if missing:
+        raise ValueError(f"{where}: no objects of {', '.join(category_label(c) for c in missing)}; it holds "
+                         f"{', '.join(category_label(c) for c in sorted(present)) or 'none'}")
+
+
+def category_id(name: str) -> str:
+    """The one vocabulary of categories, everywhere a category is named (generate, shard, loaders,
+    train, eval): one of the 13 ViPC names or an alias, in any case, -> its synset id; a synset id
+    as is; any other name -> itself in lower case, which is the folder ``vipc generate`` writes
+    for it. Raises ValueError for names that cannot be a folder name."""
+    clean = name.strip()
+    low = clean.lower()
+    low = CATEGORY_ALIASES.get(low, low)
+    if low in SYNSETS:
+        return SYNSETS[low]
+    if not clean or clean in (".", "..") or any(c in clean for c in "/\\\0"):
+        raise ValueError(f"category {name!r} cannot name a folder")
+    return low
 BENCHMARK_CATEGORIES = ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table",
                         "watercraft")
 

@@ -45,7 +45,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
-from .codec import SampleError, decode_sample
+from . import layout
+from .codec import SampleError, decode_sample, key_synset
 from .pairs import PairConfig, collate_pairs, derive_seed, expand, to_float, transport_fields
 from .shards import MappedTar, ShardError, iter_tar, read_manifest
 from .transport import SlotArena, layout_bytes
@@ -115,11 +116,6 @@ class ShardInfo:
     pairs: int | None = None
 
 
-def shard_key_synset(key: str) -> str:
-    """The synset of a sample key (:func:`vipcdata.codec.sample_key`: ``<synset>_<model>``)."""
-    return key.split("_", 1)[0]
-
-
 def shards_from_manifest(path, shard_url: str | None = None,
                          keep: frozenset | None = None) -> list[ShardInfo]:
     """Shards of a ``<split>.json`` manifest.
@@ -130,6 +126,8 @@ def shards_from_manifest(path, shard_url: str | None = None,
         keep: synsets to keep: counts are those of the kept samples, shards without any left out.
     """
     m = read_manifest(path)
+    if keep is not None:
+        layout.missing_categories(keep, m["categories"], str(path))
     base = str(path)
     out = []
     for rec in m["shardlist"]:
@@ -195,7 +193,7 @@ def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
     n = 0
     try:
         for sample in iter_tar(stream, info.url):
-            if keep is not None and shard_key_synset(sample["__key__"]) not in keep:
+            if keep is not None and key_synset(sample["__key__"]) not in keep:
                 continue
             if stop is not None and n >= stop:
                 break

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .layout import SYNSETS
+from .layout import SYNSETS, category_id
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 MAX_EXTENT = 1e6   # bounding-box diagonal limits, in the file's own units
@@ -57,9 +57,12 @@ class Object3D:
 
 
 def category_synset(name: str) -> str:
-    """Synset folder for a category name, a synset id, or any other folder name."""
-    name = name.strip()
-    return SYNSETS.get(name.lower(), name)
+    """Synset folder for a category name, a synset id, or any other name (lower case):
+    :func:`vipcdata.layout.category_id`."""
+    try:
+        return category_id(name)
+    except ValueError as e:
+        raise MeshError(str(e)) from None
 
 
 _SAFE_ID = re.compile(r"[^A-Za-z0-9_.-]+")

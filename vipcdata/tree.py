@@ -260,20 +260,9 @@ def tree_objects(root) -> list[ObjectKey]:
 
 
 def resolve_categories(names) -> set[str]:
-    """Category names or synset ids -> synset ids."""
-    out = set()
-    for name in names:
-        name = name.strip()
-        if not name:
-            continue
-        if name in layout.SYNSETS:
-            out.add(layout.SYNSETS[name])
-        elif name in layout.CATEGORY_NAMES or (name.isdigit() and len(name) == 8):
-            out.add(name)
-        else:
-            raise ValueError(f"unknown category {name!r}; use a name ({', '.join(layout.SYNSETS)})"
-                             f" or a synset id")
-    return out
+    """Category names, aliases, synset ids or custom names -> their folder ids
+    (:func:`vipcdata.layout.category_id`; blank entries are skipped)."""
+    return {layout.category_id(name) for name in names if name.strip()}
 
 
 def split_name(list_path: str) -> str:
@@ -351,8 +340,14 @@ def split_items(root, spec: SplitSpec, log=None) -> dict[str, list[tuple[ObjectK
                     line += (f"; WARNING: {gone} listed objects ({sum(len(views[k]) for k in views) - pairs} "
                              f"pairs) are not in the tree, left out")
                 log(line)
+        if keep:
+            layout.missing_categories(keep, {k.synset for items in out.values() for k, _ in items},
+                                      f"{root} (its lists)")
         return out
-    keys = [k for k in tree_objects(root) if not keep or k.synset in keep]
+    everything = tree_objects(root)
+    if keep:
+        layout.missing_categories(keep, {k.synset for k in everything}, str(root))
+    keys = [k for k in everything if not keep or k.synset in keep]
     train, test = split_objects(keys, 0.8 if spec.by_object is None else spec.by_object,
                                 spec.seed)
     return {"train": [(k, None) for k in train], "test": [(k, None) for k in test]}

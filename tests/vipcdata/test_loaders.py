@@ -383,7 +383,7 @@ def test_category_filter_keeps_counts_and_split(ours_shards):
         assert counts == [3, 3]  # 3 airplanes x 4 views = 12 pairs -> 12 // (2 * 2)
         assert len(seen[0] | seen[1]) == 3
         assert workers or not seen[0] & seen[1]
-    with pytest.raises(ValueError, match="no shards with categories"):
+    with pytest.raises(ValueError, match=r"train.json: no objects of lamp \(03636649\); it holds airplane"):
         ShardStream(ours_shards / "train.json", StreamConfig(categories=("lamp",)))
 
 

@@ -256,7 +256,7 @@ def test_cli_shard_release_layout(release_tree, tmp_path):
             assert s.metadata[0, 4] == 25.0  # the file's fov column is kept as is
     res = CliRunner().invoke(vipc, ["shard", "--src", str(release_tree), "--out", str(out),
                                     "--categories", "nonsense"])
-    assert res.exit_code != 0 and "unknown category 'nonsense'" in res.output
+    assert res.exit_code != 0 and "no objects of nonsense" in res.output
 
 
 def test_resize_keeps_transparent_colour_out(release_tree, tmp_path):
@@ -319,3 +319,12 @@ def test_release_lists_are_the_default_split_and_missing_objects_are_counted(rel
         assert json.loads((tmp_path / "shards" / f"{split}.json").read_text())["pairs"] == len(lines)
     assert "test_list2.txt, 2 objects, 4 pairs; WARNING: 1 listed objects (2 pairs) are not in the tree" \
         in result.output
+
+
+def test_sample_keys_round_trip_custom_categories():
+    from vipcdata.codec import key_synset, sample_key
+
+    for synset, model in (("02691156", "a.b/c"), ("my_chairs", "scan_0"), ("odd%5F_x", "m")):
+        key = sample_key(synset, model)
+        assert "." not in key and "/" not in key and key_synset(key) == synset
+    assert sample_key("02691156", "m_1") == "02691156_m_1"  # ViPC keys unchanged
