@@ -16,6 +16,7 @@ torchvision must be installed (their image encoder is ``torchvision.models.resne
 
 from __future__ import annotations
 
+import importlib
 import shutil
 import sys
 import tempfile
@@ -107,11 +108,9 @@ def _stub_missing_plotting() -> None:
             sys.modules[name] = _placeholder_module(name)
 
 
-def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.Module:
-    """A fresh instance of their ``Network`` ("supervised" or "weakly"), default init.
-
-    Raises FileNotFoundError when the checkout lacks a file, ImportError without torchvision.
-    """
+def _import_from_copy(reference_dir: str | Path, sources: list[str], module: str):
+    """Import ``module`` from a temporary copy of their ``sources`` (paths relative to the
+    checkout; a leading ``weakly_supervised/`` is dropped), with the stand-ins installed."""
     root = Path(reference_dir)
     import warnings
 
@@ -119,12 +118,12 @@ def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.
     try:
         import torchvision  # noqa: F401
     except ImportError as e:
-        raise ImportError("the reference image encoder needs torchvision (pip install torchvision)") from e
+        raise ImportError("the reference code needs torchvision (pip install torchvision)") from e
     for name in list(sys.modules):
-        if name.split(".")[0] in _THEIR_MODULES:
+        if name.split(".")[0] in _THEIR_MODULES + ("dataloader",):
             del sys.modules[name]
-    tmp = Path(tempfile.mkdtemp(prefix=f"xmfnet-ref-{variant}-"))
-    for rel in _SOURCES[variant]:
+    tmp = Path(tempfile.mkdtemp(prefix="xmfnet-ref-"))
+    for rel in sources:
         src = root / rel
         if not src.is_file():
             raise FileNotFoundError(f"{src}: not found; is {root} a checkout of diegovalsesia/XMFnet?")
@@ -135,32 +134,38 @@ def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.
     _stub_missing_plotting()
     sys.path.insert(0, str(tmp))
     try:
-        import model as their_model
-
-        return their_model.Network()
+        return importlib.import_module(module)
     finally:
         sys.path.remove(str(tmp))
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_reference_dataset(reference_dir: str | Path):
+    """Their supervised training loader's class, ``dataloader.ViPCDataLoader`` (list file,
+    dataset root, status) -> (image, gt, 3,500-point partial) items."""
+    return _import_from_copy(reference_dir, ["dataloader.py", "config.py", "decoder/utils/utils.py"],
+                             "dataloader").ViPCDataLoader
+
+
+def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.Module:
+    """A fresh instance of their ``Network`` ("supervised" or "weakly"), default init.
+
+    Raises FileNotFoundError when the checkout lacks a file, ImportError without torchvision.
+    """
+    return _import_from_copy(reference_dir, _SOURCES[variant], "model").Network()
 
 
 def load_reference_losses(reference_dir: str | Path):
     """The weak training code's loss module (``weakly_supervised/decoder/utils/utils.py``:
     ``calc_dcd``, ``L2_ChamferLoss_weighted``, ...) with the naive Chamfer stand-in, and the
     11 x 11 LoG matrix written in ``weakly_supervised/train.py``, as (module, (11, 11) tensor)."""
-    import importlib.util
     import re
 
-    root = Path(reference_dir)
-    sys.modules.update(fps=_fps_module(), chamfer_distance=_chamfer_module())
-    _stub_missing_plotting()
-    spec = importlib.util.spec_from_file_location("xmfnet_reference_losses",
-                                                  root / "weakly_supervised/decoder/utils/utils.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    text = (root / "weakly_supervised/train.py").read_text()
+    utils = _import_from_copy(reference_dir, ["weakly_supervised/decoder/utils/utils.py"], "decoder.utils.utils")
+    text = (Path(reference_dir) / "weakly_supervised/train.py").read_text()
     rows = re.search(r"np\.mat\('([^']*)'\)", text).group(1).split(";")
     kernel = torch.tensor([[float(v) for v in row.split(",")] for row in rows])
-    return module, kernel
+    return utils, kernel
 
 
 def reference_forward(net: torch.nn.Module, partial: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
