@@ -26,6 +26,11 @@ all of them alike:
 * ``files``: :class:`vipcdata.reference.ReferenceTreeDataset`, the reference loader's way (two
   pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
 
+* ``authors`` (with ``--reference-dir``, a checkout of the authors' code, github
+  diegovalsesia/XMFnet, and torchvision installed): their supervised training loader,
+  ``dataloader.ViPCDataLoader``, run unmodified from a temporary copy (tools/reference_code.py),
+  through a DataLoader with the same batch size and workers.
+
 Every loader delivers the batch contract's float32 images. A round's rate counts the pairs after
 its first batch, from that batch's arrival to the end of the epoch. Reported: the median over the
 rounds (the first, with the workers' warm-up, included) and its ratio to ``files``, and the
@@ -98,7 +103,7 @@ def release_like(src: Path, dst: Path, seed: int = 0) -> None:
         shutil.copy(src / name, dst / name)
 
 
-def loaders(tree: Path, batch: int, workers: int) -> dict:
+def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = None) -> dict:
     shards = Path(f"{tree}-shards")
 
     def stream(pairs, where=shards):
@@ -107,7 +112,17 @@ def loaders(tree: Path, batch: int, workers: int) -> dict:
                            num_workers=workers)
 
     items = layout.read_list(tree / layout.TRAIN_LIST)
+
+    def authors():
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from reference_code import load_reference_dataset
+
+        dataset = load_reference_dataset(reference_dir)(str(tree / layout.TRAIN_LIST), str(tree), "train")
+        return DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True,
+                          persistent_workers=workers > 0)
+
     return {
+        "authors": authors,
         "shards": lambda: stream(PairConfig()),
         "shards-reference": lambda: stream(PairConfig.reference()),
         "shards-raw": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw")),
@@ -128,12 +143,12 @@ def run_once(loader) -> float:
         if t0 is None:
             t0 = time.perf_counter()
             continue
-        n += len(b["partial"])
+        n += len(b["partial"]) if isinstance(b, dict) else len(b[0])  # the authors' loader: tuples
     return n / (time.perf_counter() - t0)
 
 
 def bench(tree: Path, names, args) -> list[tuple]:
-    make = loaders(tree, args.batch_size, args.workers)
+    make = loaders(tree, args.batch_size, args.workers, args.reference_dir)
     built = {name: make[name]() for name in names}
     rates = {name: [] for name in names}
     for r in range(args.repeats):
@@ -146,15 +161,15 @@ def bench(tree: Path, names, args) -> list[tuple]:
             rates[name].append(run_once(loader))
         print(f"{tree.name} round {r + 1}: " + ", ".join(f"{n} {rates[n][-1]:.0f}"
                                                         for n in names), file=sys.stderr)
-    base = rates.get("files")
-    rows = []
-    for name in names:
-        med = statistics.median(rates[name])
-        ratio = f"{med / statistics.median(base):.1f}x" if base else "-"
-        rounds = (f"{statistics.median(a / b for a, b in zip(rates[name], base)):.1f}x"
-                  if base else "-")
-        rows.append((name, med, min(rates[name]), max(rates[name]), ratio, rounds))
-    return rows
+    def versus(name, base):
+        if base not in rates:
+            return "-", "-"
+        med = statistics.median(rates[name]) / statistics.median(rates[base])
+        rounds = statistics.median(a / b for a, b in zip(rates[name], rates[base]))
+        return f"{med:.1f}x", f"{rounds:.1f}x"
+
+    return [(name, statistics.median(rates[name]), min(rates[name]), max(rates[name]),
+             *versus(name, "files"), *versus(name, "authors")) for name in names]
 
 
 def main(argv=None) -> None:
@@ -168,10 +183,12 @@ def main(argv=None) -> None:
     ap.add_argument("--only", help="Comma-separated subset of loaders.")
     ap.add_argument("--trees", default="generated,release-like")
     ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
+    ap.add_argument("--reference-dir", help="A checkout of the authors' code: adds their loader.")
     args = ap.parse_args(argv)
     trees = prepare(args.work, args.per_category, sys.stderr.isatty())
     names = args.only.split(",") if args.only else [
-        "shards-raw", "shards-raw-reference", "shards", "shards-reference", "hdf5", "files"]
+        "shards-raw", "shards-raw-reference", "shards", "shards-reference", "hdf5", "files"] + (
+        ["authors"] if args.reference_dir else [])
     load_before = os.getloadavg()
     results = {kind: bench(trees[kind], names, args) for kind in args.trees.split(",")}
     load_after = os.getloadavg()
@@ -181,16 +198,17 @@ def main(argv=None) -> None:
           f"{load_before[0]:.1f} -> {load_after[0]:.1f}")
     for kind, rows in results.items():
         print(f"{kind}:")
-        for name, med, lo, hi, ratio, rounds in rows:
+        for name, med, lo, hi, ratio, rounds, a_ratio, a_rounds in rows:
             print(f"  {name:<21} {med:8.0f} pairs/s (min {lo:.0f}, max {hi:.0f})  vs files "
-                  f"{ratio} (per round {rounds})")
+                  f"{ratio} (per round {rounds})  vs authors {a_ratio} (per round {a_rounds})")
     if args.markdown:
         print("\n| tree | loader | pairs/s (median) | min - max | vs files (medians) | "
-              "vs files (per-round median) |\n|---|---|---|---|---|---|")
+              "vs files (per-round median) | vs authors (medians) | vs authors (per-round median) |"
+              "\n|---|---|---|---|---|---|---|---|")
         for kind, rows in results.items():
-            for name, med, lo, hi, ratio, rounds in rows:
+            for name, med, lo, hi, ratio, rounds, a_ratio, a_rounds in rows:
                 print(f"| {kind} | {name} | {med:.0f} | {lo:.0f} - {hi:.0f} | {ratio} | "
-                      f"{rounds} |")
+                      f"{rounds} | {a_ratio} | {a_rounds} |")
 
 
 if __name__ == "__main__":
