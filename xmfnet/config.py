@@ -235,7 +235,7 @@ class TrainConfig(_DictMixin):
 
 @dataclass(frozen=True)
 class Recipe:
-    """A training recipe: the schedule of each mode and the weak mode's losses and mixup.
+    """A training recipe: the schedule of each mode and the weak mode's losses, mixup and resampling.
 
     name: key in ``RECIPES``.
     supervised, weak: ``TrainConfig`` field values of each mode (the rest: the defaults).
@@ -271,13 +271,14 @@ RECIPES: dict[str, Recipe] = {
         weak=(("lr", 1e-3), ("milestones", (25, 125)), ("epochs", 200), ("batch_size", 128)),
         mixup=(("alpha", 1.0),),
     ),
-    # The authors' code (github diegovalsesia/XMFnet, train.py and weakly_supervised/train.py), which
-    # made the published numbers: their initialisation; supervised at a constant 1e-3 for 161 epochs (range(0, 161); its
-    # lower lr never reaches the optimizer); weak at a constant 1e-4 for 201 epochs, batch 32
-    # doubled to 64 as [mixed; original], squared distances, DCD with n^-0.5 count weights and
-    # 0.75 / 0.25 terms, the squared-error rendering loss (lambda 0.10) with its LoG mask, each
-    # epoch a full L_PC pass then a full L_I pass, its renderer's splats (PyTorch3D points: linear
-    # weights, 16 per pixel, value 0.8), its range-image resampling and its mixup (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
+    # The authors' code (github diegovalsesia/XMFnet, train.py and weakly_supervised/train.py),
+    # which made the published numbers: their initialisation; supervised at a constant 1e-3 for
+    # 161 epochs (range(0, 161); its lower lr never reaches the optimizer); weak at a constant 1e-4
+    # for 201 epochs, batch 32 doubled to 64 as [mixed; original], each epoch a full L_PC pass then
+    # a full L_I pass, squared distances, DCD with n^-0.5 count weights and 0.75 / 0.25 terms, the
+    # squared-error rendering loss (lambda 0.10) with its LoG mask, its renderer's splats (PyTorch3D
+    # points: linear weights, 16 per pixel, value 0.8), its range-image resampling and its mixup
+    # (one U[0.4, 0.6] lambda per batch, a permutation, FPS subsets, a point shuffle).
     "reference-code": Recipe(
         name="reference-code",
         supervised=(("lr", 1e-3), ("milestones", ()), ("epochs", 161), ("batch_size", 128), ("init", "reference")),
