@@ -24,6 +24,7 @@ from tqdm import tqdm
 from vipcdata.layout import CATEGORY_NAMES
 
 from .metrics import FSCORE_THRESHOLD, completion_metrics
+from .ops import sample_farthest_points
 
 
 
@@ -76,10 +77,15 @@ class EvalReport:
                              "mean_cd": _mean(m["cd"] for m in table.values()),
                              "best_view": best, "best_cd": table[best]["cd"],
                              "worst_view": worst, "worst_cd": table[worst]["cd"]}
+        baseline = {cat: {"cd": _mean(r["baseline_cd"] for r in rows), "fscore": _mean(r["baseline_fscore"] for r in rows)}
+                    for cat, rows in by_cat.items() if all("baseline_cd" in r for r in rows)}
         return {
             "per_category": per_category,
             "mean": {"cd": _mean(c["cd"] for c in per_category.values()),
                      "fscore": _mean(c["fscore"] for c in per_category.values())},
+            "baseline": {"per_category": baseline,
+                         "mean": {"cd": _mean(c["cd"] for c in baseline.values()),
+                                  "fscore": _mean(c["fscore"] for c in baseline.values())}},
             "overall": {"n": len(samples), "cd": _mean(s["cd"] for s in samples),
                         "fscore": _mean(s["fscore"] for s in samples)},
             "per_view": per_view,
@@ -99,6 +105,10 @@ class EvalReport:
                      f"**{s['mean']['fscore']:.3f}** | | |")
         lines.append(f"| mean (over samples) | | {s['overall']['n']} | {s['overall']['cd']:.3f} | "
                      f"{s['overall']['fscore']:.3f} | | |")
+        if s["baseline"]["per_category"]:
+            b = s["baseline"]["mean"]
+            lines.append(f"| baseline: the partial as completion (mean over categories) | | {s['overall']['n']} | "
+                         f"{b['cd']:.3f} | {b['fscore']:.3f} | | |")
         return "\n".join(lines) + "\n"
 
     def save(self, out_dir: str | os.PathLike) -> dict[str, Path]:
@@ -110,6 +120,21 @@ class EvalReport:
         paths["markdown"].write_text(self.to_markdown())
         paths["samples"].write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in self.sorted_samples()))
         return paths
+
+
+def partial_baseline(partial: torch.Tensor, points: int) -> torch.Tensor:
+    """The do-nothing completion: the partial itself at the evaluated point count, by farthest
+    point sampling from index 0 when it has more points, tiled when it has fewer.
+
+    Args:
+        partial: (B, N, 3) float; points: the completion's size.
+    Returns:
+        (B, points, 3) float.
+    """
+    n = partial.shape[1]
+    if n > points:
+        return sample_farthest_points(partial, points)[0]
+    return partial.repeat(1, -(-points // n), 1)[:, :points] if n < points else partial
 
 
 @torch.no_grad()
@@ -141,14 +166,17 @@ def evaluate_model(
     try:
         for batch in tqdm(data, desc="eval", disable=not progress, leave=False):
             image = None if unimodal else batch["image"].to(device)
-            pred = model(batch["partial"].to(device), image)
-            m = completion_metrics(pred, batch["gt"].to(device), threshold)
+            partial, gt = batch["partial"].to(device), batch["gt"].to(device)
+            pred = model(partial, image)
+            m = completion_metrics(pred, gt, threshold)
+            base = completion_metrics(partial_baseline(partial, pred.shape[1]), gt, threshold)
             cd, fs = m["cd"].cpu().tolist(), m["fscore"].cpu().tolist()
+            bcd, bfs = base["cd"].cpu().tolist(), base["fscore"].cpu().tolist()
             for i in range(len(cd)):
                 report.samples.append({
                     "category": str(batch["category"][i]), "model": str(batch["model"][i]),
                     "view_partial": int(batch["view_partial"][i]), "view_image": int(batch["view_image"][i]),
-                    "cd": cd[i], "fscore": fs[i],
+                    "cd": cd[i], "fscore": fs[i], "baseline_cd": bcd[i], "baseline_fscore": bfs[i],
                 })
     finally:
         model.train(was_training)

@@ -36,6 +36,25 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
 
     again = evaluate_model(model, list(reversed(data)))
     assert again.summary() == report.summary()
+    # The baseline: the partial itself (512 points, the output's count) scored as the completion.
+    b = completion_metrics(data[0]["partial"], data[0]["gt"])
+    assert [s["baseline_cd"] for s in first] == pytest.approx(b["cd"].tolist())
+    summary = report.summary()
+    per_cat = summary["baseline"]["per_category"]
+    assert set(per_cat) == set(summary["per_category"])
+    assert summary["baseline"]["mean"]["cd"] == pytest.approx(np.mean([c["cd"] for c in per_cat.values()]))
+    assert "baseline: the partial as completion" in report.to_markdown()
+
+
+def test_partial_baseline_sizes():
+    from xmfnet.evaluate import partial_baseline
+    from xmfnet.ops import sample_farthest_points
+
+    p = torch.rand(2, 700, 3)
+    torch.testing.assert_close(partial_baseline(p, 512), sample_farthest_points(p, 512)[0])
+    assert partial_baseline(p, 700) is p
+    tiled = partial_baseline(p[:, :300], 512)
+    assert tiled.shape == (2, 512, 3) and torch.equal(tiled[:, 300:], p[:, :212])
 
 
 def test_summary_aggregation_by_hand():
