@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 _COLOURS = [(200, 90, 30), (40, 140, 40), (30, 30, 200), (160, 60, 160), (20, 150, 190), (90, 90, 90)]  # BGR
-_SKIP = {"kind", "epoch", "step", "phase", "lr", "samples_per_s", "epoch_time_s"}
+_SKIP = {"kind", "epoch", "step", "phase", "lr", "samples_per_s", "epoch_time_s", "val_pairs"}
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
@@ -73,11 +73,12 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, xlabel:
 
 
 def plot_training_curves(metrics_path: str | os.PathLike, png_path: str | os.PathLike) -> Path:
-    """Draw a trainer's ``metrics.jsonl`` as three line charts side by side.
+    """Draw a trainer's ``metrics.jsonl`` as four line charts side by side.
 
     Panels: the per-step losses against the step (the combined "loss" only when it is the
     single term, since weak-mode phases alternate between different losses); the epoch
-    means of the losses; the validation CD x 10^3 and F-score (``val_*``) per epoch.
+    means of the losses; the validation CD x 10^3 per epoch; the validation F-score per epoch
+    (each on its own axis: their scales differ by orders of magnitude).
 
     Returns:
         The PNG path (1920 x 480).
@@ -102,9 +103,13 @@ def plot_training_curves(metrics_path: str | os.PathLike, png_path: str | os.Pat
     def arrays(d: dict[str, list[tuple[float, float]]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         return {k: (np.array([a for a, _ in v]), np.array([b for _, b in v])) for k, v in d.items()}
 
-    img = np.concatenate([_panel(arrays(steps), "training losses per step", "step"),
-                          _panel(arrays(epochs), "epoch mean losses", "epoch"),
-                          _panel(arrays(val), "validation (CD x1e3, F-score)" if val else "no validation", "epoch")],
+    size = (480, 480)
+    val_cd = {k: v for k, v in val.items() if k == "val_cd"}
+    val_f = {k: v for k, v in val.items() if k == "val_fscore"}
+    img = np.concatenate([_panel(arrays(steps), "training losses per step", "step", size),
+                          _panel(arrays(epochs), "epoch mean losses", "epoch", size),
+                          _panel(arrays(val_cd), "validation CD x1e3" if val_cd else "no validation", "epoch", size),
+                          _panel(arrays(val_f), "validation F-score" if val_f else "no validation", "epoch", size)],
                          axis=1)
     png_path = Path(png_path)
     png_path.parent.mkdir(parents=True, exist_ok=True)

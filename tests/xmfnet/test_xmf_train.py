@@ -284,3 +284,20 @@ def test_doubled_weak_batches_put_the_mixed_batch_before_the_originals(monkeypat
     assert torch.equal(seen["inputs"][4:], batch["partial"])  # L_I without resampling: the partials themselves
     assert not torch.equal(seen["inputs"][:4], batch["partial"])
     assert torch.equal(seen["render_points"], seen["pred"][4:]) and torch.equal(seen["K"], batch["K"])
+
+
+def test_curves_put_validation_cd_and_fscore_on_separate_axes(tmp_path):
+    from xmfnet.plot import plot_training_curves
+
+    records = [{"kind": "step", "epoch": 1, "step": s, "cd_l1": 1.0 / s, "loss": 1.0 / s} for s in range(1, 5)]
+    records += [{"kind": "epoch", "epoch": e, "step": 2 * e, "cd_l1": 1.0 / e, "val_cd": 20.0 / e,
+                 "val_fscore": 0.1 * e, "val_pairs": 384} for e in (1, 2, 3)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    png = cv2.imread(str(plot_training_curves(tmp_path / "metrics.jsonl", tmp_path / "c.png")))
+    assert png.shape == (480, 1920, 3)
+    panels = [png[80:, i * 480:(i + 1) * 480].astype(int) for i in range(4)]  # below titles and legends
+    drawn = [(p.max(-1) - p.min(-1)) > 60 for p in panels]  # coloured, not black / white / grey
+    assert all(d.sum() > 20 for d in drawn)  # every panel, the F-score's included, has its line
+    # On its own axis the F-score rises across the panel's height (it would be flat beside CD ~ 20).
+    rows = np.nonzero(drawn[3])[0]
+    assert rows.max() - rows.min() > 200
