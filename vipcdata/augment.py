@@ -257,11 +257,7 @@ class RangeImageResample:
         back = torch.stack([(j - cx) * zc / f, (i - cy) * zc / f, zc], -1)  # camera frame
         return (R[cloud] @ back[..., None])[..., 0] + t[cloud], cloud
 
-    def batch(self, batch: dict, generator: torch.Generator) -> dict:
-        """Batch-dict form (a stream transform), as :meth:`Resample.batch`."""
-        out = dict(batch)
-        out["partial"], out["pseudo_gt"] = self(batch["partial"], generator)
-        return out
+    batch = Resample.batch  # the same batch-dict form (a stream transform)
 
 
 @dataclass(frozen=True)
