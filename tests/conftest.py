@@ -13,7 +13,7 @@ for sub in ("vipcdata", "xmfnet"):
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks  # noqa: E402
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks  # noqa: E402
 
 SMALL = GenerateConfig(views=4, size=112, points=256)
 

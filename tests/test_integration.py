@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from vipcdata import layout
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from xmfnet.render import render_silhouette
 
 

@@ -8,9 +8,10 @@ import torch
 import trimesh
 from click.testing import CliRunner
 
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks
-from vipcdata.shards import ShardConfig, shard_tree
-from xmfnet.cli import _read_pcd, main as xmf
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.storage.shards import ShardConfig, shard_tree
+from xmfnet.cli import _read_pcd
+from xmfnet.cli import main as xmf
 
 
 @pytest.fixture(scope="module")
@@ -320,7 +321,7 @@ def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode,
 
 
 def test_reference_pairing_feeds_fps_of_the_padded_partial(shards, tmp_path):
-    from vipcdata.pairs import REFERENCE_POINTS
+    from vipcdata.streaming.pairs import REFERENCE_POINTS
     from xmfnet.cli import _pairs
     from xmfnet.config import get_config
     from xmfnet.nn import XMFnet

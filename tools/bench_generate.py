@@ -47,7 +47,7 @@ def multi_part_mesh(path: Path) -> int:
 
 
 def bench(task_factory, cfg, repeats: int):
-    from vipcdata.generate import build_object, commit_object
+    from vipcdata.generation.generate import build_object, commit_object
 
     totals, stages = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,9 +76,9 @@ def main():
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
-    from vipcdata.generate import GenerateConfig, Task, procedural_tasks
+    from vipcdata.generation.generate import GenerateConfig, Task, procedural_tasks
+    from vipcdata.generation.meshes import MeshSource
     from vipcdata.layout import ObjectKey
-    from vipcdata.meshes import MeshSource
 
     cfg = GenerateConfig(views=args.views)
     rows = []

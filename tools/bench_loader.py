@@ -23,7 +23,7 @@ all of them alike:
 * ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
 * ``shards-raw``, ``shards-raw-reference``: the same two over the raw shards;
 * ``hdf5``: :class:`vipcdata.loaders.HDF5Pairs` through ``make_loader``;
-* ``files``: :class:`vipcdata.reference.ReferenceTreeDataset`, the reference loader's way (two
+* ``files``: :class:`vipcdata.streaming.reference.ReferenceTreeDataset`, the reference loader's way (two
   pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
 
 * ``authors`` (with ``--reference-dir``, a checkout of the authors' code, github
@@ -52,11 +52,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from vipcdata import layout
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.loaders import HDF5Pairs, ShardStream, StreamConfig, make_loader
 from vipcdata.pairs import PairConfig
-from vipcdata.reference import ReferenceTreeDataset
-from vipcdata.shards import ShardConfig, shard_tree
+from vipcdata.storage.shards import ShardConfig, shard_tree
+from vipcdata.streaming.reference import ReferenceTreeDataset
 
 CATEGORIES = ("airplane", "chair", "car", "table", "lamp", "sofa")
 

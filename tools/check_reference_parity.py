@@ -33,9 +33,15 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from reference_code import load_reference_losses, load_reference_network, reference_forward  # noqa: E402
+
 from xmfnet.checkpoints import from_reference, reference_config  # noqa: E402
 from xmfnet.config import RECIPES  # noqa: E402
-from xmfnet.losses import density_aware_chamfer, rendering_loss_mse, sampled_log_kernel, weighted_chamfer  # noqa: E402
+from xmfnet.losses import (  # noqa: E402
+    density_aware_chamfer,
+    rendering_loss_mse,
+    sampled_log_kernel,
+    weighted_chamfer,
+)
 from xmfnet.nn import XMFnet  # noqa: E402
 
 

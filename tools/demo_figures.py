@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import torch
 
+from vipcdata.drawing import draw_points, labelled_cell
 from vipcdata.loaders import ShardStream, StreamConfig
 from vipcdata.pairs import PairConfig
-from vipcdata.preview import draw_points, labelled_cell
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
 

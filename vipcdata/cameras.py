@@ -158,6 +158,25 @@ def intrinsics(fov_deg: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def scale_intrinsics(K, sx: float, sy: float | None = None):
+    """Intrinsics of the same camera once its image is resized by ``sx`` across and ``sy`` down
+    (default ``sx``). Pixel centres sit at integers, so a resize maps u -> sx (u + 0.5) - 0.5.
+
+    Args:
+        K: (..., 3, 3) float, a numpy array or a torch tensor (no torch import needed here).
+    Returns:
+        (..., 3, 3) new array of K's kind (numpy: float64; torch: K's dtype and device).
+    """
+    sy = sx if sy is None else sy
+    K = K.clone() if hasattr(K, "clone") else np.array(K, dtype=np.float64)
+    K[..., 0, 0] *= sx
+    K[..., 0, 1] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
 def world_to_camera(azimuth_deg: float, elevation_deg: float, distance: float):
     """R (3, 3), t (3,) of the camera of a view, in the convention of the module docstring:
     the view frame turned to OpenCV axes, the camera ``distance`` away on its +z axis."""

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import click
 
-from . import layout, procedural
+from . import layout
 from .cameras import CameraSampling
+from .generation import procedural
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -57,8 +58,9 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
              complete_points, seed, limit, partial_method, background, train_fraction, azimuth,
              elevation, distance_ratio, fov, save_meshes, preview_count, no_progress):
     """Render views, build partial and complete clouds, write a ShapeNet-ViPC tree."""
-    from .generate import GenerateConfig, generate as run, mesh_tasks, procedural_tasks
-    from .meshes import MeshError, find_meshes
+    from .generation.generate import GenerateConfig, mesh_tasks, procedural_tasks
+    from .generation.generate import generate as run
+    from .generation.meshes import MeshError, find_meshes
 
     if bool(meshes) == bool(procedural_spec):
         raise click.UsageError("give exactly one of --meshes or --procedural")
@@ -94,7 +96,8 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
 
 
 def _write_preview(root: Path, keys, path: Path, views: int = 6) -> None:
-    from .preview import dataset_sheet, write_sheet
+    from .drawing import write_sheet
+    from .storage.preview import dataset_sheet
 
     if not keys:
         click.echo("preview: no complete objects to show", err=True)
@@ -156,8 +159,8 @@ def preview(target, out, views, objects):
 def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, image_size,
           image_format, seed, workers, no_progress):
     """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
-    from .shards import ShardConfig, parse_size, shard_tree
-    from .tree import SplitSpec, default_split, resolve_categories, split_name
+    from .storage.shards import ShardConfig, parse_size, shard_tree
+    from .storage.tree import SplitSpec, default_split, resolve_categories, split_name
 
     if split_lists and by_object is not None:
         raise click.UsageError("give --split-lists or --by-object, not both")
@@ -222,8 +225,9 @@ def repair_pickles(tree):
 @click.option("--no-verify", is_flag=True, help="Check shard sizes only, not sha256.")
 def inspect_cmd(path, sheet, samples, no_verify):
     """Schema, counts and sha256 check of shards or an HDF5 file, plus a contact sheet."""
-    from .inspect import contact_sheet, inspect_path
-    from .preview import write_sheet
+    from .drawing import write_sheet
+    from .storage.check import inspect_path
+    from .streaming.sheets import pair_sheet
 
     try:
         report = inspect_path(path, samples=samples, verify=not no_verify)
@@ -235,7 +239,7 @@ def inspect_cmd(path, sheet, samples, no_verify):
         if sheet is None:
             sheet = path / "contact_sheet.png" if path.is_dir() else \
                 path.with_name(f"{path.stem}_sheet.png")
-        write_sheet(sheet, contact_sheet(report.samples))
+        write_sheet(sheet, pair_sheet(report.samples))
         click.echo(f"contact sheet: {sheet}")
     for problem in report.problems:
         click.echo(f"PROBLEM: {problem}", err=True)

@@ -13,6 +13,7 @@ Extras written by ``vipc generate`` that the reference loaders ignore are listed
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import pickle
@@ -254,6 +255,26 @@ def atomic_write_bytes(path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+def split_objects(keys: list[ObjectKey], fraction: float, seed: int):
+    """Seeded split by object, stratified per synset: (train keys, test keys).
+
+    Each synset with two or more objects gets at least one object on each side."""
+    train, test = [], []
+    by_syn: dict[str, list[ObjectKey]] = {}
+    for k in sorted(keys):
+        by_syn.setdefault(k.synset, []).append(k)
+    for syn, ks in sorted(by_syn.items()):
+        order = np.random.default_rng(
+            int.from_bytes(hashlib.sha256(f"split/{seed}/{syn}".encode()).digest()[:8],
+                           "little")).permutation(len(ks))
+        n_train = int(round(fraction * len(ks)))
+        if len(ks) >= 2 and 0 < fraction < 1:  # both sides non-empty where possible
+            n_train = min(max(n_train, 1), len(ks) - 1)
+        train += [ks[i] for i in sorted(order[:n_train])]
+        test += [ks[i] for i in sorted(order[n_train:])]
+    return sorted(train), sorted(test)
 
 
 def categories_first(keys: list[ObjectKey]) -> list[ObjectKey]:

@@ -62,7 +62,7 @@ def _pairs(model_config, pairing: str):
 
 
 def _categories(text: str | None) -> tuple[str, ...]:
-    from vipcdata.tree import resolve_categories
+    from vipcdata.storage.tree import resolve_categories
 
     if not text:
         return ()
@@ -322,7 +322,7 @@ def read_cloud(path: Path):
     """(N, 3) float32 from .npy, .ply (or any trimesh-readable mesh/cloud) or .pcd."""
     import numpy as np
 
-    from vipcdata.meshes import MESH_SUFFIXES, diagnose_mesh_file
+    from vipcdata.generation.meshes import MESH_SUFFIXES, diagnose_mesh_file
 
     suffix = path.suffix.lower()
     reason = diagnose_mesh_file(path) if suffix in MESH_SUFFIXES else None
@@ -463,7 +463,7 @@ def _comparison_png(path: Path, partial, completed, size: int = 320) -> None:
     import numpy as np
 
     from vipcdata.cameras import CameraSampling, make_view
-    from vipcdata.preview import draw_points
+    from vipcdata.drawing import draw_points
 
     view = make_view(45.0, 25.0, 0.8, CameraSampling(), size, size)
     panels = []

@@ -65,23 +65,6 @@ def project_points(
     return pix[..., :2] / safe.unsqueeze(-1), depth
 
 
-def scale_intrinsics(K: torch.Tensor, src_size: tuple[int, int], dst_size: tuple[int, int]) -> torch.Tensor:
-    """Intrinsics for the same camera after resizing the image from src_size to dst_size.
-
-    With pixel centres at integer coordinates, a resize by s maps u -> s (u + 0.5) - 0.5.
-
-    Args:
-        K: (B, 3, 3) float.
-        src_size, dst_size: (H, W).
-
-    Returns:
-        (B, 3, 3) float.
-    """
-    sy, sx = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
-    S = K.new_tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    return S @ K
-
-
 def _window_offsets(r_px: float, device: torch.device) -> torch.Tensor:
     """Integer pixel offsets that can lie within r_px of a point whose nearest pixel centre is the origin.
 

@@ -46,12 +46,20 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from vipcdata.cameras import scale_intrinsics
+
 from .config import TrainConfig, XMFnetConfig, _tupled
 from .distributed import DistContext, all_reduce_mean, barrier, gather_lists, init_distributed
-from .losses import chamfer_l1, density_aware_chamfer, rendering_loss, rendering_loss_mse, weighted_chamfer
+from .losses import (
+    chamfer_l1,
+    density_aware_chamfer,
+    rendering_loss,
+    rendering_loss_mse,
+    weighted_chamfer,
+)
 from .nn import XMFnet, reference_init_
 from .plot import plot_training_curves
-from .render import render_silhouette, scale_intrinsics
+from .render import render_silhouette
 
 Batch = dict[str, Any]
 Resample = Callable[[torch.Tensor, torch.Generator], tuple[torch.Tensor, torch.Tensor]]
@@ -238,7 +246,7 @@ class Trainer:
             new = (cfg.render_size, cfg.render_size)
             sil_4d = sil if sil.dim() == 4 else sil.unsqueeze(1)
             sil = (F.interpolate(sil_4d.float(), size=new, mode="area") >= 0.5).float()
-            K, size = scale_intrinsics(K, size, new), new
+            K, size = scale_intrinsics(K, new[1] / size[1], new[0] / size[0]), new
         rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius, profile=cfg.render_profile,
                                      points_per_pixel=cfg.render_points_per_pixel, value=cfg.render_value)
         if cfg.render_error == "mse":

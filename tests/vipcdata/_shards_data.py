@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from vipcdata import layout
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks
-from vipcdata.shards import ShardConfig, shard_tree
-from vipcdata.tree import SplitSpec
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.storage.shards import ShardConfig, shard_tree
+from vipcdata.storage.tree import SplitSpec
 
 OURS_CFG = GenerateConfig(views=4, size=64, points=256)
 OURS_SPEC = [("airplane", 4), ("chair", 3), ("car", 2)]

@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from vipcdata.loaders import ShardStream, StreamConfig, make_loader
-from vipcdata.pairs import PairConfig
+from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.pairs import PairConfig
 
 
 def main(manifest: str, out: str) -> None:

@@ -11,10 +11,10 @@ sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
 from _shards_data import ours_shards, ours_tree  # noqa: F401
 
-from vipcdata import augment
-from vipcdata.augment import Mixup, Resample
-from vipcdata.loaders import ShardStream, StreamConfig
-from vipcdata.pairs import PairConfig
+from vipcdata.streaming import augment
+from vipcdata.streaming.augment import Mixup, Resample
+from vipcdata.streaming.loaders import ShardStream, StreamConfig
+from vipcdata.streaming.pairs import PairConfig
 
 
 def gen(seed=0):

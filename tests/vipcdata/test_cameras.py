@@ -8,7 +8,7 @@ import pytest
 
 from vipcdata import cameras, layout
 from vipcdata.cameras import CameraSampling, make_view, project, reference_rotation
-from vipcdata.generate import decode_depth
+from vipcdata.images import decode_depth
 
 
 def reference_loader_rotate(points, az_deg, el_deg):
@@ -153,3 +153,28 @@ def test_view_frames_are_consistent_with_each_other(small_tree):
             world = gts[a].astype(np.float64) @ reference_rotation(rows[a][0], rows[a][1])
             np.testing.assert_allclose(cameras.to_view_frame(world, rows[b][0], rows[b][1]),
                                        gts[b], atol=2e-6)
+
+
+@pytest.mark.parametrize("kind", ["numpy", "torch"])
+def test_scale_intrinsics_matches_resized_pixels(kind):
+    """A point's pixel in the resized image is s (u + 0.5) - 0.5 of its pixel in the original,
+    per axis; the same function serves numpy (loaders) and torch (the rendering loss)."""
+    import torch
+
+    K = np.array([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]])  # 32 x 24 image
+    X = np.array([[0.1, -0.2, 1.5], [0.3, 0.1, 2.0]])
+
+    def pixels(K):
+        p = X @ np.asarray(K, np.float64).T
+        return p[:, :2] / p[:, 2:]
+
+    K_in = torch.tensor(K)[None] if kind == "torch" else K
+    K2 = cameras.scale_intrinsics(K_in, 0.5, 2.0)  # 32 x 24 -> 16 x 48
+    assert type(K2) is type(K_in) and K2.shape == K_in.shape
+    K2 = K2[0].numpy() if kind == "torch" else K2
+    uv, uv2 = pixels(K), pixels(K2)
+    np.testing.assert_allclose(uv2[:, 0], 0.5 * (uv[:, 0] + 0.5) - 0.5, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(uv2[:, 1], 2.0 * (uv[:, 1] + 0.5) - 0.5, rtol=0, atol=1e-12)
+    assert K2[0, 2] == pytest.approx(7.5) and K2[1, 2] == pytest.approx(23.5)  # new centres
+    assert np.array_equal(cameras.scale_intrinsics(K, 2.0), cameras.scale_intrinsics(K, 2.0, 2.0))
+    assert K[0, 0] == 30.0  # the input is not modified

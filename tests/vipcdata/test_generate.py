@@ -13,10 +13,12 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from vipcdata import layout, procedural
+from vipcdata import layout
 from vipcdata.cli import main as vipc
-from vipcdata.generate import GenerateConfig, generate, procedural_tasks, split_objects
-from vipcdata.meshes import MeshError, find_meshes, load_object
+from vipcdata.generation import procedural
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.generation.meshes import MeshError, find_meshes, load_object
+from vipcdata.layout import split_objects
 
 TINY = GenerateConfig(views=3, size=48, points=128)
 TINY_ARGS = ["--views", "3", "--size", "48", "--points", "128", "--no-progress"]
@@ -291,11 +293,11 @@ def test_categories_first_orders_round_robin():
 
 
 def test_cli_end_to_end_with_preview(tmp_path, monkeypatch):
-    import vipcdata.preview
+    import vipcdata.storage.preview
 
     shown = []
-    real_sheet = vipcdata.preview.dataset_sheet
-    monkeypatch.setattr(vipcdata.preview, "dataset_sheet",
+    real_sheet = vipcdata.storage.preview.dataset_sheet
+    monkeypatch.setattr(vipcdata.storage.preview, "dataset_sheet",
                         lambda root, keys, views: shown.append(list(keys)) or real_sheet(root, keys, views))
     out = tmp_path / "data"
     result = CliRunner().invoke(vipc, ["generate", "--procedural", "airplane:2,watercraft:2",

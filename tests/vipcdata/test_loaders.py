@@ -15,15 +15,22 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
 from _shards_data import ours_shards, ours_tree, release_shards, release_tree  # noqa: F401
+from test_shared import naive_fps
 
 from vipcdata import layout
-from vipcdata.codec import SampleError
-from vipcdata.loaders import (HDF5Pairs, ShardInfo, ShardStream, StreamConfig, make_loader,
-                              slot_segments)
-from vipcdata.pairs import PairConfig, collate_pairs
-from vipcdata.reference import ReferenceTreeDataset
-from vipcdata.shards import ShardError
-from vipcdata.tree import ReleaseCameras
+from vipcdata.storage.codec import SampleError
+from vipcdata.storage.shards import ShardError
+from vipcdata.storage.tree import ReleaseCameras
+from vipcdata.streaming.loaders import (
+    HDF5Pairs,
+    ShardInfo,
+    ShardStream,
+    StreamConfig,
+    make_loader,
+    reader_segments,
+)
+from vipcdata.streaming.pairs import PairConfig, collate_pairs
+from vipcdata.streaming.reference import ReferenceTreeDataset
 
 SMALL = PairConfig(points=256)
 
@@ -100,23 +107,14 @@ def test_release_camera_from_metadata(release_shards):
 
 def test_silhouette_fallbacks_for_the_release(release_shards):
     # No stored silhouettes: alpha >= 128; RGB images without alpha: non-black pixels.
-    from vipcdata.pairs import PreparedObject, composite
-    from vipcdata.hdf5 import HDF5Objects
+    from vipcdata.storage.hdf5 import HDF5Objects
+    from vipcdata.streaming.pairs import PreparedObject
 
     s = HDF5Objects(release_shards / "train.h5")[0]
     img = s.image(0)  # BGRA
     planes, img_a, _ = PreparedObject(s, PairConfig()).view(0)
     assert np.array_equal(img_a, (img[..., 3] >= 128).astype(np.uint8))
     assert np.array_equal(planes, img[..., [2, 1, 0, 3]].transpose(2, 0, 1))
-    # Compositing against a brute-force float reference: c * a / 255 (+ 255 - a on white).
-    rgb, a = img[..., [2, 1, 0]].transpose(2, 0, 1).astype(np.float64), img[..., 3] / 255.0
-    for bg, base in (("black", 0.0), ("white", 255.0)):
-        got = composite(planes, bg)
-        want = np.round(rgb * a) + np.round(base * (1 - a))
-        assert got.dtype == np.uint8 and np.array_equal(got, want.astype(np.uint8)), bg
-        assert (got[:, img[..., 3] == 0] == base).all()
-    assert np.array_equal(composite(planes, "drop"), planes[:3])
-    assert np.array_equal(composite(planes[:3], "black"), planes[:3])  # no alpha: as stored
 
 
 def nearest(a, b):
@@ -190,23 +188,23 @@ def test_epochs_reshuffle_and_repeat(ours_shards):
     assert [x[2] for x in sorted(e0)] != [x[2] for x in sorted(e1)]  # image views redrawn
 
 
-def test_slot_segments_split_samples_evenly():
+def test_reader_segments_split_samples_evenly():
     shards = [ShardInfo(f"s{i}", n, 4 * n) for i, n in enumerate([3, 1, 4, 1, 5])]
     order = [4, 0, 2, 1, 3]
-    segs = [slot_segments(shards, order, k, 4) for k in range(4)]
+    segs = [reader_segments(shards, order, k, 4) for k in range(4)]
     sizes = [sum(b - a for _, a, b in s) for s in segs]
     assert sizes == [3, 4, 3, 4]
     covered = sorted((j, x) for s in segs for j, a, b in s for x in range(a, b))
     assert covered == sorted((j, x) for j, sh in enumerate(shards) for x in range(sh.samples))
-    assert slot_segments(shards[:1], [0], 5, 8) == [(0, 2, 3)]  # fewer samples than slots
-    # ... in once mode each sample goes to one slot only, the extra slots get nothing.
-    once = [slot_segments(shards[:1], [0], k, 8, wrap=False) for k in range(8)]
+    assert reader_segments(shards[:1], [0], 5, 8) == [(0, 2, 3)]  # fewer samples than readers
+    # ... in once mode each sample goes to one reader only, the extra readers get nothing.
+    once = [reader_segments(shards[:1], [0], k, 8, wrap=False) for k in range(8)]
     assert once[:3] == [[(0, 0, 1)], [(0, 1, 2)], [(0, 2, 3)]] and not any(once[3:])
 
 
 @pytest.mark.parametrize("world,workers", [(1, 3), (2, 2)])
-def test_once_mode_yields_each_pair_once_with_more_slots_than_samples(ours_shards, world, workers):
-    """Fewer objects than ranks x workers (one category's objects among 4 slots or more): the
+def test_once_mode_yields_each_pair_once_with_more_readers_than_samples(ours_shards, world, workers):
+    """Fewer objects than ranks x workers (one category's objects among 4 readers or more): the
     union over ranks of what every worker yields holds each pair exactly once."""
     cfg = StreamConfig(batch_size=2, mode="once", shuffle=False, categories=("03001627",),
                        pairs=PairConfig(points=64, image_size=32))
@@ -372,7 +370,7 @@ def test_gt_sizes_must_agree_in_a_batch():
 def test_category_filter_keeps_counts_and_split(ours_shards):
     cfg = StreamConfig(batch_size=2, categories=("airplane",), pairs=PairConfig(points=64,
                                                                               image_size=32))
-    for workers in (0, 2):  # 2 or 4 slots for 3 airplanes (with 4, one repeats: documented)
+    for workers in (0, 2):  # 2 or 4 readers for 3 airplanes (with 4, one repeats: documented)
         seen, counts = [], []
         for rank in range(2):
             stream = ShardStream(ours_shards / "train.json", cfg, rank=rank, world_size=2)
@@ -390,7 +388,7 @@ def test_category_filter_keeps_counts_and_split(ours_shards):
 def test_category_filter_inside_mixed_shards(ours_tree, tmp_path):
     from _shards_data import shard
 
-    from vipcdata.shards import ShardConfig
+    from vipcdata.storage.shards import ShardConfig
 
     shard(ours_tree, tmp_path, ShardConfig(image_size=0))  # one shard, all categories
     once = ShardStream(tmp_path / "train.json", StreamConfig(
@@ -406,7 +404,7 @@ def test_category_filter_inside_mixed_shards(ours_tree, tmp_path):
 
 
 def test_uint8_transport_converts_to_the_same_batch(ours_shards):
-    from vipcdata.pairs import to_float
+    from vipcdata.streaming.pairs import to_float
 
     cfg = StreamConfig(batch_size=6, mode="once", shuffle=False, pairs=SMALL)
     direct = next(iter(ShardStream(ours_shards / "train.json", cfg)))
@@ -422,43 +420,8 @@ def test_uint8_transport_converts_to_the_same_batch(ours_shards):
             assert torch.equal(got[key], value) if torch.is_tensor(value) else got[key] == value
 
 
-def naive_fps(points: np.ndarray, count: int, start: int, valid=None) -> np.ndarray:
-    """Farthest point sampling of one cloud, one point at a time (the reference for the batched
-    one); invalid points are never taken, once the valid ones are all taken they repeat."""
-    nearest = np.where(valid, np.inf, -1.0) if valid is not None else np.full(len(points), np.inf)
-    chosen = [start]
-    for _ in range(count - 1):
-        last = points[chosen[-1]].astype(np.float64)
-        d = ((points.astype(np.float64) - last) ** 2).sum(1)
-        nearest = np.where(nearest < 0, nearest, np.minimum(nearest, d))
-        chosen.append(int(nearest.argmax()))
-    return np.array(chosen)
-
-
-def test_farthest_point_indices_against_the_naive_reference():
-    from vipcdata.pairs import farthest_point_indices
-
-    g = torch.Generator().manual_seed(3)
-    pts = torch.rand(3, 50, 3, generator=g)
-    start = torch.tensor([0, 17, 49])
-    valid = torch.rand(3, 50, generator=g) > 0.6
-    valid[torch.arange(3), start] = True
-    got = farthest_point_indices(pts, 30, start)
-    masked = farthest_point_indices(pts, 40, start, valid)  # more than the ~20 valid points
-    assert got.dtype == torch.int64 and got.shape == (3, 30)
-    for b in range(3):
-        p = pts[b].numpy()
-        assert np.array_equal(got[b].numpy(), naive_fps(p, 30, int(start[b])))
-        want = naive_fps(p, 40, int(start[b]), valid[b].numpy())
-        assert np.array_equal(masked[b].numpy(), want)
-        n = int(valid[b].sum())
-        assert set(want[:n]) == set(np.flatnonzero(valid[b].numpy()))  # all valid ones first
-    with pytest.raises(ValueError, match="cannot pick 51 of 50"):
-        farthest_point_indices(pts, 51)
-
-
 def test_fps_collation_against_a_naive_reference():
-    from vipcdata.pairs import normalise
+    from vipcdata.streaming.pairs import normalise
 
     rng = np.random.default_rng(5)
     base = {"image": np.zeros((3, 2, 2), np.uint8), "silhouette": np.zeros((2, 2), np.uint8),

@@ -11,15 +11,14 @@ from click.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
-from _shards_data import (RELEASE_SPLIT, ours_shards, ours_tree, release_shards,  # noqa: F401
-                          release_tree, shard)
+from _shards_data import RELEASE_SPLIT, ours_shards, ours_tree, release_shards, release_tree, shard  # noqa: F401
 from test_shards import all_shard_samples, check_against_tree, tar_samples
 
-from vipcdata import codec
 from vipcdata.cli import main as vipc
-from vipcdata.loaders import ShardStream, StreamConfig, make_loader
-from vipcdata.pairs import PairConfig
-from vipcdata.shards import MappedTar, ShardConfig, iter_tar, read_manifest
+from vipcdata.storage import codec
+from vipcdata.storage.shards import MappedTar, ShardConfig, iter_tar, read_manifest
+from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.pairs import PairConfig
 
 RAW = ShardConfig(maxcount=1, image_size=0, image_format="raw")
 

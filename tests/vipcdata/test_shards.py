@@ -16,11 +16,12 @@ sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 from _shards_data import (OURS_CFG, OURS_SHARDS, make_ours, ours_shards, ours_tree,  # noqa
                           release_tree, shard)
 
-from vipcdata import codec, layout
+from vipcdata import layout
+from vipcdata.storage import codec
 from vipcdata.cli import main as vipc
-from vipcdata.hdf5 import HDF5Objects
-from vipcdata.inspect import inspect_path
-from vipcdata.shards import ShardConfig, ShardError, iter_tar, parse_size, read_manifest
+from vipcdata.storage.hdf5 import HDF5Objects
+from vipcdata.storage.check import inspect_path
+from vipcdata.storage.shards import ShardConfig, ShardError, iter_tar, parse_size, read_manifest
 
 
 def tar_samples(path):
@@ -106,7 +107,7 @@ def test_output_is_byte_identical_whatever_the_workers(ours_tree, ours_shards, t
 
 
 def test_resume_keeps_finished_shards(ours_tree, ours_shards, tmp_path, monkeypatch):
-    import vipcdata.shards as shards_mod
+    import vipcdata.storage.shards as shards_mod
 
     real = shards_mod._encode_task
     calls = []
@@ -170,7 +171,7 @@ def test_malicious_pickle_is_refused_and_not_executed(tmp_path):
 
 
 def shard_with_log(root, out, log, cfg=OURS_SHARDS):
-    from vipcdata.shards import shard_tree
+    from vipcdata.storage.shards import shard_tree
 
     return shard_tree(root, out, cfg, workers=1, progress=False, log=log.append)
 
@@ -260,7 +261,7 @@ def test_cli_shard_release_layout(release_tree, tmp_path):
 
 
 def test_resize_keeps_transparent_colour_out(release_tree, tmp_path):
-    from vipcdata.tree import read_object
+    from vipcdata.storage.tree import read_object
 
     key = layout.ObjectKey(*release_tree.joinpath("train_list2.txt").read_text()
                            .split("/")[:2])
@@ -322,7 +323,7 @@ def test_release_lists_are_the_default_split_and_missing_objects_are_counted(rel
 
 
 def test_sample_keys_round_trip_custom_categories():
-    from vipcdata.codec import key_synset, sample_key
+    from vipcdata.storage.codec import key_synset, sample_key
 
     for synset, model in (("02691156", "a.b/c"), ("my_chairs", "scan_0"), ("odd%5F_x", "m")):
         key = sample_key(synset, model)

@@ -1,4 +1,4 @@
-"""vipcdata.transport: batches through preallocated shared memory slots, and every fallback."""
+"""vipcdata.streaming.transport: batches through preallocated shared memory slots, and every fallback."""
 
 import itertools
 import sys
@@ -12,9 +12,9 @@ sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
 from _shards_data import ours_shards, ours_tree  # noqa: F401
 
-from vipcdata.loaders import ShardStream, StreamConfig, make_loader, transport_arena
-from vipcdata.pairs import PairConfig, to_float
-from vipcdata.transport import ALIGN, SlotArena, layout_bytes
+from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader, transport_arena
+from vipcdata.streaming.pairs import PairConfig, to_float
+from vipcdata.streaming.transport import ALIGN, SlotArena, layout_bytes
 
 PAIRS = PairConfig(points=128)
 
@@ -116,7 +116,7 @@ def test_non_persistent_workers_get_no_arena(ours_shards):  # noqa: F811
 def test_too_small_dev_shm_is_detected_before_the_workers_start(ours_shards, monkeypatch, capsys):  # noqa: F811
     """Less free shared memory than the slots need (Docker's 64 MB default at paper batch sizes):
     one warning naming both sizes, no arena, and the same batches through per-tensor memory."""
-    import vipcdata.loaders as loaders
+    import vipcdata.streaming.loaders as loaders
 
     stream = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=3, pairs=PAIRS),
                          rank=0, world_size=1)

@@ -10,8 +10,13 @@ from _reference import point_triangle_distance, ray_triangle_hits
 
 from vipcdata import layout
 from vipcdata.cameras import View, pixel_rays
-from vipcdata.generate import GenerateConfig, decode_depth, generate, load_task_object, \
-    procedural_tasks
+from vipcdata.generation.generate import (
+    GenerateConfig,
+    generate,
+    load_task_object,
+    procedural_tasks,
+)
+from vipcdata.images import decode_depth
 
 
 def _object_and_views(root, key, task, seed=0):

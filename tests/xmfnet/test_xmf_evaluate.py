@@ -3,11 +3,19 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from xmfnet import TrainConfig, Trainer, XMFnet, complete, completion_metrics, evaluate_model, get_config, load_model
-from xmfnet.evaluate import EvalReport
-
 from xmf_helpers import make_batch
+
+from xmfnet import (
+    TrainConfig,
+    Trainer,
+    XMFnet,
+    complete,
+    completion_metrics,
+    evaluate_model,
+    get_config,
+    load_model,
+)
+from xmfnet.evaluate import EvalReport
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from xmfnet.checkpoints import (CheckpointError, detect_variant, from_reference, import_reference, load_any,
-                                read_checkpoint, reference_layout, to_reference)
+from xmfnet.checkpoints import (
+    CheckpointError,
+    detect_variant,
+    from_reference,
+    import_reference,
+    load_any,
+    read_checkpoint,
+    reference_layout,
+    to_reference,
+)
 from xmfnet.config import get_config
 from xmfnet.nn import BranchDecoder, EdgeConv, EdgePool, Fusion, XMFnet, reference_init_
 

@@ -2,11 +2,10 @@ import math
 
 import pytest
 import torch
+from xmf_helpers import camera
 
 from xmfnet.losses import rendering_loss
-from xmfnet.render import project_points, radius_in_pixels, render_silhouette, scale_intrinsics
-
-from xmf_helpers import camera
+from xmfnet.render import project_points, radius_in_pixels, render_silhouette
 
 
 def pinhole(f, cx, cy, batch=1, dtype=torch.float32):
@@ -108,17 +107,6 @@ def test_optimising_points_matches_target_silhouette():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.4 * losses[0]
-
-
-def test_scale_intrinsics_matches_resized_pixels():
-    K, R, t = pinhole(30.0, 15.5, 11.5)
-    X = torch.tensor([[[0.1, -0.2, 1.5], [0.3, 0.1, 2.0]]])
-    uv, _ = project_points(X, K, R, t)
-    uv2, _ = project_points(X, scale_intrinsics(K, (24, 32), (48, 16)), R, t)
-    torch.testing.assert_close(uv2[..., 0], 0.5 * (uv[..., 0] + 0.5) - 0.5)
-    torch.testing.assert_close(uv2[..., 1], 2.0 * (uv[..., 1] + 0.5) - 0.5)
-    # cx = 15.5 is the centre of a 32-wide image; in the 16-wide one the centre is 7.5
-    assert scale_intrinsics(K, (24, 32), (48, 16))[0, 0, 2].item() == pytest.approx(7.5)
 
 
 def test_render_full_size_batch():

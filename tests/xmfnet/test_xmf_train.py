@@ -5,10 +5,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from xmf_helpers import make_batch, simple_mixup, simple_resample
 
 from xmfnet import TrainConfig, Trainer, get_config, run_training
-
-from xmf_helpers import make_batch, simple_mixup, simple_resample
 
 SMALL = get_config("small")
 # The weak network: all 512 output points come from the decoder, so the rendering term has
@@ -87,7 +86,7 @@ def test_rendering_term_contributes_gradients():
 
 def test_render_size_rescales_camera_and_silhouette(monkeypatch):
     import xmfnet.train as train_module
-    from xmfnet.render import scale_intrinsics
+    from vipcdata.cameras import scale_intrinsics
 
     seen = {}
     real_render, real_loss = train_module.render_silhouette, train_module.rendering_loss
@@ -108,7 +107,7 @@ def test_render_size_rescales_camera_and_silhouette(monkeypatch):
     tr.step = 1
     _, logs = tr._image_loss(batch)
     assert seen["n"] == 2 and seen["size"] == (32, 32) and seen["rendered"] == (2, 32, 32)
-    torch.testing.assert_close(seen["K"], scale_intrinsics(batch["K"][2:], (64, 64), (32, 32)))
+    torch.testing.assert_close(seen["K"], scale_intrinsics(batch["K"][2:], 0.5))
     expect = (torch.nn.functional.avg_pool2d(batch["silhouette"][2:], 2) >= 0.5).float()
     torch.testing.assert_close(seen["sil"], expect)
     assert 0 < logs["render"] < 1

@@ -5,8 +5,8 @@ import sys
 from pathlib import Path
 
 import torch
-
 from xmf_helpers import make_batch
+
 from xmfnet import TrainConfig, Trainer, get_config
 from xmfnet.distributed import shutdown_distributed
 

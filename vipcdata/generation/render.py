@@ -23,8 +23,8 @@ import os
 import cv2
 import numpy as np
 
-from .cameras import GL_TO_CV, View, pixel_rays, project
-from .geometry import RayCaster
+from ..cameras import GL_TO_CV, View, pixel_rays, project
+from ..geometry import RayCaster
 from .meshes import Object3D
 
 AMBIENT = 0.35

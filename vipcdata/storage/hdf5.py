@@ -1,4 +1,4 @@
-"""HDF5 split files: the object samples of :mod:`vipcdata.codec` with random access.
+"""HDF5 split files: the object samples of :mod:`vipcdata.storage.codec` with random access.
 
 Layout of ``<split>.h5`` (docs/FORMAT.md, "HDF5"): root attributes ``schema``,
 ``schema_version``, ``split``, ``samples``, ``pairs``, ``categories`` (JSON), ``config`` (JSON);
@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import codec, layout
+from .. import layout
+from . import codec
 
 SCHEMA = "vipc-hdf5"
 SCHEMA_VERSION = 1

@@ -23,16 +23,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import layout, procedural
-from .cameras import CameraSampling, sample_views, to_view_frame
-from .geometry import RayCaster, farthest_point_sampling, sample_surface, triangle_areas
-from .layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
+from .. import layout
+from ..cameras import CameraSampling, sample_views, to_view_frame
+from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
+from ..images import DEPTH_LEVELS, composite, encode_depth
+from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
+from . import procedural
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
 from .partial import METHODS, partial_from_depth, partial_from_samples
 from .render import Renderer, raycast_depth
 
 SCHEMA_VERSION = 1
-DEPTH_LEVELS = 65534  # uint16 codes 1..65535; 0 marks background
 CONVENTION = ("world = normalised object frame (+y up, unit sphere); x_cam = R @ x + t, OpenCV "
               "camera axes (x right, y down, z forward); pixel (col i, row j) centre at (u, v) = "
               "(i, j); view frame of view v = reference_rotation(az_v, el_v) @ x")
@@ -137,21 +138,6 @@ def load_task_object(task: Task, seed: int) -> Object3D:
     return prepare_object(parts, task.label)
 
 
-def encode_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
-    """(H, W) float camera z (0 = background) -> uint16 codes; see :func:`decode_depth`."""
-    code = np.zeros(depth.shape, np.uint16)
-    hit = depth > 0
-    q = np.round((depth[hit] - near) / (far - near) * DEPTH_LEVELS)
-    code[hit] = 1 + np.clip(q, 0, DEPTH_LEVELS).astype(np.uint16)
-    return code
-
-
-def decode_depth(code: np.ndarray, near: float, far: float) -> np.ndarray:
-    """uint16 codes -> (H, W) float32 camera z, 0 for background (step (far-near)/65534)."""
-    z = near + (code.astype(np.float64) - 1) / DEPTH_LEVELS * (far - near)
-    return np.where(code > 0, z, 0.0).astype(np.float32)
-
-
 def _png(image: np.ndarray) -> bytes:
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA if image.shape[2] == 4
@@ -203,7 +189,7 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
     tri = obj.triangles
     areas = triangle_areas(tri)
     dense, _ = sample_surface(tri, cfg.n_complete * cfg.dense_factor, rng, areas)
-    complete = dense[farthest_point_sampling(dense, cfg.n_complete)]
+    complete = dense[farthest_point_indices(dense, cfg.n_complete)]
     partial_dense = None
     if cfg.partial_method == "samples":
         partial_dense, _ = sample_surface(tri, cfg.points * cfg.dense_factor, rng, areas)
@@ -232,7 +218,7 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
         partials.append(part.points)
         near, far = view.distance - 1.0, view.distance + 1.0
         if cfg.background == "black":
-            image = (rgba[..., :3].astype(np.uint16) * rgba[..., 3:] // 255).astype(np.uint8)
+            image = np.moveaxis(composite(np.moveaxis(rgba, -1, 0), "black"), 0, -1)
         else:
             image = rgba
         files[f"{rel[VIEW_DIR]}/rendering/{name}.png"] = _png(image)
@@ -319,29 +305,9 @@ def run_task(args) -> ObjectResult:
     return ObjectResult(task.key, task.label, "done")
 
 
-def split_objects(keys: list[ObjectKey], fraction: float, seed: int):
-    """Seeded split by object, stratified per synset: (train keys, test keys).
-
-    Each synset with two or more objects gets at least one object on each side."""
-    train, test = [], []
-    by_syn: dict[str, list[ObjectKey]] = {}
-    for k in sorted(keys):
-        by_syn.setdefault(k.synset, []).append(k)
-    for syn, ks in sorted(by_syn.items()):
-        order = np.random.default_rng(
-            int.from_bytes(hashlib.sha256(f"split/{seed}/{syn}".encode()).digest()[:8],
-                           "little")).permutation(len(ks))
-        n_train = int(round(fraction * len(ks)))
-        if len(ks) >= 2 and 0 < fraction < 1:  # both sides non-empty where possible
-            n_train = min(max(n_train, 1), len(ks) - 1)
-        train += [ks[i] for i in sorted(order[:n_train])]
-        test += [ks[i] for i in sorted(order[n_train:])]
-    return sorted(train), sorted(test)
-
-
 def write_lists(out: Path, cfg: GenerateConfig) -> tuple[int, int]:
     keys = layout.complete_objects(out)
-    train, test = split_objects(keys, cfg.train_fraction, cfg.seed)
+    train, test = layout.split_objects(keys, cfg.train_fraction, cfg.seed)
     for name, ks in ((layout.TRAIN_LIST, train), (layout.TEST_LIST, test)):
         items = [(k, v) for k in ks for v in range(cfg.views)]
         layout.atomic_write_bytes(out / name, layout.list_text(items).encode())

@@ -23,7 +23,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import codec, layout
+from .. import layout
+from . import codec
 from .tree import SplitSpec, TreeError, read_object, split_items
 
 MANIFEST_SCHEMA = "vipc-shards"

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from . import layout
-from .cameras import rot_x, rot_y
+from .. import layout
+from ..cameras import rot_x, rot_y
 from .pairs import REFERENCE_POINTS, derive_seed
 
 

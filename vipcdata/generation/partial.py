@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cameras import View, project
-from .geometry import RayCaster, sample_surface
+from ..cameras import View, project
+from ..geometry import RayCaster, sample_surface
 
 METHODS = ("samples", "depth")
 EXTRA_ROUNDS = 3

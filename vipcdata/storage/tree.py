@@ -26,10 +26,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import layout
-from .cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, world_to_camera
-from .layout import ObjectKey
-
+from .. import layout
+from ..cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, scale_intrinsics, world_to_camera
+from ..images import resize_image
+from ..layout import ObjectKey
 
 
 class TreeError(ValueError):
@@ -96,42 +96,6 @@ class TreeObject:
     t: np.ndarray | None
     source_image_size: int
     camera_source: str
-
-
-def resize_image(img: np.ndarray, size: int) -> np.ndarray:
-    """Resize a square uint8 (S, S[, C]) image to (size, size); colour on premultiplied alpha
-    (channel order free, alpha last), so the colour of transparent pixels cannot bleed into
-    edges (and is 0 afterwards).
-
-    Colour images are enlarged with Pillow's bilinear filter, which is what the reference
-    loader's ``transforms.Resize(224)`` applies to the release's 137 px PIL images: the same
-    pixels, so ``PairConfig.reference()`` sees what it sees (Pillow premultiplies RGBA too).
-    Reductions and masks (2-D) use cv2 (area / bilinear), ~5x faster than Pillow.
-    """
-    if img.shape[0] == size:
-        return img
-    colour = img.ndim == 3 and img.shape[2] in (3, 4)
-    if colour and size > img.shape[0]:
-        from PIL import Image
-
-        out = Image.fromarray(np.ascontiguousarray(img)).resize((size, size), Image.BILINEAR)
-        return np.array(out, dtype=np.uint8)  # RGBA / RGB inferred from the channel count
-    interp = cv2.INTER_LINEAR if size > img.shape[0] else cv2.INTER_AREA
-    if colour and img.shape[2] == 4:
-        premult = cv2.cvtColor(img, cv2.COLOR_RGBA2mRGBA)
-        return cv2.cvtColor(cv2.resize(premult, (size, size), interpolation=interp),
-                            cv2.COLOR_mRGBA2RGBA)
-    return cv2.resize(img, (size, size), interpolation=interp)
-
-
-def scale_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
-    """Intrinsics after resizing by ``factor`` (pixel centres at integers, half-pixel aligned)."""
-    K = np.array(K, dtype=np.float64)
-    K[..., 0, 0] *= factor
-    K[..., 1, 1] *= factor
-    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * factor - 0.5
-    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * factor - 0.5
-    return K
 
 
 def _read_png(path: Path, mask: bool = False) -> np.ndarray:
@@ -314,7 +278,6 @@ def split_items(root, spec: SplitSpec, log=None) -> dict[str, list[tuple[ObjectK
     Raises:
         FileNotFoundError / ValueError: a list file is missing or malformed (names it).
     """
-    from .generate import split_objects
 
     root = Path(root)
     keep = set(spec.categories)
@@ -348,7 +311,7 @@ def split_items(root, spec: SplitSpec, log=None) -> dict[str, list[tuple[ObjectK
     if keep:
         layout.missing_categories(keep, {k.synset for k in everything}, str(root))
     keys = [k for k in everything if not keep or k.synset in keep]
-    train, test = split_objects(keys, 0.8 if spec.by_object is None else spec.by_object,
+    train, test = layout.split_objects(keys, 0.8 if spec.by_object is None else spec.by_object,
                                 spec.seed)
     return {"train": [(k, None) for k in train], "test": [(k, None) for k in test]}
 

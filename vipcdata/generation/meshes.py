@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .layout import SYNSETS, category_id
+from ..layout import SYNSETS, category_id
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 MAX_EXTENT = 1e6   # bounding-box diagonal limits, in the file's own units

@@ -1,0 +1,64 @@
+"""Pictures every stage draws: clouds seen through a camera, captioned tiles, sheets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .cameras import project
+
+CELL = 160
+BG = 235  # light grey: tiles stay readable over black renders
+
+
+def draw_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                radius: int = 1) -> np.ndarray:
+    """(H, W, 3) uint8 picture of (N, 3) camera-frame points, near points drawn over far ones,
+    coloured by depth."""
+    uv, z = project(points_cam, K, np.eye(3), np.zeros(3))
+    img = np.full((height, width, 3), BG, np.uint8)
+    if len(z) == 0:
+        return img
+    zn = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
+    colors = cv2.applyColorMap(np.round(255 * (1 - zn)).astype(np.uint8)[:, None],
+                               cv2.COLORMAP_VIRIDIS)[:, 0, ::-1]
+    order = np.argsort(-z)  # far first, near painted last
+    cols = np.round(uv[order, 0]).astype(int)
+    rows = np.round(uv[order, 1]).astype(int)
+    for dr in range(-radius + 1, radius + 1):
+        for dc in range(-radius + 1, radius + 1):
+            r, c = rows + dr, cols + dc
+            ok = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+            img[r[ok], c[ok]] = colors[order][ok]
+    return img
+
+
+def labelled_cell(img: np.ndarray, label: str = "", size: int = CELL) -> np.ndarray:
+    """(size, size, 3) uint8 tile of an RGB or grey image with a caption on a light strip
+    (readable over black renders too)."""
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    img = cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_AREA)
+    if label:
+        cv2.rectangle(img, (0, 0), (size - 1, 18), (BG, BG, BG), -1)
+        cv2.putText(img, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
+                    cv2.LINE_AA)
+    return img
+
+
+def write_sheet(path, image: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB picture as PNG, making its folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), image[..., ::-1]):
+        raise OSError(f"{path}: could not write PNG")
+
+
+def stack_rows(rows: list[np.ndarray], fill: int = 255) -> np.ndarray:
+    """(H_i, W_i, 3) uint8 pictures stacked top to bottom, right-padded with ``fill`` to the
+    widest."""
+    width = max(r.shape[1] for r in rows)
+    return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)),
+                                  constant_values=fill) for r in rows], axis=0)
