@@ -41,18 +41,29 @@ def resize_image(img: np.ndarray, size: int) -> np.ndarray:
 BACKGROUNDS = {"black": 0, "white": 255}
 
 
-def composite(planes: np.ndarray, background, out: np.ndarray | None = None) -> np.ndarray:
+def composite(planes: np.ndarray, background, out: np.ndarray | None = None,
+              at: tuple[int, int] | None = None) -> np.ndarray:
     """RGB(A) planes on a background: ``(c a + g (255 - a)) / 255`` rounded to the nearest
     integer (never a tie: 255 is odd), for background grey level g.
 
     Args:
-        planes: (3|4, S, S) uint8 RGB(A), straight alpha (3 planes: returned as they are).
+        planes: (3|4, h, w) uint8 RGB(A), straight alpha (3 planes: used as they are).
         background: ``black``, ``white``, a grey level 0..255, or ``drop`` (the stored colour,
             alpha ignored: the reference loader's way).
-        out: (3, S, S) uint8 to write into (e.g. a batch's image), else a new array.
+        out: (3, S, S) uint8 to write into (e.g. a batch's image), else a new (3, h, w) array.
+        at: (y0, x0) where ``planes``, a crop of the image outside which every value is 0, sit
+            in ``out``; the rest of ``out`` gets what those zeros would have given.
     Returns:
         (3, S, S) uint8 RGB, ``out`` when given.
     """
+    if at is not None:
+        (y0, x0), (h, w) = at, planes.shape[1:]
+        blank = 0 if planes.shape[0] == 3 or background == "drop" else \
+            BACKGROUNDS.get(background, background)
+        if (h, w) != out.shape[1:]:
+            out[...] = blank
+        composite(planes, background, out[:, y0:y0 + h, x0:x0 + w])
+        return out
     if out is None:
         out = np.empty((3,) + planes.shape[1:], np.uint8)
     if planes.shape[0] == 3 or background == "drop":

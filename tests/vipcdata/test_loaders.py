@@ -112,9 +112,25 @@ def test_silhouette_fallbacks_for_the_release(release_shards):
 
     s = HDF5Objects(release_shards / "train.h5")[0]
     img = s.image(0)  # BGRA
-    planes, img_a, _ = PreparedObject(s, PairConfig()).view(0)
-    assert np.array_equal(img_a, (img[..., 3] >= 128).astype(np.uint8))
-    assert np.array_equal(planes, img[..., [2, 1, 0, 3]].transpose(2, 0, 1))
+    crop, (y0, x0), sil, bits = PreparedObject(s, PairConfig()).view(0)
+    assert sil is None and np.array_equal(np.unpackbits(bits, axis=-1, count=img.shape[1]),
+                                          (img[..., 3] >= 128).astype(np.uint8))
+    planes = img[..., [2, 1, 0, 3]].transpose(2, 0, 1)
+    h, w = crop.shape[1:]
+    assert np.array_equal(crop, planes[:, y0:y0 + h, x0:x0 + w]) and h < planes.shape[1]
+    assert np.array_equal(s.planes(0), planes)
+    # The same view as an RGB image on black: the silhouette is its non-black pixels.
+    from vipcdata.storage import codec
+
+    rgb_png, box = codec.plane_png(np.ascontiguousarray(planes[:3]))
+    meta = {**s.meta, "image_channels": 3, "image_boxes": [box] + s.meta["image_boxes"][1:]}
+    rgb = codec.make_sample(s.key, meta, s.partial, s.gt, s.metadata, s.K, s.R, s.t,
+                            [rgb_png] + list(s.images)[1:], None)
+    cfg = PairConfig()
+    _, _, sil, bits = PreparedObject(rgb, cfg).view(0)
+    want = planes[:3].max(axis=0) > cfg.black_threshold
+    assert sil is None and np.array_equal(np.unpackbits(bits, axis=-1, count=planes.shape[2]),
+                                          want) and 0 < want.mean() < 0.9
 
 
 def nearest(a, b):
@@ -352,7 +368,7 @@ def test_truncated_shard_raises_or_warns(ours_shards, tmp_path, capsys):
 
 def test_gt_sizes_must_agree_in_a_batch():
     pair = {"partial": np.zeros((4, 3), np.float32), "image": np.zeros((3, 2, 2), np.uint8),
-            "silhouette": np.zeros((2, 2), np.uint8), "K": np.eye(3), "R_world": np.eye(3),
+            "image_at": (0, 0), "image_size": 2, "silhouette": np.zeros((2, 2), np.uint8), "K": np.eye(3), "R_world": np.eye(3),
             "t_world": np.zeros(3), "rotation": np.eye(3), "move": np.eye(3), "gt_index": None,
             "category": "x", "model": "m", "view_partial": 0, "view_image": 0, "fps_start": 0,
             "where": "test"}
@@ -424,7 +440,8 @@ def test_fps_collation_against_a_naive_reference():
     from vipcdata.streaming.pairs import normalise
 
     rng = np.random.default_rng(5)
-    base = {"image": np.zeros((3, 2, 2), np.uint8), "silhouette": np.zeros((2, 2), np.uint8),
+    base = {"image": np.zeros((3, 2, 2), np.uint8), "image_at": (0, 0), "image_size": 2,
+            "silhouette": np.zeros((2, 2), np.uint8),
             "K": np.eye(3), "R_world": np.eye(3), "t_world": np.zeros(3), "rotation": np.eye(3),
             "move": np.eye(3), "gt_index": None, "category": "x", "model": "m",
             "view_partial": 0, "view_image": 0, "where": "test"}

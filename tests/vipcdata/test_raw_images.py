@@ -56,7 +56,8 @@ def test_raw_round_trip_is_exact(ours_tree, ours_shards, raw_ours):  # noqa: F81
                                       p.silhouette(v) // 255)
     m = read_manifest(raw_ours / "train.json")
     assert m["sample_schema_version"] == 3 and m["config"]["image_format"] == "raw"
-    assert "image_format" not in read_manifest(ours_shards / "train.json")["config"]
+    png = read_manifest(ours_shards / "train.json")
+    assert png["sample_schema_version"] == png["config"]["sample_schema_version"] == 4
 
 
 def test_mapped_tar_reads_the_same_samples(raw_ours, ours_shards):  # noqa: F811
@@ -140,8 +141,8 @@ def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
     path = raw_ours / "train-000000.tar"
     raw = next(iter_tar(open(path, "rb"), str(path)))
     meta = json.loads(raw["meta.json"])
-    with pytest.raises(codec.SampleError, match="schema_version 4"):
-        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 4})
+    with pytest.raises(codec.SampleError, match="schema_version 5 is not one of"):
+        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 5})
                              .encode()})
     # Schema 2 (interleaved BGR(A) raw images) is refused with what to do about it.
     with pytest.raises(codec.SampleError, match="schema_version 2 .*re-run `vipc shard"):

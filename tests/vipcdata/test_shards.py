@@ -101,6 +101,54 @@ def test_tar_members_are_deterministic_and_pickle_free(ours_shards):
             np.load(io.BytesIO(data), allow_pickle=False)  # raises on object arrays
 
 
+def test_png_views_are_cropped_planes_read_straight_from_zlib(ours_tree, ours_shards):
+    """Each view's PNG is a greyscale image of its RGB(A) planes cropped to the nonzero box
+    (any viewer opens it); the zlib fast path and libpng agree, the box is tight, and
+    PNGs of other kinds (filtered rows, colour) still decode, through cv2."""
+    sample = all_shard_samples(ours_shards, "train")[0]
+    tree_images = [np.ascontiguousarray(sample.planes(v)) for v in range(sample.views)]
+    for v in range(sample.views):
+        png = sample.images[v]
+        y0, x0, h, w = sample.meta["image_boxes"][v]
+        grey = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)  # libpng
+        c = tree_images[v].shape[0]
+        assert grey.shape == (c * h, w) and np.array_equal(codec.png_rows(png), grey)
+        planes = tree_images[v]
+        assert np.array_equal(planes[:, y0:y0 + h, x0:x0 + w], grey.reshape(c, h, w))
+        outside = planes.copy()
+        outside[:, y0:y0 + h, x0:x0 + w] = 0
+        assert not outside.any() and h < planes.shape[1]  # only zeros left out: lossless
+        for edge in (planes[:, y0], planes[:, y0 + h - 1], planes[:, :, x0],
+                     planes[:, :, x0 + w - 1]):
+            assert edge.any()  # tight
+        sil = sample.silhouettes[v]
+        bits = codec.png_rows(sil)
+        assert np.array_equal(np.unpackbits(bits, axis=-1, count=planes.shape[2]) * 255,
+                              cv2.imdecode(np.frombuffer(sil, np.uint8), cv2.IMREAD_UNCHANGED))
+    check_against_tree(sample, ours_tree)
+    # Filtered rows (libpng's adaptive filters) and colour PNGs: not for the fast path.
+    planes = tree_images[0]
+    y0, x0, h, w = sample.meta["image_boxes"][0]
+    crop = np.ascontiguousarray(planes[:, y0:y0 + h, x0:x0 + w].reshape(-1, w))
+    filtered = cv2.imencode(".png", crop, [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_PAETH])[1]
+    assert codec.png_rows(filtered.tobytes()) is None
+    assert codec.png_rows(cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes()) is None
+    images = list(sample.images)
+    images[0] = filtered.tobytes()
+    again = codec.make_sample(sample.key, sample.meta, sample.partial, sample.gt, sample.metadata,
+                              sample.K, sample.R, sample.t, images, sample.silhouettes)
+    assert np.array_equal(again.planes(0), planes)
+    # A corrupt payload is one error naming the sample and field.
+    bad = bytearray(sample.images[1])
+    bad[60:80] = bytes(20)
+    images[1] = bytes(bad)
+    broken = codec.make_sample(sample.key, sample.meta, sample.partial, sample.gt,
+                               sample.metadata, sample.K, sample.R, sample.t, images,
+                               sample.silhouettes, "x.tar")
+    with pytest.raises(codec.SampleError, match=rf"x\.tar: {sample.key}\.image_01\.png"):
+        broken.planes(1)
+
+
 def test_output_is_byte_identical_whatever_the_workers(ours_tree, ours_shards, tmp_path):
     shard(ours_tree, tmp_path / "w2", workers=2)
     assert file_bytes(tmp_path / "w2") == file_bytes(ours_shards)

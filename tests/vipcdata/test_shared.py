@@ -64,6 +64,20 @@ def test_composite_against_the_exact_formula_for_every_colour_and_alpha():
         composite(planes, "grey")
 
 
+def test_composite_of_a_crop_equals_composite_of_the_whole_image():
+    rng = np.random.default_rng(1)
+    for channels in (4, 3):
+        full = np.zeros((channels, 40, 40), np.uint8)
+        full[:, 7:30, 12:21] = rng.integers(0, 256, (channels, 23, 9))
+        crop = full[:, 7:30, 12:21]
+        for background in ("black", "white", "drop", 235):
+            out = np.full((3, 40, 40), 99, np.uint8)  # stale values must all be overwritten
+            assert composite(crop, background, out, at=(7, 12)) is out
+            assert np.array_equal(out, composite(full, background)), (channels, background)
+        out = np.zeros((3, 40, 40), np.uint8)
+        assert np.array_equal(composite(full, "white", out, at=(0, 0)), composite(full, "white"))
+
+
 def test_depth_codes_round_trip_within_one_step():
     rng = np.random.default_rng(0)
     near, far = 1.2, 3.2

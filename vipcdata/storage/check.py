@@ -38,19 +38,18 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
         if arr is not None:
             lines.append(f"    {name:<13} {str(arr.dtype):<8} {tuple(arr.shape)}")
     fmt = sample.meta.get("image_format", "png")
+    img = sample.planes(0)
+    channels = "RGBA" if img.shape[0] == 4 else "RGB"
     if sample.raw:  # as stored: RGB(A) planes, bit-packed silhouettes
-        img = sample.planes(0)
         lines.append(f"    {'images':<13} {fmt:<8} {tuple(img.shape)} x {sample.views} "
-                     f"(uint8 {'RGBA' if img.shape[0] == 4 else 'RGB'} planes)")
+                     f"(uint8 {channels} planes)")
     else:
-        img = sample.image(0)
         lines.append(f"    {'image_VV':<13} {fmt:<8} {tuple(img.shape)} x {sample.views} "
-                     f"(uint8 {'BGRA' if img.shape[2] == 4 else 'BGR'} once decoded)")
+                     f"(uint8 {channels} planes, each PNG its nonzero box)")
     if sample.silhouettes is not None:
-        shape = sample.silhouette_bits(0).shape if sample.raw else sample.silhouette(0).shape
-        what = "uint8 packed bits" if sample.raw else "uint8 0/255"
+        shape = sample.silhouette_bits(0).shape
         lines.append(f"    {'silhouettes' if sample.raw else 'silhouette_VV':<13} {fmt:<8} "
-                     f"{tuple(shape)} x {sample.views} ({what})")
+                     f"{tuple(shape)} x {sample.views} (uint8 packed bits)")
     lines.append(f"    meta.json     {sorted(sample.meta)}")
     return lines
 

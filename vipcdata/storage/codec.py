@@ -5,7 +5,7 @@ and complete cloud, image, silhouette (when the tree has them), the 5-column met
 (when the tree has ``cameras.json``), ids and category. Field names are the tar member suffixes
 (``<key>.<field>``), payloads are ``.npy`` (no pickles), ``.png`` and ``.json``; docs/FORMAT.md
 ("Object samples") is the contract. :func:`encode_object` makes the fields of a
-:class:`vipcdata.tree.TreeObject`; :func:`decode_sample` turns fields back into an
+:class:`vipcdata.storage.tree.TreeObject`; :func:`decode_sample` turns fields back into an
 :class:`ObjectSample` whose images stay PNG bytes until a view is asked for.
 """
 
@@ -16,24 +16,33 @@ import io
 import json
 import math
 import urllib.parse
+import zlib
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-SCHEMA_VERSION = 1  # PNG images and silhouettes (the default, ``vipc shard --image-format png``)
+SCHEMA_VERSION = 4  # PNG planes (the default, ``vipc shard --image-format png``)
 RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
 SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION)
-RETIRED_SCHEMAS = {2: "raw images in (V, S, S, C) BGR(A) pixel order; re-run "
+RESHARD = "re-run `vipc shard` to write schema 4"
+RETIRED_SCHEMAS = {1: f"PNG images in BGR(A) pixel order; {RESHARD}",
+                   2: "raw images in (V, S, S, C) BGR(A) pixel order; re-run "
                       "`vipc shard --image-format raw` to write schema 3"}
 IMAGE_FORMATS = ("png", "raw")
 RAW_IMAGES = "images.npy"  # (V, C, S, S) uint8 RGB(A) planes, straight alpha
 RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of {0, 1} rows
-# Decoding is the loaders' largest cost: no PNG row filter and zlib level 1 decode fastest
-# (~25% faster than libpng's adaptive filters on our renders, and smaller there too); bilevel
-# silhouettes decode ~3x faster than 8-bit ones.
-PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
-PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_BILEVEL, 1]
+# Decoding is the loaders' largest cost. A view's image is stored as its RGB(A) planes, cropped
+# to the box outside which every value is 0, as one greyscale PNG (C h, w): decoding yields the
+# batch's plane layout with no pixel shuffle, and inflates only the object's box (~a quarter of
+# the pixels of a 224 px render here). Unfiltered rows let :func:`png_rows` read the scanlines
+# straight out of zlib (libpng's per-row work and copies skipped; row filters cost more to undo
+# than they save); zlib level 6 inflates ~10% faster than level 1 (fewer literals) for ~1.5x
+# the encoding time. Bilevel silhouettes come out of it as the transport's packed bits.
+PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 6, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+            cv2.IMWRITE_PNG_BILEVEL, 1]
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ARRAY_FIELDS = ("partial.npy", "gt.npy", "metadata.npy")
 CAMERA_FIELDS = ("K.npy", "R.npy", "t.npy")
 
@@ -103,11 +112,66 @@ def _npy_header(header: bytes):
 
 
 def png_bytes(image: np.ndarray, mask: bool = False) -> bytes:
-    """PNG of an (H, W) or (H, W, 3|4) uint8 array in cv2 channel order (BGR / BGRA)."""
+    """PNG of an (H, W) or (H, W, 3|4) uint8 array in cv2 channel order (BGR / BGRA); ``mask``:
+    a bilevel PNG of a 0/255 array."""
     ok, buf = cv2.imencode(".png", image, PNG_MASK if mask else PNG_IMAGE)
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
+
+
+def png_rows(data) -> np.ndarray | None:
+    """The scanlines of a greyscale, non-interlaced PNG whose rows are all unfiltered (how
+    :func:`png_bytes` writes), straight out of zlib: (H, W) uint8 for 8-bit, (H, ceil(W / 8))
+    ``np.packbits`` rows for 1-bit. None for any other PNG (decode it with cv2 instead).
+
+    Raises:
+        zlib.error: corrupt compressed data (zlib's checksum), ValueError: truncated chunks.
+    """
+    view = memoryview(data)
+    if bytes(view[:8]) != PNG_SIGNATURE or bytes(view[12:16]) != b"IHDR":
+        return None
+    width, height = int.from_bytes(view[16:20], "big"), int.from_bytes(view[20:24], "big")
+    depth, colour, interlace = view[24], view[25], view[28]
+    if colour != 0 or depth not in (1, 8) or interlace:
+        return None
+    pos, idat = 33, []
+    while pos + 8 <= len(view):
+        n = int.from_bytes(view[pos:pos + 4], "big")
+        kind = bytes(view[pos + 4:pos + 8])
+        if pos + 12 + n > len(view):
+            raise ValueError("truncated PNG chunk")
+        if kind == b"IDAT":
+            idat.append(view[pos + 8:pos + 8 + n])
+        elif kind == b"IEND":
+            break
+        pos += 12 + n
+    stride = (width * depth + 7) // 8 + 1  # a filter-type byte, then the row
+    inflate = zlib.decompressobj()
+    raw = b"".join(inflate.decompress(chunk) for chunk in idat) if len(idat) > 1 else \
+        inflate.decompress(idat[0]) if idat else b""
+    if not inflate.eof or len(raw) != height * stride:
+        raise ValueError("PNG image data is truncated or has the wrong size")
+    rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
+    return None if rows[:, 0].any() else rows[:, 1:]
+
+
+def nonzero_box(planes: np.ndarray) -> tuple[int, int, int, int]:
+    """(y0, x0, h, w) of the smallest box of (C, S, S) planes outside which every value is 0
+    (at least 1 x 1, so an empty image still has a PNG)."""
+    rows = np.flatnonzero(planes.any(axis=(0, 2)))
+    cols = np.flatnonzero(planes.any(axis=(0, 1)))
+    if not len(rows):
+        return 0, 0, 1, 1
+    return int(rows[0]), int(cols[0]), int(rows[-1] - rows[0] + 1), int(cols[-1] - cols[0] + 1)
+
+
+def plane_png(planes: np.ndarray) -> tuple[bytes, list[int]]:
+    """(C, S, S) uint8 planes -> (PNG of the nonzero box's planes stacked, (C h, w); the box
+    [y0, x0, h, w])."""
+    y0, x0, h, w = nonzero_box(planes)
+    crop = planes[:, y0:y0 + h, x0:x0 + w].reshape(-1, w)
+    return png_bytes(np.ascontiguousarray(crop)), [y0, x0, h, w]
 
 
 def to_planes(image: np.ndarray) -> np.ndarray:
@@ -136,10 +200,12 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
     """Fields of one object sample in a fixed order (tar member order).
 
     Args:
-        obj: a :class:`vipcdata.tree.TreeObject`.
-        image_format: ``png`` (schema 1: one PNG per view) or ``raw`` (schema 3: all views'
-            RGB(A) planes in one uint8 ``images.npy``, silhouettes bit-packed in
-            ``silhouettes.npy``; ~4.7x the bytes, no decoding at load time).
+        obj: a :class:`vipcdata.storage.tree.TreeObject`.
+        image_format: ``png`` (schema 4: per view one greyscale PNG of its RGB(A) planes cropped
+            to their nonzero box, the boxes in ``meta["image_boxes"]``, and a bilevel PNG
+            silhouette) or ``raw`` (schema 3: all views' RGB(A) planes in one uint8
+            ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the bytes, no
+            decoding at load time).
     Returns:
         [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes.
     """
@@ -159,6 +225,9 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
     }
     if raw:
         meta["image_format"] = "raw"
+    else:
+        encoded = [plane_png(to_planes(img)) for img in obj.images]
+        meta["image_boxes"] = [box for _, box in encoded]
     fields = [("meta.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
               ("partial.npy", npy_bytes(np.concatenate(obj.partials).astype(np.float32))),
               ("gt.npy", npy_bytes(np.concatenate(obj.gts).astype(np.float32))),
@@ -172,7 +241,7 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
             fields.append((RAW_SILHOUETTES, npy_bytes(np.packbits(
                 np.stack(obj.silhouettes) > 127, axis=-1))))
         return fields
-    fields += [(image_field(v), png_bytes(obj.images[v])) for v in range(views)]
+    fields += [(image_field(v), png) for v, (png, _) in enumerate(encoded)]
     if obj.silhouettes is not None:
         fields += [(silhouette_field(v), png_bytes(obj.silhouettes[v], mask=True))
                    for v in range(views)]
@@ -190,7 +259,7 @@ class ObjectSample:
         gt: (sum P_v, 3) float32, likewise for the complete clouds.
         metadata: (V, 5) float64 rows az, el, inplane, distance ratio, fov (degrees).
         K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 world->camera, or None (public release:
-            derived at load time, see :class:`vipcdata.tree.ReleaseCameras`).
+            derived at load time, see :class:`vipcdata.storage.tree.ReleaseCameras`).
         images: V PNG payloads (uint8 BGR or BGRA once decoded), or V (C, S, S) uint8 RGB(A)
             planes (raw samples).
         silhouettes: V PNG payloads (uint8 0/255), V (S, ceil(S / 8)) bit-packed uint8 rows
@@ -249,34 +318,70 @@ class ObjectSample:
 
     def image(self, v: int) -> np.ndarray:
         """(S, S, 3|4) uint8 BGR(A) image of view v (cv2 order, straight alpha)."""
-        if self.raw:
-            return from_planes(self.images[v])
-        return decode_png(self.images[v], f"{self.source}: {self.key}.{image_field(v)}")
+        return from_planes(self.planes(v))
 
     def planes(self, v: int) -> np.ndarray:
         """(3|4, S, S) uint8 RGB(A) planes of view v (straight alpha; for raw samples the
         stored, read-only array: no decoding, no copy)."""
+        crop, (y0, x0) = self.plane_crop(v)
+        size = int(self.meta["image_size"])
+        if crop.shape[1:] == (size, size):
+            return crop
+        out = np.zeros((crop.shape[0], size, size), np.uint8)
+        out[:, y0:y0 + crop.shape[1], x0:x0 + crop.shape[2]] = crop
+        return out
+
+    def plane_crop(self, v: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """View v's RGB(A) planes inside the box outside which every value is 0, as stored:
+        (3|4, h, w) uint8 and the box's corner (y0, x0) (raw samples: the whole image)."""
         if self.raw:
-            return self.images[v]
-        return to_planes(self.image(v))
+            return self.images[v], (0, 0)
+        what = f"{self.source}: {self.key}.{image_field(v)}"
+        y0, x0, h, w = self.meta["image_boxes"][v]
+        c = int(self.meta["image_channels"])
+        crop = _png_pixels(self.images[v], what, bilevel=False)
+        if crop.shape != (c * h, w):
+            raise SampleError(f"{what}: PNG is {crop.shape}, its box needs {(c * h, w)}")
+        return crop.reshape(c, h, w), (y0, x0)
 
     def silhouette(self, v: int) -> np.ndarray | None:
         """(S, S) uint8 0/255 silhouette of view v, or None when the tree had none."""
-        if self.silhouettes is None:
-            return None
         bits = self.silhouette_bits(v)
-        if bits is not None:
-            size = int(self.meta["image_size"])
-            return np.unpackbits(bits, axis=-1, count=size) * np.uint8(255)
-        return decode_png(self.silhouettes[v], f"{self.source}: {self.key}.{silhouette_field(v)}")
-
+        if bits is None:
+            return None
+        return np.unpackbits(bits, axis=-1, count=int(self.meta["image_size"])) * np.uint8(255)
 
     def silhouette_bits(self, v: int) -> np.ndarray | None:
-        """(S, ceil(S / 8)) uint8 ``np.packbits`` rows of view v's silhouette for raw samples
-        (no decoding at all), else None."""
-        if self.silhouettes is None or not self.raw:
+        """(S, ceil(S / 8)) uint8 ``np.packbits`` rows of view v's silhouette (raw samples:
+        the stored array; PNG ones: the bilevel PNG's scanlines), or None when the tree had
+        none."""
+        if self.silhouettes is None:
             return None
-        return self.silhouettes[v]
+        if self.raw:
+            return self.silhouettes[v]
+        what = f"{self.source}: {self.key}.{silhouette_field(v)}"
+        bits = _png_pixels(self.silhouettes[v], what, bilevel=True)
+        size = int(self.meta["image_size"])
+        if bits.shape != (size, -(-size // 8)):
+            raise SampleError(f"{what}: silhouette is {bits.shape} packed, expected "
+                              f"{(size, -(-size // 8))}")
+        return bits
+
+
+def _png_pixels(data, what: str, bilevel: bool) -> np.ndarray:
+    """A greyscale PNG's pixels: (H, W) uint8, or for ``bilevel`` its (H, ceil(W / 8)) packed
+    rows; through :func:`png_rows` when the PNG allows, else cv2."""
+    try:
+        rows = png_rows(data)
+    except (ValueError, zlib.error) as e:
+        raise SampleError(f"{what}: corrupt PNG ({e})") from None
+    depth = memoryview(data)[24] if rows is not None else None
+    if rows is not None and depth == (1 if bilevel else 8):
+        return rows
+    img = decode_png(data, what)
+    if img.ndim != 2:
+        raise SampleError(f"{what}: a {img.shape[2]}-channel PNG where greyscale is expected")
+    return np.packbits(img > 127, axis=-1) if bilevel else img
 
 
 def _need(fields: dict, name: str, where: str):

@@ -24,7 +24,7 @@ from .. import layout
 from . import codec
 
 SCHEMA = "vipc-hdf5"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 1 held schema-1 object samples (BGR(A) PNGs)
 _ARRAYS = {"partial.npy": "partial", "gt.npy": "gt", "metadata.npy": "metadata",
            "K.npy": "K", "R.npy": "R", "t.npy": "t"}
 
@@ -118,8 +118,9 @@ class HDF5Objects:
                 if f.attrs.get("schema") != SCHEMA:
                     raise codec.SampleError(f"{self.path}: not a vipc HDF5 file")
                 if int(f.attrs["schema_version"]) != SCHEMA_VERSION:
-                    raise codec.SampleError(f"{self.path}: schema_version "
-                                            f"{f.attrs['schema_version']} is not {SCHEMA_VERSION}")
+                    raise codec.SampleError(
+                        f"{self.path}: schema_version {f.attrs['schema_version']} is not "
+                        f"{SCHEMA_VERSION} ({codec.RESHARD} --format hdf5)")
                 self.keys = [k.decode() for k in f["keys"][()]]
                 self.attrs = {k: f.attrs[k] for k in f.attrs}
                 metas = [json.loads(m) for m in f["meta"][()]]

@@ -85,11 +85,14 @@ class ShardConfig:
         d = asdict(self)
         d["formats"] = list(self.formats)
         d["split"] = self.split.to_json()
-        if self.image_format == "png":  # the default, absent as before the option existed
-            del d["image_format"]
-        else:  # raw layouts changed once: shards of another one are not resumed
-            d["sample_schema_version"] = codec.RAW_SCHEMA_VERSION
+        # Sample layouts have changed: shards of another one are not resumed.
+        d["sample_schema_version"] = sample_schema(self.image_format)
         return d
+
+
+def sample_schema(image_format: str) -> int:
+    """The object-sample schema version that ``image_format`` writes."""
+    return codec.RAW_SCHEMA_VERSION if image_format == "raw" else codec.SCHEMA_VERSION
 
 
 def shard_name(split: str, index: int) -> str:
@@ -341,8 +344,7 @@ def manifest(split: str, records: list, cfg: ShardConfig, src: str, hdf5: str | 
     return {
         "__kind__": "wids-shard-index-v1", "wids_version": 1, "name": split,
         "schema": MANIFEST_SCHEMA, "schema_version": MANIFEST_VERSION,
-        "sample_schema_version": (codec.RAW_SCHEMA_VERSION if cfg.image_format == "raw"
-                                  else codec.SCHEMA_VERSION),
+        "sample_schema_version": sample_schema(cfg.image_format),
         "samples": sum(r["nsamples"] for r in totals),
         "pairs": sum(r["pairs"] for r in totals),
         "categories": _category_table(totals),

@@ -119,6 +119,7 @@ class PreparedObject:
         self.stored_size = int(sample.meta["image_size"])
         self.size = cfg.image_size or self.stored_size
         self._rot: dict[int, np.ndarray] = {}
+        self._cams: dict[int, tuple] = {}
         self._views: dict[int, tuple] = {}
         self._pending: dict[int, int] = {}
 
@@ -131,13 +132,16 @@ class PreparedObject:
 
     def camera(self, v: int):
         """World->camera K (3, 3), R (3, 3), t (3,) float64 of view v at the output size."""
-        s = self.sample
-        if s.K is None:
-            K, R, t = self.cfg.release_cameras.cameras(s.metadata[v:v + 1], self.size)
-            return K[0], R[0], t[0]
-        K = s.K[v] if self.size == self.stored_size else \
-            scale_intrinsics(s.K[v], self.size / self.stored_size)
-        return K, s.R[v], s.t[v]
+        if v not in self._cams:
+            s = self.sample
+            if s.K is None:
+                K, R, t = self.cfg.release_cameras.cameras(s.metadata[v:v + 1], self.size)
+                self._cams[v] = K[0], R[0], t[0]
+            else:
+                K = s.K[v] if self.size == self.stored_size else \
+                    scale_intrinsics(s.K[v], self.size / self.stored_size)
+                self._cams[v] = K, s.R[v], s.t[v]
+        return self._cams[v]
 
     def reserve(self, v: int) -> None:
         self._pending[v] = self._pending.get(v, 0) + 1
@@ -148,11 +152,12 @@ class PreparedObject:
         if left <= 0:
             self._views.pop(v, None)
 
-    def view(self, v: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Image planes (3|4, S, S) uint8 RGB(A), straight alpha (raw samples at their stored
-        size: the stored array itself; :func:`composite` puts them on the background),
-        silhouette (S, S) uint8 in {0, 1} and/or its ``np.packbits`` rows (S, ceil(S / 8))
-        (raw samples: the stored bits, never unpacked)."""
+    def view(self, v: int):
+        """View v as a pair takes it: image planes (3|4, h, w) uint8 RGB(A), straight alpha,
+        cropped to the box outside which they are 0 (raw samples at their stored size: the
+        stored array itself; :func:`composite` puts them on the background), the box's corner
+        (y0, x0), and the silhouette: (S, S) uint8 in {0, 1} or its ``np.packbits`` rows
+        (S, ceil(S / 8)) as stored (the other None)."""
         if v not in self._views:
             self._views[v] = self._decode(v)
         out = self._views[v]
@@ -162,21 +167,21 @@ class PreparedObject:
     def _decode(self, v: int):
         cfg, size = self.cfg, self.size
         if size == self.stored_size:
-            planes = self.sample.planes(v)
+            crop, at = self.sample.plane_crop(v)
+            bits = self.sample.silhouette_bits(v)
         else:
-            planes = to_planes(resize_image(self.sample.image(v), size))
-        bits = self.sample.silhouette_bits(v) if size == self.stored_size else None
-        sil = self.sample.silhouette(v) if bits is None else None
-        if bits is not None:
-            pass  # raw sample at its stored size: the stored bits go out as they are
-        elif sil is not None:
-            sil = resize_image(sil, size) if sil.shape[0] != size else sil
-            sil = (sil > 127).view(np.uint8)
-        elif planes.shape[0] == 4:
-            sil = (planes[3] >= cfg.alpha_threshold).view(np.uint8)
-        else:
-            sil = (planes.max(axis=0) > cfg.black_threshold).view(np.uint8)
-        return planes, sil, bits
+            crop, at = to_planes(resize_image(self.sample.image(v), size)), (0, 0)
+            bits = None
+        sil = None
+        if bits is None and self.sample.silhouettes is not None:
+            sil = (resize_image(self.sample.silhouette(v), size) > 127).view(np.uint8)
+        elif bits is None:  # no stored silhouettes: from alpha, or non-black RGB
+            inside = crop[3] >= cfg.alpha_threshold if crop.shape[0] == 4 else \
+                crop.max(axis=0) > cfg.black_threshold
+            full = np.zeros((size, size), bool)
+            full[at[0]:at[0] + crop.shape[1], at[1]:at[1] + crop.shape[2]] = inside
+            bits = np.packbits(full, axis=-1)  # once per view, not per pair
+        return crop, at, sil, bits
 
 
 def _view_frame_move(meta: np.ndarray, p: int, i: int) -> np.ndarray:
@@ -195,10 +200,11 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     Returns:
         dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
         gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
-        after normalising, or None), move (3, 3) float64 view p -> view i, image (3|4, S, S)
-        uint8 RGB(A) planes (straight alpha), silhouette (S, S) uint8 {0, 1} (None when
-        silhouette_bits, its (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation (3, 3) and t_world (3,)
-        float64, category, model, view_partial, view_image, fps_start.
+        after normalising, or None), move (3, 3) float64 view p -> view i, image (3|4, h, w)
+        uint8 RGB(A) planes (straight alpha) of the S x S image, zero outside them, image_at
+        their corner (y0, x0), image_size S, silhouette (S, S) uint8 {0, 1} (None when
+        silhouette_bits, its (S, ceil(S / 8)) packed rows, holds it), K, R_world, rotation
+        (3, 3) and t_world (3,) float64, category, model, view_partial, view_image, fps_start.
     """
     cfg, s = obj.cfg, obj.sample
     gt = s.gt_view(i)
@@ -214,10 +220,10 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
         gt_index = _resample_indices(len(gt), n_gt, cfg.sampling, rng)
     # Same view: no rotation at all, so aligned pairs keep the stored coordinates.
     move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
-    image, sil, bits = obj.view(i)
+    image, at, sil, bits = obj.view(i)
     K, R_w, t_w = obj.camera(i)
     return {"partial": part, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
-            "silhouette": sil, "silhouette_bits": bits, "K": K, "R_world": R_w, "t_world": t_w,
+            "image_at": at, "image_size": obj.size, "silhouette": sil, "silhouette_bits": bits, "K": K, "R_world": R_w, "t_world": t_w,
             "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
             "view_partial": p, "view_image": i, "fps_start": seed >> 33,
             "where": f"{s.source}: sample {s.key}"}
@@ -340,7 +346,7 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
     if not fps_gt and len(sizes) != 1:
         raise SampleError(f"GT sizes differ within a batch ({sorted(sizes)}); set "
                           f"PairConfig.gt_points")
-    h, w = pairs[0]["image"].shape[1:]
+    h = w = pairs[0]["image_size"]
     fields = transport_fields(B, cfg.points, cfg.gt_points if fps_gt else sizes.pop(), h, w,
                               bits=image_dtype == "uint8")
     slot = arena.write(worker.id, fields) if arena is not None and shared else None
@@ -387,7 +393,7 @@ def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict):
     _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, out["partial"])
     _stack_points(gts, cfg.gt_points, fps_gt, starts, out["gt"])
     for b, q in enumerate(pairs):
-        composite(q["image"], cfg.background, out["image"][b])
+        composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
     bits = out.get("silhouette_bits")
     if bits is not None:
         for b, q in enumerate(pairs):
