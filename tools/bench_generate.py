@@ -1,9 +1,17 @@
-"""Benchmark `vipc generate` on one CPU core: seconds per object (24 views, 224 px, 2048 points),
-views/s and the split between loading, sampling, rendering, visibility/depth and encoding.
+"""Benchmark `vipc generate`: per object on one core, or the executors side by side.
 
-Usage: python tools/bench_generate.py [--repeats 5] [--views 24] [--markdown]
+    python tools/bench_generate.py [--repeats 5] [--views 24] [--markdown]
+    python tools/bench_generate.py --executors [--objects 16] [--workers 2] [--repeats 3]
 
-Pins itself to one core (and Mesa's llvmpipe to one thread) so the numbers are per core.
+The first form pins itself to one core (and Mesa's llvmpipe to one thread): seconds per object
+(24 views, 224 px, 2048 points), views/s and the split between loading, sampling, rendering,
+visibility/depth and encoding.
+
+``--executors`` generates the same procedural objects into fresh trees with the local executor
+(a spawn pool of ``--workers`` processes) and with Ray (a local Ray of ``--workers`` CPUs,
+started once), alternating, and reports the wall time of each run, Ray's overhead against the
+local run, Ray's start-up time, its per-task round trip (an empty task) and the bytes written
+per object: the inputs of the scaling model in docs/CLUSTER.md.
 """
 
 from __future__ import annotations
@@ -67,12 +75,62 @@ def bench(task_factory, cfg, repeats: int):
     return median, split
 
 
+def _noop(x):
+    return x
+
+
+def bench_executors(objects: int, workers: int, repeats: int, views: int) -> None:
+    import ray
+
+    from vipcdata.executors import Executor, map_objects
+    from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+
+    cfg = GenerateConfig(views=views)
+    tasks = procedural_tasks([("chair", objects // 2), ("airplane", objects - objects // 2)], 0)
+    t0 = time.perf_counter()
+    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    startup = time.perf_counter() - t0
+    runs = {"local": [], "ray": []}
+    executors = {"local": Executor(workers=workers), "ray": Executor(kind="ray")}
+    written = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            for name in (("local", "ray") if r % 2 == 0 else ("ray", "local")):
+                out = Path(tmp) / f"{name}{r}"
+                t = time.perf_counter()
+                generate(tasks, out, cfg, progress=False, log=lambda m: None,
+                         executor=executors[name])
+                runs[name].append(time.perf_counter() - t)
+                written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    empty = list(range(200))
+    t = time.perf_counter()
+    list(map_objects(_noop, empty, executors["ray"], ordered=False))
+    per_task = (time.perf_counter() - t) / len(empty) * workers
+    ray.shutdown()
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    print(f"{objects} objects x {views} views, {workers} workers, {repeats} runs each "
+          f"(alternating), load average {os.getloadavg()[0]:.1f}")
+    print("| executor | wall s (median) | runs | core-s per object |\n|---|---|---|---|")
+    for k in ("local", "ray"):
+        print(f"| {k} | {med[k]:.1f} | {', '.join(f'{x:.1f}' for x in runs[k])} | "
+              f"{med[k] * workers / objects:.2f} |")
+    print(f"Ray overhead: {100 * (med['ray'] / med['local'] - 1):+.1f}% of the wall time; "
+          f"start-up {startup:.1f} s (once per job); an empty task {1e3 * per_task:.1f} "
+          f"core-ms; {written / objects / 2**20:.2f} MiB written per object")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--executors", action="store_true",
+                    help="Local pool against Ray at the same worker count.")
+    ap.add_argument("--objects", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    if args.executors:
+        return bench_executors(args.objects, args.workers, args.repeats, args.views)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Creates .venv and installs vipc-toolkit with its test dependencies.
+# Creates .venv and installs vipc-toolkit with its test dependencies and the Ray extra.
 # torch is pinned first so pip takes the local CPU build instead of a multi-GB CUDA one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,4 +8,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
-.venv/bin/python -m pip install --quiet -e ".[test]"
+.venv/bin/python -m pip install --quiet -e ".[test,ray]"

@@ -9,6 +9,7 @@ import click
 
 from . import layout
 from .cameras import CameraSampling
+from .executors import EXECUTORS, Executor, start
 from .generation import procedural
 
 
@@ -18,6 +19,33 @@ def _range(text: str, name: str) -> tuple[float, float]:
     except ValueError:
         raise click.BadParameter(f"expected LOW,HIGH, got {text!r}", param_hint=name) from None
     return low, high
+
+
+def executor_options(fn):
+    """``--executor``, ``--ray-address``, ``--ray-cpus-per-task`` (vipcdata.executors)."""
+    fn = click.option("--ray-cpus-per-task", default=1.0, show_default=True, type=float,
+                      help="CPUs Ray reserves per object.")(fn)
+    fn = click.option("--ray-address", default=None,
+                      help="Ray cluster: auto (a running one, e.g. under `ray job submit`), "
+                           "HOST:PORT or ray://HOST:PORT; default a local Ray.")(fn)
+    return click.option("--executor", "executor_kind", default="local", show_default=True,
+                        type=click.Choice(EXECUTORS),
+                        help="local: --workers processes here; ray: tasks on a Ray cluster "
+                             "(pip install 'vipc-toolkit[ray]'; paths must be seen by "
+                             "every node).")(fn)
+
+
+def _executor(kind: str, workers: int, address, cpus_per_task: float) -> Executor:
+    try:
+        executor = Executor(kind=kind, workers=workers, ray_address=address,
+                            ray_cpus_per_task=cpus_per_task)
+        start(executor)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+    except ConnectionError as e:
+        raise click.UsageError(f"--ray-address {address}: {e}") from None
+    click.echo(f"executor: {executor.describe()}", err=True)
+    return executor
 
 
 @click.group()
@@ -54,9 +82,11 @@ def main():
 @click.option("--preview", "preview_count", default=0, type=int,
               help="Write a contact sheet of the first N objects to OUT/preview.png.")
 @click.option("--no-progress", is_flag=True)
+@executor_options
 def generate(meshes, procedural_spec, category, out, workers, views, size, points,
              complete_points, seed, limit, partial_method, background, train_fraction, azimuth,
-             elevation, distance_ratio, fov, save_meshes, preview_count, no_progress):
+             elevation, distance_ratio, fov, save_meshes, preview_count, no_progress,
+             executor_kind, ray_address, ray_cpus_per_task):
     """Render views, build partial and complete clouds, write a ShapeNet-ViPC tree."""
     from .generation.generate import GenerateConfig, mesh_tasks, procedural_tasks
     from .generation.generate import generate as run
@@ -84,8 +114,9 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
         tasks = tasks[:limit]
     if not tasks:
         raise click.UsageError(f"no meshes found in {meshes}")
+    executor = _executor(executor_kind, workers, ray_address, ray_cpus_per_task)
     try:
-        summary = run(tasks, out, cfg, workers=workers, progress=not no_progress)
+        summary = run(tasks, out, cfg, progress=not no_progress, executor=executor)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     if preview_count > 0:
@@ -134,7 +165,13 @@ def preview(target, out, views, objects):
 @main.command()
 @click.option("--src", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="A ShapeNet-ViPC-layout tree (ours or the public release).")
-@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", required=True,
+              help="Output folder, or an fsspec URL (s3://bucket/shards, gs://..., with the "
+                   "user's fsspec backend): shards are made in --staging and uploaded as each "
+                   "completes, manifests last.")
+@click.option("--staging", type=click.Path(file_okay=False, path_type=Path),
+              help="Local folder for a URL --out (default ~/.cache/vipc/staging/<hash>; a "
+                   "rerun resumes there).")
 @click.option("--format", "fmt", default="webdataset", show_default=True,
               type=click.Choice(["webdataset", "hdf5", "both"]))
 @click.option("--split-lists", help="List files, comma separated: train_list2.txt,test_list2.txt "
@@ -156,9 +193,12 @@ def preview(target, out, views, objects):
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of --by-object.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256))
 @click.option("--no-progress", is_flag=True)
-def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, image_size,
-          image_format, seed, workers, no_progress):
+@executor_options
+def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, maxcount,
+          image_size, image_format, seed, workers, no_progress, executor_kind, ray_address,
+          ray_cpus_per_task):
     """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
+    from .storage.remote import is_url
     from .storage.shards import ShardConfig, parse_size, shard_tree
     from .storage.tree import SplitSpec, default_split, resolve_categories, split_name
 
@@ -181,8 +221,12 @@ def shard(src, out, fmt, split_lists, by_object, categories, maxsize, maxcount, 
         formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
         cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
                           image_size=image_size, image_format=image_format, split=spec)
-        summary = shard_tree(src, out, cfg, workers=workers, progress=not no_progress)
-    except (ValueError, FileNotFoundError) as e:
+        if staging and not is_url(out):
+            raise ValueError("--staging is for an fsspec URL --out")
+        executor = _executor(executor_kind, workers, ray_address, ray_cpus_per_task)
+        summary = shard_tree(src, out if is_url(out) else Path(out), cfg,
+                             progress=not no_progress, executor=executor, staging=staging)
+    except (ValueError, FileNotFoundError, OSError) as e:
         raise click.UsageError(str(e)) from None
     if not any(s.written or s.resumed or s.skipped for s in summary.splits):
         sys.exit(1)

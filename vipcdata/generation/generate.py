@@ -12,9 +12,9 @@ import contextlib
 import hashlib
 import io
 import json
-import multiprocessing as mp
 import os
 import shutil
+import socket
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import layout
 from ..cameras import CameraSampling, sample_views, to_view_frame
+from ..executors import Executor, map_objects
 from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
 from ..images import DEPTH_LEVELS, composite, encode_depth
 from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
@@ -271,7 +272,8 @@ def _npy(arr: np.ndarray) -> bytes:
 def commit_object(out: Path, key: ObjectKey, files: dict[str, bytes]) -> None:
     """Write an object's files into a private temporary folder, then move them into the tree,
     the View folder last."""
-    work = out / ".work" / f"{key.synset}__{key.model}.{os.getpid()}"
+    # Host and pid: workers of several nodes may share the tree.
+    work = out / ".work" / f"{key.synset}__{key.model}.{socket.gethostname()}.{os.getpid()}"
     if work.exists():
         shutil.rmtree(work)
     for rel, data in files.items():
@@ -345,11 +347,12 @@ def check_tree_config(out: Path, cfg: GenerateConfig) -> None:
 
 
 def generate(tasks: list[Task], out: Path, cfg: GenerateConfig, workers: int = 1,
-             progress: bool = True, log=None) -> Summary:
+             progress: bool = True, log=None, executor: Executor | None = None) -> Summary:
     """Make every task's object under ``out``; skip those already complete.
 
-    Failures are printed (one line each, naming the input and the reason) and recorded in
-    ``out/failures.jsonl``; the run goes on.
+    ``executor`` runs the objects (default: ``workers`` local processes); with Ray, ``out``
+    must be a path every node sees (a shared filesystem). Failures are printed (one line each,
+    naming the input and the reason) and recorded in ``out/failures.jsonl``; the run goes on.
     """
     from tqdm import tqdm
 
@@ -371,11 +374,9 @@ def generate(tasks: list[Task], out: Path, cfg: GenerateConfig, workers: int = 1
         failures = stack.enter_context(open(out / "failures.jsonl", "w"))
         bar = stack.enter_context(tqdm(total=len(todo), unit="obj", disable=not progress,
                                        dynamic_ncols=True, desc="generate"))
-        results = map(run_task, args)
-        if workers > 1:
-            # spawn: a GL context must never be inherited through fork.
-            pool = stack.enter_context(mp.get_context("spawn").Pool(workers))
-            results = pool.imap_unordered(run_task, args)
+        results = map_objects(run_task, args, executor or Executor(workers=workers),
+                              ordered=False)
+        stack.callback(results.close)  # an interrupted run stops its workers
         for res in results:
             if res.status == "done":
                 summary.done += 1

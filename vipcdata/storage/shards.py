@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import re
 import sys
@@ -24,7 +23,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .. import layout
+from ..executors import Executor, map_objects
 from . import codec
+from .remote import RemoteOutput, is_url
 from .tree import SplitSpec, TreeError, read_object, split_items
 
 MANIFEST_SCHEMA = "vipc-shards"
@@ -444,8 +445,9 @@ class _Progress:
             os.fsync(f.fileno())
 
 
-def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig, workers: int,
-                 progress: bool, log) -> tuple[SplitSummary, list]:
+def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig,
+                 executor: Executor, progress: bool, log,
+                 upload=None) -> tuple[SplitSummary, list]:
     from tqdm import tqdm
 
     from .hdf5 import HDF5Writer
@@ -477,13 +479,15 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
     bar = tqdm(total=len(items), initial=start, unit="obj", disable=not progress,
                dynamic_ncols=True, desc=f"shard {split}")
     shard, shard_fail, shard_start = None, [], start
-    pool = None
+    results = None
 
     def finish(stop: int) -> None:
         """Close the current shard, covering objects [shard_start, stop)."""
         nonlocal shard, shard_fail, shard_start
         rec = shard.close()
         rec.update(objects=[shard_start, stop], failures=shard_fail)
+        if upload:  # before it counts as done: a resumed run never skips an unsent shard
+            upload(out / rec["url"])
         prog.add(rec)
         records.append(rec)
         shard, shard_fail, shard_start = None, [], stop
@@ -497,11 +501,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
                         h5.add(key, list(sample.items()))
         tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format)
                  for i, (key, listed) in enumerate(items) if i >= start]
-        if workers > 1:
-            pool = mp.get_context("spawn").Pool(workers)
-            results = pool.imap(_encode_task, tasks, chunksize=1)  # ordered: deterministic
-        else:
-            results = map(_encode_task, tasks)
+        results = map_objects(_encode_task, tasks, executor, ordered=True)  # deterministic
         for index, key, fields, pairs, reason in results:
             if fields is None:
                 failures.append({"split": split, "synset": key.synset, "model": key.model,
@@ -527,9 +527,6 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
             bar.update()
         if shard is not None:
             finish(len(items))
-        if pool is not None:
-            pool.close()
-            pool.join()
         if h5 is not None:
             h5_totals = h5.close(cfg.to_json(), str(src))
             h5 = None
@@ -539,8 +536,8 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
             shard.abort()
         if h5 is not None:
             h5.abort()
-        if pool is not None:
-            pool.terminate()
+        if results is not None:
+            results.close()  # stops the workers of an interrupted run
     doc = manifest(split, records, cfg, str(src), h5_name,
                    totals=records if want_tar else [h5_totals])
     layout.atomic_write_bytes(man_path, (json.dumps(doc, indent=1) + "\n").encode())
@@ -553,27 +550,40 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
 
 
 def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = True,
-               log=None) -> Summary:
+               log=None, executor: Executor | None = None, staging=None) -> Summary:
     """Shard every split of the tree ``src`` into ``out``.
 
-    Objects that cannot be read are reported (one ``log`` line each, default stderr) and listed
-    in ``out/failures.jsonl``; the run goes on.
+    ``executor`` reads and encodes the objects (default: ``workers`` local processes; with
+    Ray, ``src`` must be a path every node sees); the shards are written here, in order. ``out``
+    may be an fsspec URL (``s3://bucket/shards``, ``gs://...``, ``memory://...``; the user's
+    fsspec backend): the shards are then made in the local folder ``staging`` (default under
+    ``~/.cache/vipc/staging``, where a rerun resumes), each uploaded once complete, and a
+    split's manifest last (see :class:`vipcdata.storage.remote.RemoteOutput`). Objects that
+    cannot be read are reported (one ``log`` line each, default stderr) and listed in
+    ``out/failures.jsonl``; the run goes on.
     """
     if log is None:
         from tqdm import tqdm
 
         def log(msg):  # above the progress bar, not through it
             tqdm.write(msg, file=sys.stderr)
-    src, out = Path(src).resolve(), Path(out)
+    executor = executor or Executor(workers=workers)
+    remote = RemoteOutput(str(out), staging) if is_url(out) else None
+    src, out = Path(src).resolve(), remote.staging if remote else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = Summary()
     for split, items in split_items(src, cfg.split, log).items():
-        s, fails = _shard_split(src, out, split, items, cfg, workers, progress, log)
+        s, fails = _shard_split(src, out, split, items, cfg, executor, progress, log,
+                                remote.upload if remote else None)
+        if remote:
+            remote.commit_split(split)
         summary.splits.append(s)
         summary.failures += fails
     layout.atomic_write_bytes(out / "failures.jsonl", "".join(
         json.dumps(f) + "\n" for f in summary.failures).encode())
+    if remote:
+        remote.upload(out / "failures.jsonl")
     summary.seconds = time.perf_counter() - t0
     for line in summary.lines():
         log(line)

@@ -27,7 +27,12 @@ import cv2
 import numpy as np
 
 from .. import layout
-from ..cameras import BLENDER_DEFAULT_FOV_DEG, intrinsics, scale_intrinsics, world_to_camera
+from ..cameras import (
+    BLENDER_DEFAULT_FOV_DEG,
+    intrinsics,
+    scale_intrinsics,
+    world_to_camera,
+)
 from ..images import resize_image
 from ..layout import ObjectKey
 

@@ -48,7 +48,14 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 from .. import layout
 from ..storage.codec import SampleError, decode_sample, key_synset
 from ..storage.shards import MappedTar, ShardError, iter_tar, read_manifest
-from .pairs import PairConfig, collate_pairs, derive_seed, expand, to_float, transport_fields
+from .pairs import (
+    PairConfig,
+    collate_pairs,
+    derive_seed,
+    expand,
+    to_float,
+    transport_fields,
+)
 from .transport import SlotArena, layout_bytes
 
 MODES = ("exact", "once", "resampled")

@@ -30,7 +30,13 @@ import cv2
 import numpy as np
 import torch
 
-from ..cameras import camera_in_frame, reference_rotation, rot_x, rot_y, scale_intrinsics
+from ..cameras import (
+    camera_in_frame,
+    reference_rotation,
+    rot_x,
+    rot_y,
+    scale_intrinsics,
+)
 from ..geometry import farthest_point_indices
 from ..images import composite, resize_image
 from ..storage.codec import ObjectSample, SampleError, to_planes
