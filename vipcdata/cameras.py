@@ -219,6 +219,27 @@ def project(points: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
     return uv, z
 
 
+def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points (OpenCV axes: x right, y down, z forward) of a depth map's pixels,
+    the inverse of :func:`project` (pixel centres at integer coordinates).
+
+    Args:
+        depth: (H, W) float camera z, <= 0 or non-finite where there is no measurement.
+        K: (3, 3) intrinsics (skew honoured).
+        mask: (H, W) bool, the pixels to keep (default: every measured one).
+    Returns:
+        (N, 3) float64, rows in row-major pixel order.
+    """
+    keep = np.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        keep &= mask
+    v, u = np.nonzero(keep)
+    z = depth[v, u].astype(np.float64)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x * z, y * z, z], axis=1)
+
+
 def pixel_rays(K: np.ndarray, R: np.ndarray, t: np.ndarray, pixels: np.ndarray):
     """World-space rays through pixel positions.
 

@@ -386,8 +386,7 @@ def _read_pcd(path: Path):
 
 @main.command()
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
-@click.option("--partial", required=True, type=click.Path(exists=True, dir_okay=False,
-                                                          path_type=Path),
+@click.option("--partial", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Partial cloud: .ply, .npy (N x 3) or .pcd.")
 @click.option("--image", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The view's image (PNG, RGB or RGBA).")
@@ -395,50 +394,88 @@ def _read_pcd(path: Path):
               help="cameras.json of a generated object: the partial is in that object's "
                    "canonical frame and is moved into --view's frame (the image's) first.")
 @click.option("--view", default=0, show_default=True, type=int)
+@click.option("--depth", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Instead of --partial: an RGB-D capture's depth (16-bit PNG or .npy), with "
+                   "--rgb and --intrinsics.")
+@click.option("--rgb", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The capture's colour image, registered to --depth (same camera and size).")
+@click.option("--intrinsics", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help='JSON: {"K": 3x3} or {"fx", "fy", "cx", "cy"}.')
+@click.option("--mask", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The object's pixels (> 127); default every measured depth pixel.")
+@click.option("--depth-scale", default=1000.0, show_default=True, type=float,
+              help="Depth units per output unit (1000: millimetres in, metres out).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Completed cloud (.ply); a PNG of partial vs completion goes beside it.")
 @click.option("--device", default=None)
-def complete(checkpoint, partial, image, camera, view, out, device):
-    """Complete one partial cloud guided by one image.
+def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
+             depth_scale, out, device):
+    """Complete one partial cloud guided by one image, or an RGB-D capture.
 
     The partial is normalised by its own centroid and largest norm (the GT used in training is
-    unknown here), completed, and mapped back to the input's frame and scale.
+    unknown here), completed, and mapped back to the input's frame and scale. A capture
+    (--depth, --rgb, --intrinsics) is back-projected inside --mask and completed in its
+    camera's frame (OpenCV axes, depth / --depth-scale units).
     """
     import cv2
     import numpy as np
 
     from vipcdata.cameras import reference_rotation
 
+    from .capture import CaptureError, from_model_frame, read_capture, to_model_frame
     from .inference import complete as run_complete
 
+    if (partial is None) == (depth is None):
+        raise click.UsageError("give --partial (with --image) or --depth (with --rgb and "
+                               "--intrinsics)")
+    if depth is not None and (image or camera):
+        raise click.UsageError("--image and --camera go with --partial; a capture has --rgb")
+    if depth is None and (rgb or intrinsics or mask):
+        raise click.UsageError("--rgb, --intrinsics and --mask go with --depth")
+    if depth is not None and intrinsics is None:
+        raise click.UsageError("--depth needs --intrinsics")
     model = _load_model(checkpoint, device or "cpu")
-    pts = read_cloud(partial).astype(np.float64)
-    rotation = np.eye(3)
-    if camera is not None:
-        views = json.loads(camera.read_text())["views"]
-        if not 0 <= view < len(views):
-            raise click.BadParameter(f"{camera} has views 0..{len(views) - 1}",
-                                     param_hint="--view")
-        rotation = reference_rotation(views[view]["azimuth"], views[view]["elevation"])
-    pts = pts @ rotation.T
-    center = pts.mean(axis=0)
-    scale = float(np.linalg.norm(pts - center, axis=1).max()) or 1.0
+    multimodal = not model.config.unimodal
     img = None
-    if not model.config.unimodal:
-        if image is None:
-            raise click.UsageError("this model uses images: pass --image")
-        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise click.BadParameter(f"{image}: not a readable image", param_hint="--image")
-        img = _to_rgb(img)
-    done = run_complete(model, ((pts - center) / scale).astype(np.float32), img).numpy()
-    result = (done.astype(np.float64) * scale + center) @ rotation
+    if depth is not None:
+        if multimodal and rgb is None:
+            raise click.UsageError("this model uses images: pass --rgb")
+        try:
+            capture = read_capture(depth, rgb, intrinsics, mask, depth_scale)
+        except CaptureError as e:
+            raise click.UsageError(str(e)) from None
+        normalised, center, scale = to_model_frame(capture.points)
+        img = capture.image if multimodal else None
+        done = run_complete(model, normalised, img).numpy()
+        result = from_model_frame(done, center, scale)
+    else:
+        pts = read_cloud(partial).astype(np.float64)
+        rotation = np.eye(3)
+        if camera is not None:
+            views = json.loads(camera.read_text())["views"]
+            if not 0 <= view < len(views):
+                raise click.BadParameter(f"{camera} has views 0..{len(views) - 1}",
+                                         param_hint="--view")
+            rotation = reference_rotation(views[view]["azimuth"], views[view]["elevation"])
+        pts = pts @ rotation.T
+        center = pts.mean(axis=0)
+        scale = float(np.linalg.norm(pts - center, axis=1).max()) or 1.0
+        normalised = (pts - center) / scale
+        if multimodal:
+            if image is None:
+                raise click.UsageError("this model uses images: pass --image")
+            img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise click.BadParameter(f"{image}: not a readable image", param_hint="--image")
+            img = _to_rgb(img)
+        done = run_complete(model, normalised.astype(np.float32), img).numpy()
+        result = (done.astype(np.float64) * scale + center) @ rotation
     out.parent.mkdir(parents=True, exist_ok=True)
     import trimesh
 
     trimesh.PointCloud(result).export(out)
     png = out.with_suffix(".png")
-    _comparison_png(png, ((pts - center) / scale), done)
+    _comparison_png(png, normalised, done)
     click.echo(f"wrote {out} ({len(result)} points) and {png}", err=True)
 
 
@@ -447,14 +484,15 @@ def _to_rgb(img):
     import cv2
     import numpy as np
 
+    from vipcdata.images import composite
+
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     if img.dtype != np.uint8:
-        img = (img / np.iinfo(img.dtype).max * 255).astype(np.uint8)
-    if img.shape[2] == 4:
-        a = img[..., 3:].astype(np.float32) / 255.0
-        img = (img[..., :3] * a).astype(np.uint8)
-    return np.ascontiguousarray(img[..., ::-1])
+        img = (img / np.iinfo(img.dtype).max * 255).round().astype(np.uint8)
+    order = [2, 1, 0, 3][:img.shape[2]]  # BGR(A) -> RGB(A) planes
+    return np.ascontiguousarray(np.moveaxis(composite(np.moveaxis(img[..., order], -1, 0),
+                                                      "black"), 0, -1))
 
 
 def _comparison_png(path: Path, partial, completed, size: int = 320) -> None:

@@ -178,3 +178,26 @@ def test_scale_intrinsics_matches_resized_pixels(kind):
     assert K2[0, 2] == pytest.approx(7.5) and K2[1, 2] == pytest.approx(23.5)  # new centres
     assert np.array_equal(cameras.scale_intrinsics(K, 2.0), cameras.scale_intrinsics(K, 2.0, 2.0))
     assert K[0, 0] == 30.0  # the input is not modified
+
+
+def test_backproject_inverts_project_and_matches_a_pixel_loop():
+    rng = np.random.default_rng(4)
+    K = np.array([[52.0, 0.7, 31.5], [0.0, 49.0, 22.0], [0.0, 0.0, 1.0]])  # with skew
+    depth = rng.uniform(1.0, 3.0, (40, 60))
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    depth[3, 4] = np.nan
+    mask = rng.random(depth.shape) < 0.8
+    got = cameras.backproject(depth, K, mask)
+    want = []
+    for v in range(depth.shape[0]):  # solve K [x, y, 1] z = [u, v, 1] z pixel by pixel
+        for u in range(depth.shape[1]):
+            if mask[v, u] and np.isfinite(depth[v, u]) and depth[v, u] > 0:
+                want.append(np.linalg.solve(K, [u, v, 1.0]) * depth[v, u])
+    np.testing.assert_allclose(got, np.array(want), rtol=0, atol=1e-12)
+    K0 = K.copy()
+    K0[0, 1] = 0.0  # project() models no skew: round trip without it
+    pts = cameras.backproject(depth, K0)
+    uv, z = project(pts, K0, np.eye(3), np.zeros(3))
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
+    np.testing.assert_allclose(uv, np.stack([u, v], axis=1), atol=1e-9)
+    np.testing.assert_allclose(z, depth[v, u], atol=1e-12)
