@@ -1,6 +1,7 @@
 """Benchmark `vipc generate`: per object on one core, or the executors side by side.
 
     python tools/bench_generate.py [--repeats 5] [--views 24] [--markdown]
+    python tools/bench_generate.py --partial-method depth [--sensor kinect-like]
     python tools/bench_generate.py --executors [--objects 16] [--workers 2] [--repeats 3]
 
 The first form pins itself to one core (and Mesa's llvmpipe to one thread): seconds per object
@@ -124,6 +125,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--partial-method", default="samples", choices=("samples", "depth"))
+    ap.add_argument("--sensor", default="none", help="A vipcdata.sensors preset (with depth).")
     ap.add_argument("--executors", action="store_true",
                     help="Local pool against Ray at the same worker count.")
     ap.add_argument("--objects", type=int, default=16)
@@ -138,7 +141,10 @@ def main():
     from vipcdata.generation.meshes import MeshSource
     from vipcdata.layout import ObjectKey
 
-    cfg = GenerateConfig(views=args.views)
+    from vipcdata.sensors import sensor_model
+
+    cfg = GenerateConfig(views=args.views, partial_method=args.partial_method,
+                         sensor=sensor_model(args.sensor))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         mesh_path = Path(tmp) / "stool.glb"
@@ -166,7 +172,8 @@ def main():
         lines.append("| " + " | ".join(cells) + " |")
     print("\n".join(lines))
     if not args.markdown:
-        print(f"\n{args.views} views, {cfg.size} px, {cfg.points} points; medians of "
+        print(f"\n{args.views} views, {cfg.size} px, {cfg.points} points, partials "
+              f"{args.partial_method}, sensor {args.sensor}; medians of "
               f"{args.repeats} objects; one core ({sys.platform})", file=sys.stderr)
 
 

@@ -11,6 +11,7 @@ from . import layout
 from .cameras import CameraSampling
 from .executors import EXECUTORS, Executor, start
 from .generation import procedural
+from .sensors import sensor_model
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -78,6 +79,10 @@ def main():
 @click.option("--distance-ratio", default="0.65,0.95", show_default=True, help="LOW,HIGH.")
 @click.option("--fov", default=CameraSampling().fov_deg, show_default=True, type=float,
               help="Horizontal field of view, degrees.")
+@click.option("--sensor", default="none", show_default=True,
+              help="Depth-sensor errors in the partials (with --partial-method depth): none, "
+                   "kinect-like, realsense-like, or a JSON file of vipcdata.sensors.SensorModel "
+                   "fields.")
 @click.option("--save-meshes", is_flag=True, help="Also write normalised meshes as PLY.")
 @click.option("--preview", "preview_count", default=0, type=int,
               help="Write a contact sheet of the first N objects to OUT/preview.png.")
@@ -85,7 +90,7 @@ def main():
 @executor_options
 def generate(meshes, procedural_spec, category, out, workers, views, size, points,
              complete_points, seed, limit, partial_method, background, train_fraction, azimuth,
-             elevation, distance_ratio, fov, save_meshes, preview_count, no_progress,
+             elevation, distance_ratio, fov, sensor, save_meshes, preview_count, no_progress,
              executor_kind, ray_address, ray_cpus_per_task):
     """Render views, build partial and complete clouds, write a ShapeNet-ViPC tree."""
     from .generation.generate import GenerateConfig, mesh_tasks, procedural_tasks
@@ -103,7 +108,7 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
                              complete_points=complete_points, seed=seed,
                              partial_method=partial_method, background=background,
                              train_fraction=train_fraction, save_meshes=save_meshes,
-                             sampling=sampling)
+                             sampling=sampling, sensor=sensor_model(sensor))
         if meshes:
             tasks = mesh_tasks(find_meshes(meshes, category))
         else:

@@ -29,9 +29,15 @@ from ..executors import Executor, map_objects
 from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
 from ..images import DEPTH_LEVELS, composite, encode_depth
 from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
+from ..sensors import SensorModel
 from . import procedural
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
-from .partial import METHODS, partial_from_depth, partial_from_samples
+from .partial import (
+    METHODS,
+    partial_from_depth,
+    partial_from_samples,
+    partial_from_sensor,
+)
 from .render import Renderer, raycast_depth
 
 SCHEMA_VERSION = 1
@@ -56,6 +62,8 @@ class GenerateConfig:
         train_fraction: share of objects (per category) in ``train_list.txt``.
         save_meshes: also write the normalised mesh as ``meshes/<synset>/<model>.ply``.
         sampling: camera ranges (3D-R2N2 defaults).
+        sensor: a depth-sensor model for the partials (:mod:`vipcdata.sensors`; needs
+            ``partial_method`` depth), or None for exact ones.
     """
 
     views: int = 24
@@ -69,8 +77,11 @@ class GenerateConfig:
     train_fraction: float = 0.8
     save_meshes: bool = False
     sampling: CameraSampling = field(default_factory=CameraSampling)
+    sensor: SensorModel | None = None
 
     def __post_init__(self):
+        if self.sensor is not None and self.partial_method != "depth":
+            raise ValueError("--sensor models a depth camera: use it with --partial-method depth")
         if self.views < 1 or self.views > 100:
             raise ValueError("--views must be in 1..100 (two-digit view names)")
         if self.size < 16:
@@ -94,13 +105,19 @@ class GenerateConfig:
         d = asdict(self)
         d["sampling"] = {k: list(v) if isinstance(v, tuple) else v
                          for k, v in asdict(self.sampling).items()}
+        if self.sensor is None:  # absent, as in trees made before sensors existed
+            del d["sensor"]
+        else:
+            d["sensor"] = self.sensor.to_json()
         return d
 
     @classmethod
     def from_json(cls, d: dict) -> "GenerateConfig":
         d = dict(d)
         s = {k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("sampling").items()}
-        return cls(sampling=CameraSampling(**s), **d)
+        sensor = d.pop("sensor", None)
+        return cls(sampling=CameraSampling(**s),
+                   sensor=SensorModel.from_json(sensor) if sensor else None, **d)
 
 
 @dataclass(frozen=True)
@@ -213,6 +230,9 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
         t = tick("render", t)
         if cfg.partial_method == "samples":
             part = partial_from_samples(caster, view, tri, areas, partial_dense, cfg.points, rng)
+        elif cfg.sensor is not None:  # its own stream: clean partials stay as they are
+            part = partial_from_sensor(view, depth, cfg.sensor, cfg.points,
+                                       object_rng(cfg.seed, key, f"sensor/{v}"), rng)
         else:
             part = partial_from_depth(view, depth, cfg.points, rng)
         t = tick("visibility", t)

@@ -88,3 +88,15 @@ def partial_from_depth(view: View, depth: np.ndarray, count: int,
     world = (cam - view.t) @ view.R
     return Partial(_reach_count(world, count, rng), min(len(world), count),
                    float(len(rows) / depth.size))
+
+
+def partial_from_sensor(view: View, depth: np.ndarray, sensor, count: int,
+                        sensor_rng: np.random.Generator, rng: np.random.Generator) -> Partial:
+    """The depth map as ``sensor`` (a :class:`vipcdata.sensors.SensorModel`) measures it,
+    back-projected to world points and brought to ``count``."""
+    cam = sensor.apply(depth, view.K, sensor_rng)
+    if len(cam) == 0:
+        raise ValueError("the sensor measured nothing in this view")
+    world = (cam - view.t) @ view.R
+    return Partial(_reach_count(world, count, rng), min(len(world), count),
+                   float(len(cam) / depth.size))

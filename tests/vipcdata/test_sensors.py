@@ -1,0 +1,158 @@
+"""vipcdata.sensors: each error of the depth-sensor model against its closed form on planes."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vipcdata import layout
+from vipcdata.cameras import backproject
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.sensors import PRESETS, SensorModel, incidence_deg, sensor_model
+
+K = np.array([[200.0, 0.0, 99.5], [0.0, 200.0, 99.5], [0.0, 0.0, 1.0]])
+SIZE = 200
+
+
+def plane_depth(z0: float, tilt_deg: float = 0.0) -> np.ndarray:
+    """Depth map of a plane through (0, 0, z0) turned by ``tilt_deg`` about the camera's y axis
+    (0: facing the camera), covering the whole image."""
+    u = np.arange(SIZE)[None, :].repeat(SIZE, 0)
+    x_over_z = (u - K[0, 2]) / K[0, 0]
+    t = math.tan(math.radians(tilt_deg))
+    return z0 / (1.0 - t * x_over_z)  # z = z0 + t x on the plane, x = z x_over_z
+
+
+def test_no_errors_is_back_projection():
+    depth = plane_depth(2.0, 30.0)
+    depth[:20] = 0.0
+    got = SensorModel().apply(depth, K, np.random.default_rng(0))
+    np.testing.assert_allclose(got, backproject(depth, K), rtol=0, atol=1e-12)
+
+
+def test_axial_noise_has_the_stated_sigma():
+    model = SensorModel(axial_a_m=0.0012, axial_b_per_m=0.0019, axial_z0_m=0.4,
+                        stereo_subpixel_px=0.08, stereo_focal_px=424, stereo_baseline_m=0.05)
+    depth = plane_depth(2.0)  # 1 m at 0.5 m per unit
+    pts = model.apply(depth, K, np.random.default_rng(1))
+    z_m = 1.0
+    sigma_m = 0.0012 + 0.0019 * (z_m - 0.4) ** 2 + z_m ** 2 * 0.08 / (424 * 0.05)
+    resid = pts[:, 2] - 2.0
+    assert len(pts) == depth.size
+    assert resid.std() == pytest.approx(sigma_m / 0.5, rel=0.03)
+    assert abs(resid.mean()) < 4 * resid.std() / math.sqrt(len(resid))
+    # x and y scale with the noisy z along the same ray: the pixel does not move.
+    np.testing.assert_allclose(pts[:, :2] / pts[:, 2:], backproject(depth, K)[:, :2] / 2.0,
+                               atol=1e-12)
+
+
+def test_disparity_quantisation_gives_the_sensor_depth_levels():
+    model = SensorModel(stereo_focal_px=580, stereo_baseline_m=0.075, disparity_step_px=1 / 8)
+    depth = plane_depth(2.0, 40.0)
+    pts = model.apply(depth, K, np.random.default_rng(0))
+    disparity = 580 * 0.075 / (pts[:, 2] * 0.5)
+    steps = disparity * 8
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+    assert np.abs(pts[:, 2] - backproject(depth, K)[:, 2]).max() <= \
+        0.5 / 8 * (depth.max() * 0.5) ** 2 / (580 * 0.075) / 0.5 * 1.01  # half a step
+
+
+def test_grazing_dropout_follows_the_incidence_ramp():
+    """On tilted planes the kept fraction is the mean of 1 - ramp(exact incidence angle) over
+    the pixels, and the estimated angle at the centre is the tilt."""
+    model = SensorModel(grazing_deg=(70.0, 85.0))
+    rng = np.random.default_rng(2)
+    inner = (slice(2, -2), slice(2, -2))
+    vv, uu = np.mgrid[0:SIZE, 0:SIZE]
+    ray = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones(uu.shape)], -1)
+    for tilt in (0.0, 50.0, 70.0, 80.0):
+        depth = np.zeros((SIZE, SIZE))
+        depth[inner] = plane_depth(2.0, tilt)[inner]
+        normal = np.array([-math.tan(math.radians(tilt)), 0.0, 1.0])  # of z = z0 + tan(t) x
+        cos = np.abs(ray @ normal) / (np.linalg.norm(ray, axis=-1) * np.linalg.norm(normal))
+        exact = np.degrees(np.arccos(cos))
+        hit = depth > 0  # a steep plane passes behind the camera on one side
+        pad = np.pad(hit, 1)
+        whole = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
+        exact[~whole] = 90.0  # a missing neighbour: no normal, counted as grazing
+        expect = np.mean(1 - np.clip((exact[hit] - 70.0) / 15.0, 0, 1))
+        kept = len(model.apply(depth, K, rng)) / np.count_nonzero(depth > 0)
+        assert kept == pytest.approx(expect, abs=0.01), tilt
+        rows, cols = np.nonzero(hit)
+        padded = np.pad(depth, 1)
+        near = np.stack([padded[rows, cols + 1], padded[rows + 2, cols + 1],
+                         padded[rows + 1, cols], padded[rows + 1, cols + 2]])
+        angles = np.zeros((SIZE, SIZE))
+        angles[hit] = incidence_deg(depth[hit], near, rows, cols, K)
+        assert angles[100, 100] == pytest.approx(exact[100, 100], abs=0.2)
+        assert angles[100, 100] == pytest.approx(tilt, abs=0.5)
+    assert expect < 0.7  # the 80 degree plane loses a good part of its pixels
+
+
+def test_edges_drop_and_fly_only_at_discontinuities_and_silhouettes():
+    depth = np.zeros((SIZE, SIZE))
+    depth[40:160, 40:100] = 2.0
+    depth[40:160, 100:160] = 2.4  # a step of 0.2 m at 0.5 m per unit
+    model = SensorModel(edge_jump_m=0.05, edge_dropout=1.0)
+    kept = model.apply(depth, K, np.random.default_rng(0))
+    uv = np.round(kept[:, :2] / kept[:, 2:] * 200 + 99.5).astype(int)
+    cols, rows = uv[:, 0], uv[:, 1]
+    assert not np.isin(cols, [40, 99, 100, 159]).any() and not np.isin(rows, [40, 159]).any()
+    assert len(kept) == 118 * 116  # every other pixel stays
+    fly = SensorModel(flying_fraction=1.0, flying_extent_m=0.05)
+    pts = fly.apply(depth, K, np.random.default_rng(0))
+    moved = pts[:, 2] - backproject(depth, K)[:, 2]
+    silhouette = np.zeros_like(depth, bool)
+    silhouette[40:160, 40:160] = True
+    silhouette[41:159, 41:159] = False
+    on_edge = silhouette[depth > 0]
+    assert (moved[~on_edge] == 0).all() and (moved[on_edge] > 0).all()
+    assert moved.max() <= 0.05 / 0.5  # at most the extent, in object units
+
+
+def test_lateral_jitter_moves_pixels_by_sigma():
+    model = SensorModel(lateral_sigma_px=0.8)
+    depth = plane_depth(2.0)
+    pts = model.apply(depth, K, np.random.default_rng(3))
+    u = pts[:, 0] / pts[:, 2] * 200 + 99.5
+    grid = np.nonzero(depth > 0)[1]
+    assert (u - grid).std() == pytest.approx(0.8, rel=0.03)
+
+
+def test_presets_custom_files_and_bad_specs(tmp_path):
+    assert sensor_model("none") is None and sensor_model("kinect-like") is PRESETS["kinect-like"]
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps({"lateral_sigma_px": 1.5, "grazing_deg": [60, 80]}))
+    mine = sensor_model(str(path))
+    assert mine.lateral_sigma_px == 1.5 and mine.grazing_deg == (60, 80)
+    assert SensorModel.from_json(mine.to_json()) == mine
+    path.write_text(json.dumps({"lateral_sigmaa": 1}))
+    with pytest.raises(ValueError, match="mine.json: not a sensor model.*lateral_sigmaa"):
+        sensor_model(str(path))
+    with pytest.raises(ValueError, match="--sensor must be one of"):
+        sensor_model("kinect")
+    with pytest.raises(ValueError, match="edge_dropout"):
+        SensorModel(edge_dropout=2)
+
+
+def test_generation_with_a_sensor_is_seeded_and_leaves_the_rest_alone(tmp_path):
+    tasks = procedural_tasks([("chair", 1)], 0)
+    base = dict(views=2, size=96, points=512, partial_method="depth")
+    runs = {}
+    for name, sensor in (("clean", None), ("a", PRESETS["kinect-like"]),
+                         ("b", PRESETS["kinect-like"])):
+        generate(tasks, tmp_path / name, GenerateConfig(**base, sensor=sensor), progress=False,
+                 log=lambda m: None)
+        key = layout.complete_objects(tmp_path / name)[0]
+        runs[name] = [(layout.read_dat(layout.partial_path(tmp_path / name, key, v)),
+                       layout.read_dat(layout.gt_path(tmp_path / name, key, v))) for v in (0, 1)]
+    for v in (0, 1):
+        assert np.array_equal(runs["a"][v][0], runs["b"][v][0])  # seeded per object and view
+        assert not np.array_equal(runs["a"][v][0], runs["clean"][v][0])
+        assert np.array_equal(runs["a"][v][1], runs["clean"][v][1])  # the GT is untouched
+    with pytest.raises(ValueError, match="--partial-method depth"):
+        GenerateConfig(sensor=PRESETS["kinect-like"])
+    cfg = json.loads((tmp_path / "a" / "generate.json").read_text())["config"]
+    assert cfg["sensor"]["name"] == "kinect-like"
+    assert "sensor" not in json.loads((tmp_path / "clean" / "generate.json").read_text())["config"]

@@ -1,0 +1,199 @@
+"""Depth-sensor models: a clean depth map in, the partial a depth camera would give out.
+
+:meth:`SensorModel.apply` turns one view's exact depth map (camera z, object units, 0 = no
+surface) into camera-frame points with the errors of a structured-light or active-stereo
+camera: axial noise growing with z^2, lateral jitter, disparity quantisation, dropout at grazing
+incidence and at depth discontinuities, and flying pixels at silhouette edges. `vipc generate
+--sensor NAME --partial-method depth` uses it for every view (seeded per object and view);
+without ``--sensor`` partials are the clean ones, byte for byte.
+
+Units: the sensor's parameters are in metres and in the real sensor's pixels; an object unit
+(the normalised object's radius) is ``metres_per_unit`` metres, so a chair of radius 0.5 m seen
+from 1.5-2 units stands 0.75-1 m from the camera, inside both presets' working ranges.
+
+Sources of the presets' numbers (facts; the dropout and flying-pixel rates are our choices to
+make the effects visible, not measurements):
+
+* ``kinect-like`` (Kinect v1, structured light): axial sigma(z) = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2
+  and lateral sigma ~0.8 px for incidence below ~60-70 deg (Nguyen, Izadi, Lovell, "Modeling
+  Kinect sensor noise for improved 3D reconstruction and tracking", 3DIMPVT 2012); disparity in
+  steps of 1/8 px with a 7.5 cm baseline and a ~580 px focal length (Khoshelham, Elberink,
+  "Accuracy and resolution of Kinect depth data", Sensors 2012).
+* ``realsense-like`` (RealSense D400, active stereo): depth RMS error = z^2 x subpixel / (focal x
+  baseline) with ~0.08 px subpixel RMS, 50 mm baseline (D435) and a ~424 px focal length at
+  848 px width and ~90 deg horizontal fov; disparity in 1/32 px steps (Intel's D400 whitepapers
+  on depth camera tuning and the D400 datasheet).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """A depth camera's errors (all off by default: :meth:`apply` is then back-projection).
+
+    Attributes:
+        name: preset name or ``custom``.
+        metres_per_unit: metres in one object unit.
+        axial_a_m, axial_b_per_m, axial_z0_m: axial noise sigma = a + b (z - z0)^2 (metres).
+        stereo_focal_px, stereo_baseline_m: the real sensor's focal length and baseline, for
+            the disparity-based terms below.
+        stereo_subpixel_px: disparity RMS error; adds sigma = z^2 subpixel / (focal baseline).
+        disparity_step_px: disparity quantisation step (0: none).
+        lateral_sigma_px: jitter of each measurement's pixel position (image pixels).
+        grazing_deg: (start, end): dropout probability grows linearly from 0 to 1 between these
+            angles between the surface normal and the viewing ray.
+        edge_jump_m: a 4-neighbour this much nearer or farther marks a depth discontinuity.
+        edge_dropout: probability that a pixel at a discontinuity or silhouette edge is lost.
+        flying_fraction: probability that a kept silhouette-edge pixel becomes a flying pixel.
+        flying_extent_m: a flying pixel moves back along its ray by U(0, this).
+    """
+
+    name: str = "custom"
+    metres_per_unit: float = 0.5
+    axial_a_m: float = 0.0
+    axial_b_per_m: float = 0.0
+    axial_z0_m: float = 0.0
+    stereo_focal_px: float = 580.0
+    stereo_baseline_m: float = 0.075
+    stereo_subpixel_px: float = 0.0
+    disparity_step_px: float = 0.0
+    lateral_sigma_px: float = 0.0
+    grazing_deg: tuple[float, float] = (90.0, 90.0)
+    edge_jump_m: float = math.inf
+    edge_dropout: float = 0.0
+    flying_fraction: float = 0.0
+    flying_extent_m: float = 0.0
+
+    def __post_init__(self):
+        if not self.metres_per_unit > 0 or not self.stereo_focal_px > 0 \
+                or not self.stereo_baseline_m > 0:
+            raise ValueError("metres_per_unit, stereo_focal_px and stereo_baseline_m must be > 0")
+        for name in ("edge_dropout", "flying_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
+        lo, hi = self.grazing_deg
+        if not 0 <= lo <= hi <= 90:
+            raise ValueError("grazing_deg must be (start, end) with 0 <= start <= end <= 90")
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["grazing_deg"] = list(self.grazing_deg)
+        d["edge_jump_m"] = None if math.isinf(self.edge_jump_m) else self.edge_jump_m
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "SensorModel":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown sensor parameters {sorted(unknown)}")
+        if "grazing_deg" in d:
+            d["grazing_deg"] = tuple(d["grazing_deg"])
+        if d.get("edge_jump_m", 0) is None:
+            d["edge_jump_m"] = math.inf
+        return cls(**d)
+
+    def apply(self, depth: np.ndarray, K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """What the sensor measures of a view.
+
+        Args:
+            depth: (H, W) float exact camera z in object units, 0 where no surface.
+            K: (3, 3) intrinsics of the view (no skew).
+            rng: the view's generator.
+        Returns:
+            (M, 3) float64 camera-frame points (OpenCV axes), object units; M <= pixels hit.
+        """
+        rows, cols = np.nonzero(depth > 0)
+        here = depth[rows, cols].astype(np.float64)
+        # The 4-neighbours' depths (up, down, left, right), 0 where missing or off the image.
+        padded = np.pad(np.where(depth > 0, depth, 0.0), 1)
+        near = np.stack([padded[rows, cols + 1], padded[rows + 2, cols + 1],
+                         padded[rows + 1, cols], padded[rows + 1, cols + 2]])
+        silhouette = (near <= 0).any(axis=0)
+        jump = self.edge_jump_m / self.metres_per_unit
+        edge = silhouette | ((near > 0) & (np.abs(near - here) > jump)).any(axis=0)
+        z = here * self.metres_per_unit  # metres from here
+        keep = np.ones(len(z), bool)
+        if self.grazing_deg[0] < 90:
+            angle = np.where(silhouette, 90.0, incidence_deg(here, near, rows, cols, K))
+            lo, hi = self.grazing_deg
+            p = np.clip((angle - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
+            keep &= rng.random(len(z)) >= p
+        if self.edge_dropout > 0:
+            keep &= ~(edge & (rng.random(len(z)) < self.edge_dropout))
+        if self.flying_fraction > 0:
+            fly = silhouette & keep & (rng.random(len(z)) < self.flying_fraction)
+            z = z + fly * rng.uniform(0.0, self.flying_extent_m, len(z))
+        sigma = self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + \
+            z * z * self.stereo_subpixel_px / (self.stereo_focal_px * self.stereo_baseline_m)
+        if np.any(sigma > 0):
+            z = z + rng.normal(0.0, 1.0, len(z)) * sigma
+        if self.disparity_step_px > 0:
+            fb = self.stereo_focal_px * self.stereo_baseline_m
+            step = self.disparity_step_px
+            z = fb / np.maximum(np.round(fb / np.maximum(z, 1e-9) / step), 1.0) / step
+        u, v = cols.astype(np.float64), rows.astype(np.float64)
+        if self.lateral_sigma_px > 0:
+            u = u + rng.normal(0.0, self.lateral_sigma_px, len(u))
+            v = v + rng.normal(0.0, self.lateral_sigma_px, len(v))
+        keep &= z > 0
+        z = z[keep] / self.metres_per_unit
+        x = (u[keep] - K[0, 2]) / K[0, 0] * z
+        y = (v[keep] - K[1, 2]) / K[1, 1] * z
+        return np.stack([x, y, z], axis=1)
+
+
+def incidence_deg(z: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                  K: np.ndarray) -> np.ndarray:
+    """Angle (degrees) between the surface normal and the viewing ray at pixels (rows, cols)
+    of depth ``z`` (M,), the normal from central differences of the back-projected 4-neighbours
+    ``near`` (4, M) (up, down, left, right; all present)."""
+    def point(zz, r, c):
+        return np.stack([(c - K[0, 2]) / K[0, 0] * zz, (r - K[1, 2]) / K[1, 1] * zz, zz], -1)
+
+    du = point(near[3], rows, cols + 1) - point(near[2], rows, cols - 1)
+    dv = point(near[1], rows + 1, cols) - point(near[0], rows - 1, cols)
+    n = np.cross(du, dv)
+    ray = point(z, rows, cols)
+    cos = np.abs((n * ray).sum(1)) / np.maximum(
+        np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1), 1e-30)
+    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+
+
+PRESETS = {
+    "kinect-like": SensorModel(
+        name="kinect-like", axial_a_m=0.0012, axial_b_per_m=0.0019, axial_z0_m=0.4,
+        stereo_focal_px=580.0, stereo_baseline_m=0.075, disparity_step_px=1 / 8,
+        lateral_sigma_px=0.8, grazing_deg=(70.0, 85.0), edge_jump_m=0.02, edge_dropout=0.5,
+        flying_fraction=0.3, flying_extent_m=0.05),
+    "realsense-like": SensorModel(
+        name="realsense-like", stereo_focal_px=424.0, stereo_baseline_m=0.05,
+        stereo_subpixel_px=0.08, disparity_step_px=1 / 32, lateral_sigma_px=0.5,
+        grazing_deg=(75.0, 88.0), edge_jump_m=0.02, edge_dropout=0.3, flying_fraction=0.2,
+        flying_extent_m=0.03),
+}
+SENSOR_CHOICES = ("none",) + tuple(PRESETS)
+
+
+def sensor_model(spec: str) -> SensorModel | None:
+    """``none`` -> None, a preset name, or a JSON file of :class:`SensorModel` fields."""
+    if spec in ("none", "", None):
+        return None
+    if spec in PRESETS:
+        return PRESETS[spec]
+    path = Path(spec)
+    if not path.suffix == ".json":
+        raise ValueError(f"--sensor must be one of {SENSOR_CHOICES} or a .json file, got {spec!r}")
+    try:
+        return SensorModel.from_json({"name": "custom", **json.loads(path.read_text())})
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: not a sensor model ({e})") from None
