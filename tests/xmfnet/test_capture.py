@@ -1,5 +1,6 @@
 """`xmfnet complete --depth --rgb --intrinsics`: a synthetic RGB-D capture made by our own
-renderer goes back to the object's surface, through the model and back into the camera frame."""
+renderer with a sensor preset goes back to the object's surface, through the model and back
+into the camera frame."""
 
 import json
 
@@ -14,6 +15,7 @@ from vipcdata import layout
 from vipcdata.cameras import GL_TO_CV
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.images import decode_depth
+from vipcdata.sensors import PRESETS
 from xmfnet.capture import from_model_frame, read_capture, to_model_frame
 from xmfnet.checkpoints import save_model_file
 from xmfnet.cli import main as xmfnet_cli
@@ -24,8 +26,8 @@ from xmfnet.nn import XMFnet
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
     """One rendered view as a depth camera would give it: 16-bit millimetre-style depth
-    (1000 per object unit), the colour render, a mask and K.json; plus the GT in the camera
-    frame."""
+    (1000 per object unit) with the kinect-like sensor's errors, the colour render, a mask and
+    K.json; plus the GT in the camera frame."""
     root = tmp_path_factory.mktemp("capture")
     tree = root / "tree"
     generate(procedural_tasks([("chair", 1)], 0), tree,
@@ -36,7 +38,16 @@ def capture(tmp_path_factory):
     rec = json.loads((vdir / "cameras.json").read_text())["views"][1]
     code = cv2.imread(str(vdir / "depth" / "01.png"), cv2.IMREAD_UNCHANGED)
     depth = decode_depth(code, rec["depth_near"], rec["depth_far"])
-    cv2.imwrite(str(root / "depth.png"), np.round(depth * 1000).astype(np.uint16))
+    # What a Kinect-like camera would give of it: noisy, quantised, holes at edges, a depth
+    # image again (each measurement at its nearest pixel).
+    K = np.array(rec["K"])
+    pts = PRESETS["kinect-like"].apply(depth, K, np.random.default_rng(0))
+    u = np.round(pts[:, 0] / pts[:, 2] * K[0, 0] + K[0, 2]).astype(int)
+    v = np.round(pts[:, 1] / pts[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+    inside = (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+    sensed = np.zeros_like(depth)
+    sensed[v[inside], u[inside]] = pts[inside, 2]
+    cv2.imwrite(str(root / "depth.png"), np.round(sensed * 1000).astype(np.uint16))
     (root / "K.json").write_text(json.dumps({"K": rec["K"]}))
     gt = layout.read_dat(layout.gt_path(tree, key, 1)) @ GL_TO_CV.T + [0, 0, rec["distance"]]
     return {"depth": root / "depth.png", "rgb": vdir / "rendering" / "01.png",
@@ -51,11 +62,11 @@ def nearest(a, b):
 def test_capture_back_projects_onto_the_object(capture):
     cap = read_capture(capture["depth"], capture["rgb"], capture["K"], capture["mask"], 1000.0)
     d = nearest(cap.points, capture["gt"])
-    assert len(cap.points) > 1000 and d.mean() < 0.02 and np.quantile(d, 0.95) < 0.04
-    # Controls: an axis flipped (the GL/OpenCV confusion) or a 5% depth-scale error put the
+    assert len(cap.points) > 300 and d.mean() < 0.02 and np.quantile(d, 0.95) < 0.04
+    # Controls: an axis flipped (the GL/OpenCV confusion) or a 10% depth-scale error put the
     # points well off the surface.
-    for wrong in (cap.points * [1, -1, 1], cap.points * 1.05):
-        assert nearest(wrong, capture["gt"]).mean() > 5 * d.mean()
+    for wrong in (cap.points * [1, -1, 1], cap.points * 1.1):
+        assert nearest(wrong, capture["gt"]).mean() > 3 * d.mean()
     outside = ~cap.mask
     assert (cap.image[outside] == 0).all() and cap.image[cap.mask].any()
     normalised, center, scale = to_model_frame(cap.points)
