@@ -452,3 +452,39 @@ def test_one_category_vocabulary_from_generate_to_eval(tmp_path):
                  "--categories", "lamp"]):
         result = CliRunner().invoke(xmf, cmd)
         assert result.exit_code == 2 and "no objects of" in result.output and "my_chairs" in result.output
+
+
+def test_realism_in_training_and_evaluation(shards, tmp_path, monkeypatch):
+    """--realism reaches the batches the trainer and the evaluation see; a perturbed evaluation
+    scores differently from the clean one, deterministically; --silhouette-source threshold
+    gives the rendering loss the binarised image."""
+    import xmfnet.train as train_module
+
+    seen = []
+    real = train_module.Trainer._image_loss
+
+    def spy(self, batch):
+        seen.append((batch["image"].clone(), batch["silhouette"].clone()))
+        return real(self, batch)
+
+    monkeypatch.setattr(train_module.Trainer, "_image_loss", spy)
+    _train(shards, tmp_path / "weak", "--mode", "weakly", "--max-steps", "2", "--realism",
+           "backgrounds", "--silhouette-source", "threshold")
+    image, sil = seen[0]
+    assert sil.mean() > 0.95  # the image binarised: the textured background counts as object
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "2")
+    ckpt = str(run / "checkpoints" / "last.pt")
+    scores = {}
+    for name, realism in (("clean", "none"), ("occ", "occluders,lighting"),
+                          ("occ2", "occluders,lighting")):
+        result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                          str(shards / "shards"), "--split", "train",
+                                          "--workers", "0", "--realism", realism,
+                                          "--out", str(tmp_path / name)])
+        assert result.exit_code == 0, result.output
+        scores[name] = json.loads((tmp_path / name / "metrics.json").read_text())["mean"]
+    assert scores["occ"] == scores["occ2"] and scores["occ"] != scores["clean"]
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                      str(shards / "shards"), "--realism", "fog"])
+    assert result.exit_code == 2 and "unknown realism" in result.output

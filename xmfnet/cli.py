@@ -31,7 +31,8 @@ def _manifest_or_urls(shards: str, split: str):
 
 
 def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, pairs,
-            categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0):
+            categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0,
+            transforms: tuple = ()):
     from vipcdata.loaders import ShardStream, StreamConfig
 
     manifest, urls = _manifest_or_urls(shards, split)
@@ -44,7 +45,8 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
             raise click.UsageError("shard URLs without a manifest stream endlessly: give "
                                    "--steps-per-epoch, or pass the manifest")
     cfg = StreamConfig(batch_size=batch_size, mode=mode, seed=seed, pairs=pairs,
-                       shuffle=shuffle, epoch_batches=epoch_batches, categories=categories)
+                       shuffle=shuffle, epoch_batches=epoch_batches, categories=categories,
+                       transforms=transforms)
     try:
         return ShardStream(manifest or urls, cfg)
     except ValueError as e:
@@ -59,6 +61,29 @@ def _pairs(model_config, pairing: str):
         # FPS, as the authors' training script does before its network.
         return PairConfig.reference(image_size=model_config.image_size)
     return PairConfig(policy=pairing, points=model_config.num_points, image_size=model_config.image_size)
+
+
+def realism_options(fn):
+    """``--realism`` and ``--backgrounds-dir`` (vipcdata.streaming.realism)."""
+    fn = click.option("--backgrounds-dir", type=click.Path(exists=True, file_okay=False),
+                      help="With --realism backgrounds: random crops of these images instead "
+                           "of procedural textures.")(fn)
+    return click.option("--realism", default="none", show_default=True,
+                        help="Image perturbations, comma separated: lighting, backgrounds, "
+                             "solid, occluders, calibration (cameras of the rendering loss), "
+                             "all, none.")(fn)
+
+
+def _realism(spec: str, folder, silhouette_source: str = "render") -> tuple:
+    from vipcdata.streaming.realism import ThresholdSilhouette, realism_transforms
+
+    try:
+        transforms = realism_transforms(spec, folder)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--realism") from None
+    if silhouette_source == "threshold":
+        transforms += (ThresholdSilhouette(),)
+    return transforms
 
 
 def _categories(text: str | None) -> tuple[str, ...]:
@@ -138,10 +163,15 @@ def main():
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--save-every", default=10, show_default=True, type=int)
 @click.option("--no-progress", is_flag=True)
+@realism_options
+@click.option("--silhouette-source", default="render", show_default=True,
+              type=click.Choice(["render", "threshold"]),
+              help="Silhouettes of the rendering loss: the stored (rendered) ones, or the image "
+                   "binarised as in the paper (wrong once backgrounds or occluders are on).")
 def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init_from,
           categories, recipe, epochs, batch_size, lr, milestones, init, pairing, workers, steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
-          no_progress):
+          no_progress, realism, backgrounds_dir, silhouette_source):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -177,7 +207,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                     else Resample())
         mixup = Mixup(**chosen.mixup_config())
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
-                     categories=cats, epoch_batches=steps_per_epoch)
+                     categories=cats, epoch_batches=steps_per_epoch,
+                     transforms=_realism(realism, backgrounds_dir, silhouette_source))
     loader = make_loader(stream, num_workers=workers, device=device)
     val_loader = None
     if val_shards:
@@ -240,10 +271,12 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 @click.option("--seed", default=0, show_default=True, type=int,
               help="View pairing seed (fixed: the table is deterministic).")
 @click.option("--device", default=None)
+@realism_options
 def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, workers, seed,
-             device):
+             device, realism, backgrounds_dir):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
-    mean, and per view; a table, JSON and Markdown."""
+    mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
+    (seeded: the same perturbations for every model)."""
     import torch
 
     from vipcdata.loaders import make_loader
@@ -254,7 +287,7 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
                      pairs=_pairs(model.config, pairing), categories=_categories(categories),
-                     shuffle=False)
+                     shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
                             device=device, progress=True)
     out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"

@@ -1,0 +1,132 @@
+"""vipcdata.streaming.realism: each transform does what it says and leaves the truth alone."""
+
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _shards_data import ours_shards, ours_tree  # noqa: E402,F401
+
+from vipcdata.loaders import ShardStream, StreamConfig  # noqa: E402
+from vipcdata.pairs import PairConfig  # noqa: E402
+from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting,  # noqa: E402
+                                        Occluders, ThresholdSilhouette, realism_transforms)
+
+S = 48
+
+
+def toy_batch(n=4, seed=0):
+    """Grey ellipses on black, their silhouettes, and cameras."""
+    g = torch.Generator().manual_seed(seed)
+    yy, xx = torch.meshgrid(torch.arange(S), torch.arange(S), indexing="ij")
+    sil = torch.zeros(n, 1, S, S)
+    for b in range(n):
+        cy, cx = 24 + 4 * torch.randn(2, generator=g)
+        sil[b, 0] = (((yy - cy) / 14) ** 2 + ((xx - cx) / 9) ** 2 <= 1).float()
+    image = 0.5 * sil.expand(n, 3, S, S).clone()
+    K = torch.tensor([[40.0, 0, 23.5], [0, 40.0, 23.5], [0, 0, 1]]).expand(n, 3, 3).clone()
+    return {"image": image, "silhouette": sil, "K": K, "R": torch.eye(3).expand(n, 3, 3).clone(),
+            "t": torch.tensor([0.0, 0.0, 2.5]).expand(n, 3).clone()}
+
+
+def gen(seed=1):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_backgrounds_fill_only_outside_the_silhouette(tmp_path):
+    batch = toy_batch()
+    inside = batch["silhouette"].expand(-1, 3, -1, -1) > 0
+    for kind in ("solid", "texture"):
+        out = Backgrounds(kind)(batch, gen())
+        assert torch.equal(out["image"][inside], batch["image"][inside])
+        assert torch.equal(out["silhouette"], batch["silhouette"])
+        outside = out["image"][0][:, ~inside[0, 0]]
+        spread = outside.std(dim=1).max()
+        assert (spread == 0) if kind == "solid" else (spread > 0.05), kind
+    for colour in ((0, 0, 255), (0, 255, 0)):  # BGR: red and green images
+        cv2.imwrite(str(tmp_path / f"{colour[1]}.png"), np.full((30, 40, 3), colour, np.uint8))
+    out = Backgrounds("images", str(tmp_path))(batch, gen())
+    for b in range(4):  # each sample's background is one of the two images
+        outside = out["image"][b][:, ~inside[b, 0]]
+        red, green = outside[0], outside[1]
+        assert torch.all((red == 1) & (green == 0)) or torch.all((red == 0) & (green == 1))
+    assert torch.equal(Backgrounds("texture", p=0.0)(batch, gen())["image"], batch["image"])
+    with pytest.raises(ValueError, match="not a folder"):
+        Backgrounds("images", str(tmp_path / "nope"))
+
+
+def test_lighting_changes_the_object_only_by_a_gain_and_a_linear_ramp():
+    batch = toy_batch()
+    sil = batch["silhouette"][:, 0] > 0
+    assert torch.equal(Lighting((1, 1), (1, 1), 0.0)(batch, gen())["image"], batch["image"])
+    out = Lighting(gain=(0.8, 1.2), colour=(1, 1), ramp=0.3)(batch, gen())
+    assert torch.equal(out["image"][:, :, ~sil[0]][0], batch["image"][:, :, ~sil[0]][0])
+    ratio = out["image"][0, 0][sil[0]] / batch["image"][0, 0][sil[0]]
+    ys, xs = torch.nonzero(sil[0], as_tuple=True)
+    A = torch.stack([torch.ones_like(xs), xs, ys], 1).double()
+    coef, *_ = np.linalg.lstsq(A.numpy(), ratio.double().numpy(), rcond=None)
+    resid = ratio.double().numpy() - A.numpy() @ coef
+    assert np.abs(resid).max() < 1e-5  # gain x (1 + linear ramp): a plane in (x, y)
+    slope = math.hypot(coef[1], coef[2]) * (S - 1) / 2  # per half image
+    assert 0 < slope <= 1.2 * 0.3 / math.sqrt(2) + 1e-6
+
+
+def test_occluders_cover_the_drawn_fraction_and_keep_the_silhouette():
+    batch = toy_batch(6)
+    out = Occluders(fraction=(0.2, 0.4))(batch, gen())
+    assert torch.equal(out["silhouette"], batch["silhouette"])
+    assert ((out["occluded"] >= 0.2 - 0.02) & (out["occluded"] <= 0.4 + 0.02)).all()
+    for b in range(6):
+        inside = batch["silhouette"][b, 0] > 0
+        changed = (out["image"][b] != batch["image"][b]).any(0)
+        assert (changed & inside).sum() / inside.sum() <= out["occluded"][b] + 1e-6
+
+
+def test_calibration_error_perturbs_cameras_by_the_stated_sigmas():
+    batch = toy_batch(2000)
+    same = CalibrationError(0, 0, 0, 0)(batch, gen())
+    for k in ("K", "R", "t"):
+        assert torch.allclose(same[k], batch[k], atol=1e-6)
+    out = CalibrationError(focal_sigma=0.02, principal_sigma_px=2.0, rotation_sigma_deg=1.0,
+                           translation_sigma=0.02)(batch, gen())
+    R = out["R"]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand_as(R), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(2000), atol=1e-5)
+    focal = out["K"][:, 0, 0] / 40.0 - 1
+    assert focal.std() == pytest.approx(0.02, rel=0.1)
+    assert (out["K"][:, 0, 2] - 23.5).std() == pytest.approx(2.0, rel=0.1)
+    angle = torch.rad2deg(torch.acos(((R.diagonal(dim1=1, dim2=2).sum(1) - 1) / 2).clamp(-1, 1)))
+    assert angle.mean() == pytest.approx(1.0 * math.sqrt(2 / math.pi), rel=0.1)  # |N(0, 1 deg)|
+    assert (out["t"] - batch["t"]).std() == pytest.approx(0.02, rel=0.1)
+    assert torch.equal(out["image"], batch["image"])
+
+
+def test_threshold_silhouette_breaks_once_backgrounds_are_on():
+    batch = toy_batch()
+    assert torch.equal(ThresholdSilhouette()(batch, gen())["silhouette"], batch["silhouette"])
+    textured = Backgrounds("texture")(batch, gen())
+    assert ThresholdSilhouette()(textured, gen())["silhouette"].mean() > 0.95
+
+
+def test_realism_names_and_the_stream(ours_shards):  # noqa: F811
+    assert [type(t).__name__ for t in realism_transforms("all")] == \
+        ["Lighting", "Backgrounds", "Occluders", "CalibrationError"]
+    assert realism_transforms("none") == ()
+    with pytest.raises(ValueError, match="unknown realism"):
+        realism_transforms("fog")
+    pairs = PairConfig(points=256)
+    clean = next(iter(ShardStream(ours_shards / "train.json", StreamConfig(
+        batch_size=4, mode="once", shuffle=False, pairs=pairs))))
+    cfg = StreamConfig(batch_size=4, mode="once", shuffle=False, pairs=pairs,
+                       transforms=realism_transforms("all"))
+    a = next(iter(ShardStream(ours_shards / "train.json", cfg)))
+    b = next(iter(ShardStream(ours_shards / "train.json", cfg)))
+    assert torch.equal(a["image"], b["image"])  # seeded by the stream
+    assert not torch.equal(a["image"], clean["image"])
+    assert torch.equal(a["silhouette"], clean["silhouette"]) and torch.equal(a["gt"], clean["gt"])
+    assert not torch.equal(a["K"], clean["K"])
