@@ -1,4 +1,5 @@
-"""Time per sample of the weakly supervised augmentations (vipcdata.augment) on contract batches.
+"""Time per sample of the augmentations on contract batches: the weakly supervised ones
+(vipcdata.augment) and image realism (vipcdata.streaming.realism).
 
     python tools/bench_augment.py [--repeats 7] [--threads 1] [--batch-size 32] [--points 2048]
 
@@ -17,6 +18,8 @@ import time
 import torch
 
 from vipcdata.augment import Mixup, Resample
+from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting, Occluders,
+                                        ThresholdSilhouette)
 
 
 def half_spheres(batch: int, n: int, generator: torch.Generator) -> torch.Tensor:
@@ -47,11 +50,19 @@ def main(argv=None) -> None:
     B, N = args.batch_size, args.points
     g = torch.Generator().manual_seed(0)
     pts = half_spheres(B, N, g)
+    yy, xx = torch.meshgrid(torch.arange(224), torch.arange(224), indexing="ij")
+    blob = ((((yy - 112) / 70.0) ** 2 + ((xx - 112) / 50.0) ** 2) <= 1).float()  # an object
     batch = {"partial": pts, "gt": half_spheres(B, N, g), "image": torch.rand(B, 3, 224, 224),
-             "silhouette": (torch.rand(B, 1, 224, 224) > 0.5).float()}
+             "silhouette": blob.expand(B, 1, 224, 224).clone(),
+             "K": torch.eye(3).expand(B, 3, 3).clone(), "R": torch.eye(3).expand(B, 3, 3).clone(),
+             "t": torch.zeros(B, 3)}
     variants = {f"Resample({m!r}, sampling={s!r})": Resample(method=m, sampling=s)
                 for m in ("viewpoint", "halfspace") for s in ("random", "fps")}
     variants.update({f"Mixup(sampling={s!r})": Mixup(sampling=s) for s in ("random", "fps")})
+    variants.update({"Lighting()": Lighting(), "Backgrounds('solid')": Backgrounds("solid"),
+                     "Backgrounds('texture')": Backgrounds("texture"), "Occluders()": Occluders(),
+                     "CalibrationError()": CalibrationError(),
+                     "ThresholdSilhouette()": ThresholdSilhouette()})
     print(f"B={B}, N={N}, torch {torch.__version__}, {args.threads} thread(s), median of "
           f"{args.repeats}")
     print("| augmentation | ms per batch | ms per sample |\n|---|---|---|")

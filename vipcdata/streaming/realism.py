@@ -57,16 +57,12 @@ class Backgrounds:
         if self.kind == "solid":
             return torch.rand(n, 3, 1, 1, generator=generator).expand(n, 3, size, size)
         if self.kind == "texture":
-            coarse = torch.rand(n, 1, 6, 6, generator=generator)
-            noise = F.interpolate(coarse, size=(size, size), mode="bicubic",
-                                  align_corners=False).clamp(0, 1)
-            angle = _uniform((0, math.pi), (n, 1, 1, 1), generator)
-            freq = _uniform((4, 24), (n, 1, 1, 1), generator) * 2 * math.pi / size
-            yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-            phase = (xx * torch.cos(angle) + yy * torch.sin(angle)) * freq
-            mix = (0.6 * noise + 0.4 * (0.5 + 0.5 * torch.sin(phase))).clamp(0, 1)
+            bank = self._bank(size)
+            pattern = bank[torch.randint(len(bank), (n,), generator=generator)]
+            flip = torch.rand(n, generator=generator) < 0.5
+            pattern = torch.where(flip.view(n, 1, 1, 1), pattern.transpose(-1, -2), pattern)
             a, b = torch.rand(2, n, 3, 1, 1, generator=generator)
-            return a * mix + b * (1 - mix)
+            return b + (a - b) * pattern  # two random colours
         pool = self._pool
         pick = torch.randint(len(pool), (n,), generator=generator)
         out = torch.empty(n, 3, size, size)
@@ -82,12 +78,29 @@ class Backgrounds:
             out[k] = F.interpolate(patch, size=(size, size), mode="area")[0]
         return out
 
+    def _bank(self, size: int, count: int = 64) -> torch.Tensor:
+        """(count, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
+        noise plus a grating of random angle and frequency (~0.1 ms per sample to colour and
+        blend, against ~4 ms to synthesise one)."""
+        if getattr(self, "_patterns", None) is None or self._patterns.shape[-1] != size:
+            g = torch.Generator().manual_seed(1234)
+            coarse = torch.rand(count, 1, 6, 6, generator=g)
+            noise = F.interpolate(coarse, size=(size, size), mode="bicubic",
+                                  align_corners=False).clamp(0, 1)
+            angle = _uniform((0, math.pi), (count, 1, 1, 1), g)
+            freq = _uniform((4, 24), (count, 1, 1, 1), g) * 2 * math.pi / size
+            yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+            phase = (xx * torch.cos(angle) + yy * torch.sin(angle)) * freq
+            self._patterns = (0.6 * noise + 0.4 * (0.5 + 0.5 * torch.sin(phase))).clamp(0, 1)
+        return self._patterns
+
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
         img, sil = batch["image"], batch["silhouette"]
         n, _, size, _ = img.shape
-        on = (torch.rand(n, generator=generator) < self.p).view(n, 1, 1, 1).to(img.dtype)
+        on = torch.rand(n, generator=generator) < self.p
         bg = self.make(n, size, generator).to(img.device, img.dtype)
-        return {**batch, "image": img + on * bg * (1 - sil)}
+        out = torch.addcmul(img, bg, 1 - sil)
+        return {**batch, "image": torch.where(on.view(n, 1, 1, 1).to(img.device), out, img)}
 
 
 def _read_folder(folder) -> list[torch.Tensor]:
@@ -134,14 +147,16 @@ class Lighting:
         coords = torch.linspace(-1, 1, size)
         yy, xx = torch.meshgrid(coords, coords, indexing="ij")
         ramp = self.ramp * (xx * torch.cos(angle) + yy * torch.sin(angle)) / math.sqrt(2)
-        lit = (img * (gain * colour * (1 + ramp)).to(img.device)).clamp(0, 1)
-        return {**batch, "image": sil * lit + (1 - sil) * img}
+        # image x (1 + sil (factor - 1)): the factor on the object, 1 around it
+        field = (gain * colour * (1 + ramp)).to(img.device).sub_(1).mul_(sil).add_(1)
+        return {**batch, "image": field.mul_(img).clamp_(0, 1)}
 
 
 @dataclass
 class Occluders:
-    """A random ellipse or rectangle in front of the object, covering a drawn fraction of its
-    silhouette (the shape's size is solved for that fraction), in a random colour. The stored
+    """A random ellipse or rectangle in front of the object, centred on one of its pixels,
+    covering a drawn fraction of its silhouette (the size is that quantile of the pixels'
+    distances in the shape's metric, so the fraction is met to one pixel), in a random colour. The stored
     silhouette is unchanged; ``occluded`` (B,) gives the fraction covered.
 
     Attributes:
@@ -170,20 +185,16 @@ class Occluders:
             aspect = float(_uniform((0.5, 2.0), (), generator))
             rect = bool(torch.rand((), generator=generator) < 0.5)
 
-            def shape(r: float) -> torch.Tensor:
-                dy, dx = (yy - cy) / (r * aspect), (xx - cx) / (r / aspect)
-                return (dy.abs().maximum(dx.abs()) <= 1) if rect else (dy * dy + dx * dx <= 1)
+            def reach(y, x):  # the shape's size at which it reaches (y, x)
+                dy, dx = (y - cy) / aspect, (x - cx) * aspect
+                return dy.abs().maximum(dx.abs()) if rect else torch.sqrt(dy * dy + dx * dx)
 
-            lo, hi = 0.5, 2.0 * size
-            for _ in range(20):  # bisection on the size: coverage grows with it
-                mid = 0.5 * (lo + hi)
-                if float((shape(mid) & inside).sum()) / area < want:
-                    lo = mid
-                else:
-                    hi = mid
-            mask = shape(hi)
-            colour = torch.rand(3, 1, generator=generator)
-            img[b][:, mask] = colour.to(img.dtype).expand(3, int(mask.sum()))
+            # Coverage at size r = share of silhouette pixels with reach <= r: a quantile.
+            need = max(1, math.ceil(want * area))
+            r = float(torch.kthvalue(reach(ys.float(), xs.float()), need).values)
+            mask = reach(yy, xx) <= r
+            colour = torch.rand(3, generator=generator).to(img.dtype)
+            img[b] = torch.where(mask, colour.view(3, 1, 1), img[b])
             covered[b] = float((mask & inside).sum()) / area
         return {**batch, "image": img, "occluded": covered}
 
