@@ -12,6 +12,10 @@ for sub in ("vipcdata", "xmfnet"):
     sys.path.insert(0, str(Path(__file__).parent / sub))
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# One intra-op thread per process (CLI subprocesses inherit it): the tests run loader workers
+# and subprocesses side by side, and torch's threads spinning against them made the suite ~5x
+# slower on 2 cores.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks  # noqa: E402
 
