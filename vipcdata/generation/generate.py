@@ -56,7 +56,7 @@ class GenerateConfig:
         points: points per partial and, unless ``complete_points`` is set, per complete cloud.
         complete_points: points in the complete cloud (0: same as ``points``).
         seed: run seed; every object's stream derives from it and the object's key.
-        partial_method: ``samples`` (default) or ``depth``, see :mod:`vipcdata.partial`.
+        partial_method: ``samples`` (default) or ``depth``, see :mod:`vipcdata.generation.partial`.
         dense_factor: dense surface samples per output point (before FPS / visibility).
         background: ``transparent`` (RGBA PNG) or ``black`` (RGB PNG, composited on black).
         train_fraction: share of objects (per category) in ``train_list.txt``.

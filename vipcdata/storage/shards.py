@@ -1,6 +1,6 @@
 """`vipc shard`: a ShapeNet-ViPC-layout tree -> WebDataset tar shards (and/or HDF5) per split.
 
-One sample per object holds all its views (:mod:`vipcdata.codec`). Shards are named
+One sample per object holds all its views (:mod:`vipcdata.storage.codec`). Shards are named
 ``<split>-%06d.tar``, written under a temporary name and renamed when complete; a manifest per split
 (``<split>.json``, also a wids shard index) lists shard names, sample and pair counts, sha256 and
 categories. Output is byte-identical for the same input and options (fixed member order, mtime,

@@ -186,7 +186,7 @@ def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
                  keep: frozenset | None = None):
     """Raw samples [start, stop) of one shard (stop None: to the end); with ``keep``, of its
     samples of those synsets (the others are passed over undecoded). A local file is
-    memory-mapped (:class:`vipcdata.shards.MappedTar`: large payloads are views into the page
+    memory-mapped (:class:`vipcdata.storage.shards.MappedTar`: large payloads are views into the page
     cache), any other URL goes through WebDataset's ``gopen``.
 
     Raises:
@@ -564,7 +564,7 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
             stream = dataset
         else:
             stream = dataset.with_config(image_dtype="uint8")
-            if shared_slots and kwargs["persistent_workers"]:  # vipcdata.transport: why
+            if shared_slots and kwargs["persistent_workers"]:  # vipcdata.streaming.transport: why
                 arena = transport_arena(stream.config, num_workers, kwargs.get("prefetch_factor") or 2,
                                         allocate=False)
                 free = shared_memory_free()

@@ -338,7 +338,7 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
             the contract. Inside DataLoader workers the uint8 tensors are made in shared memory
             and the small entries (K, R, t, category, model, view_*) travel by value in one
             ``_small`` entry (:class:`SmallArrays`), which :func:`to_float` unpacks.
-        arena: a :class:`vipcdata.transport.SlotArena`: inside a worker, ``uint8`` batches go
+        arena: a :class:`vipcdata.streaming.transport.SlotArena`: inside a worker, ``uint8`` batches go
             into one of its slots when one is free and large enough (``_slot`` entry instead
             of the tensors; :func:`to_float` reads it with ``arena``).
     """
