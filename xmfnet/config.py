@@ -170,6 +170,10 @@ class TrainConfig(_DictMixin):
     render_size: render (and compare silhouettes) at this square size instead of the
         silhouette's own; intrinsics are rescaled. None keeps the input resolution.
     resample_in_image_step: feed resampled partials in the L_I step too (else originals).
+    weak_steps: "both" (L_PC and L_I steps, the full method) or "pc" (every step an L_PC step:
+        the ablations without the rendering loss; same number of steps, no DCD, no renderer).
+    image_distance: the point term of the L_I step: "dcd" (density-aware Chamfer, the method)
+        or "wcd" (the L_PC step's weighted Chamfer instead: the ablation without DCD).
     init: weight initialisation: "default" (PyTorch's per-layer defaults, torchvision's for
         the ResNet) or "reference" (the authors' training script: every convolution weight
         N(0, 0.02), BatchNorm weight N(1, 0.02) and bias 0; linear and attention layers keep
@@ -211,6 +215,8 @@ class TrainConfig(_DictMixin):
     weak_schedule: str = "alternate"
     render_size: int | None = None
     resample_in_image_step: bool = True
+    weak_steps: str = "both"
+    image_distance: str = "dcd"
     init: str = "default"
     seed: int = 0
     log_every: int = 1
@@ -229,6 +235,10 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"render_error must be 'l1' or 'mse', got {self.render_error!r}")
         if self.weak_batch not in ("half", "doubled"):
             raise ValueError(f"weak_batch must be 'half' or 'doubled', got {self.weak_batch!r}")
+        if self.weak_steps not in ("both", "pc"):
+            raise ValueError(f"weak_steps must be 'both' or 'pc', got {self.weak_steps!r}")
+        if self.image_distance not in ("dcd", "wcd"):
+            raise ValueError(f"image_distance must be 'dcd' or 'wcd', got {self.image_distance!r}")
         if self.weak_schedule not in ("alternate", "passes"):
             raise ValueError(f"weak_schedule must be 'alternate' or 'passes', got {self.weak_schedule!r}")
 

@@ -228,8 +228,11 @@ class Trainer:
         cfg = self.config
         inp, pseudo, image, h = self._weak_inputs(batch, cfg.resample_in_image_step)
         pred = self._predict(inp, image)
-        dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
-                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
+        if cfg.image_distance == "wcd":
+            dcd = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
+        else:
+            dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
+                                        cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
         originals = slice(0, None) if cfg.weak_batch == "doubled" else slice(h, None)
         sil = self._to(batch["silhouette"][originals])
         K, R, t = (self._to(batch[k][originals]) for k in ("K", "R", "t"))
@@ -246,7 +249,7 @@ class Trainer:
         else:
             render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
         loss = dcd + cfg.render_lambda * render
-        return loss, {"dcd": dcd.item(), "render": render.item()}
+        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.item(), "render": render.item()}
 
     # ------------------------------------------------------------------ steps
 
@@ -266,6 +269,8 @@ class Trainer:
         (even / odd) with ``weak_schedule="alternate"``, by the current pass with "passes"."""
         if self.config.mode == "supervised":
             return "supervised"
+        if self.config.weak_steps == "pc":  # the ablation without L_I: same step count, all L_PC
+            return "pc"
         if self.passes_per_epoch == 2:
             return "pc" if self.pass_in_epoch == 0 else "image"
         return "pc" if (self.step if step is None else step) % 2 == 0 else "image"

@@ -301,3 +301,33 @@ def test_curves_put_validation_cd_and_fscore_on_separate_axes(tmp_path):
     # On its own axis the F-score rises across the panel's height (it would be flat beside CD ~ 20).
     rows = np.nonzero(drawn[3])[0]
     assert rows.max() - rows.min() > 200
+
+
+def test_weak_ablation_switches_change_the_losses(monkeypatch):
+    """weak_steps="pc" never takes an image step (no renderer call); image_distance="wcd" takes the
+    image step with the weighted Chamfer instead of DCD."""
+    import xmfnet.train as train_mod
+
+    batch = make_batch(4, seed=2)
+    renders = []
+    real_render = train_mod.render_silhouette
+    monkeypatch.setattr(train_mod, "render_silhouette", lambda *a, **k: renders.append(1) or real_render(*a, **k))
+    calls = {"dcd": 0}
+    real_dcd = train_mod.density_aware_chamfer
+    monkeypatch.setattr(train_mod, "density_aware_chamfer",
+                        lambda *a, **k: calls.__setitem__("dcd", calls["dcd"] + 1) or real_dcd(*a, **k))
+
+    pc_only = Trainer(SMALL_WEAK, weak_config(weak_steps="pc"), resample=simple_resample, mixup=simple_mixup,
+                      progress=False)
+    logs = [pc_only.train_step(batch) for _ in range(4)]
+    assert all(set(r) == {"wcd", "loss"} for r in logs) and not renders and calls["dcd"] == 0
+
+    no_dcd = Trainer(SMALL_WEAK, weak_config(image_distance="wcd"), resample=simple_resample, mixup=simple_mixup,
+                     progress=False)
+    logs = [no_dcd.train_step(batch) for _ in range(4)]
+    assert all("image_wcd" in r and "render" in r for r in logs[1::2]) and len(renders) == 2
+    assert calls["dcd"] == 0
+    with pytest.raises(ValueError, match="weak_steps"):
+        TrainConfig(weak_steps="image")
+    with pytest.raises(ValueError, match="image_distance"):
+        TrainConfig(image_distance="emd")
