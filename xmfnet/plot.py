@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-_COLOURS = [(200, 90, 30), (40, 140, 40), (30, 30, 200), (160, 60, 160), (20, 150, 190), (90, 90, 90)]  # BGR
+_COLOURS = [(200, 90, 30), (40, 140, 40), (30, 30, 200), (160, 60, 160), (20, 150, 190), (90, 90, 90),
+            (0, 200, 255), (120, 40, 0), (180, 180, 0)]  # BGR
 _SKIP = {"kind", "epoch", "step", "phase", "lr", "samples_per_s", "epoch_time_s", "val_pairs"}
 
 
@@ -70,6 +71,13 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, xlabel:
             cv2.circle(img, tuple(int(v) for v in to_px(x[keep].astype(float), y[keep].astype(float))[0]), 3, colour, -1)
         cv2.putText(img, name, (w - right - 150, top + 18 + 16 * i), font, 0.45, colour, 1, cv2.LINE_AA)
     return img
+
+
+def line_chart(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, xlabel: str,
+               size: tuple[int, int] = (480, 640)) -> np.ndarray:
+    """A line chart with a legend: series maps a name to (x (n,), y (n,)). Returns (H, W, 3)
+    uint8 BGR (``cv2.imwrite`` it)."""
+    return _panel(series, title, xlabel, size)
 
 
 def plot_training_curves(metrics_path: str | os.PathLike, png_path: str | os.PathLike) -> Path:
