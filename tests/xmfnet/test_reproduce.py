@@ -1,0 +1,104 @@
+"""tools/reproduce.py --quick: data, every ablation at two seeds, tables, figures, resuming."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+TOOL = Path(__file__).resolve().parents[2] / "tools" / "reproduce.py"
+
+
+def load_tool():
+    spec = importlib.util.spec_from_file_location("reproduce_tool", TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    tool = load_tool()
+    out = tmp_path_factory.mktemp("study")
+    assert tool.main(["--out", str(out), "--quick", "--threads", "1"]) == 0
+    return tool, out
+
+
+def test_quick_study_has_every_row_and_column(study):
+    tool, out = study
+    md = (out / "RESULTS.md").read_text()
+    data = json.loads((out / "results.json").read_text())
+    names = [a.name for a in tool.ABLATIONS]
+    assert data["runs_done"] == data["runs_planned"] == len(names) * 2
+    assert sorted(data["rows"]) == sorted(names)
+    assert sorted(data["categories"].values()) == ["airplane", "chair"]
+    for name, row in data["rows"].items():
+        cd, sd, n = row["cd"]
+        assert n == 2 and cd > 0 and sd >= 0, name
+        assert 0 <= row["fscore"][0] <= 1
+        assert row["best_view_cd"][0] <= cd <= row["worst_view_cd"][0]
+        assert sorted(row["per_view_cd"], key=int) == ["0", "1", "2", "3"]
+        assert set(row["per_category"]) == set(data["categories"])
+    assert data["baseline"]["cd"] > 0 and 0 < data["baseline"]["fscore"] < 1
+    assert len(data["directions"]) == len(tool.DIRECTIONS)
+    # every method row of the three tables, plus the partial-only row in each
+    for a in tool.ABLATIONS:
+        assert md.count(f"| {a.label} |") == 3, a.label
+    assert md.count("| partial only") == 3
+    assert "| method | airplane | chair |" in md
+    assert "Not finished" not in md
+    # runs differ: seeds and ablations are really different trainings
+    cds = {(r, s): json.loads((out / "runs" / r / f"seed{s}" / "result.json").read_text())["summary"]["mean"]["cd"]
+           for r in names for s in (0, 1)}
+    assert len(set(cds.values())) == len(cds)
+    for png in ("completions.png", "curves.png", "per_view.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.std() > 0, png
+    # completions: image, partial, one column per ablation, ground truth; a row per category
+    img = cv2.imread(str(out / "completions.png"))
+    assert img.shape[1] == 160 * (len(names) + 3) and img.shape[0] == 160 * 2
+
+
+def test_rerun_skips_finished_runs_and_resumes_an_unfinished_one(study, monkeypatch):
+    tool, out = study
+    before = (out / "RESULTS.md").read_text()
+    built = []
+    real = tool.Trainer
+
+    def counting(*args, **kwargs):
+        built.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tool, "Trainer", counting)
+    assert tool.main(["--out", str(out), "--quick", "--threads", "1"]) == 0
+    assert built == []  # nothing trained again
+    after = (out / "RESULTS.md").read_text()
+    assert after.split("Wall time")[0] == before.split("Wall time")[0]
+    assert after.split("\n", 2)[2] == before.split("\n", 2)[2]
+
+    # an interrupted run (checkpoint, no result.json) is continued, not restarted
+    run = out / "runs" / "sup-unimodal" / "seed1"
+    old = json.loads((run / "result.json").read_text())
+    log = (run / "train" / "metrics.jsonl").read_text()
+    (run / "result.json").unlink()
+    assert tool.main(["--out", str(out), "--quick", "--threads", "1", "--only", "sup-unimodal"]) == 0
+    new = json.loads((run / "result.json").read_text())
+    assert built == [1] and new["steps"] == old["steps"]
+    assert (run / "train" / "metrics.jsonl").read_text() == log  # no step taken again
+    assert new["summary"]["mean"]["cd"] == pytest.approx(old["summary"]["mean"]["cd"], rel=1e-5)
+
+
+def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
+    tool = load_tool()
+    with pytest.raises(SystemExit):
+        tool.main(["--out", str(tmp_path), "--shards", str(tmp_path / "nowhere")])
+    assert "train.json not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tool.main(["--out", str(tmp_path), "--quick", "--only", "sup-bogus"])
+    assert "unknown ablation" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tool.main(["--out", str(tmp_path), "--scale", "paper"])
+    assert "needs --shards" in capsys.readouterr().err
