@@ -104,7 +104,8 @@ class Scale:
     preset: the supervised network (``xmfnet.config.PRESETS``); the weak runs use its weak
         preset. supervised_overrides / weak_overrides: ``XMFnetConfig`` fields changed on them.
     epochs: None keeps each recipe's own count, else every run trains this many epochs (the
-        recipe's lr milestones move proportionally); lr: None keeps the recipe's.
+        recipe's lr milestones move proportionally); lr_factor: every recipe's learning rate
+        times this (short runs want a larger step; the recipes keep their ratio).
     batch_size: per step (None: the recipe's). seeds: one run per seed and ablation.
     per_category: one model per category (the paper) instead of one for all categories.
     max_steps: stop every run after this many steps (0: no limit; the quick mode).
@@ -117,7 +118,7 @@ class Scale:
     supervised_overrides: tuple[tuple[str, Any], ...] = ()
     weak_overrides: tuple[tuple[str, Any], ...] = ()
     epochs: int | None = None
-    lr: float | None = None
+    lr_factor: float = 1.0
     batch_size: int | None = None
     seeds: tuple[int, ...] = (0, 1, 2)
     per_category: bool = False
@@ -139,20 +140,15 @@ class Scale:
         milestones = tuple(sorted({max(1, round(m * epochs / base.epochs)) for m in base.milestones
                                    if round(m * epochs / base.epochs) < epochs}))
         return recipe.train_config(
-            ablation.mode, epochs=epochs, milestones=milestones, lr=self.lr, batch_size=self.batch_size,
+            ablation.mode, epochs=epochs, milestones=milestones, lr=base.lr * self.lr_factor, batch_size=self.batch_size,
             seed=seed, weak_steps=None if ablation.image_step else "pc",
             image_distance=None if ablation.dcd else "wcd", save_every=10_000)
 
 
-# 512 input points, 2048 output points (the protocol's count): the supervised network copies
-# all 512 input points into its output, the weak one makes all 2048 with its decoder.
-CPU_SUPERVISED = (("num_points", 512), ("keep_points", 512), ("decoder_points", 384))
-CPU_WEAK = (("num_points", 512), ("decoder_points", 512))
-
 SCALES: dict[str, Scale] = {
-    "cpu": Scale(objects=16, views=24, categories=CATEGORIES, preset="small",
-                 supervised_overrides=CPU_SUPERVISED, weak_overrides=CPU_WEAK,
-                 epochs=2, lr=2e-3, batch_size=16),
+    # small-2048: 512 input points, the protocol's 2048 output points.
+    "cpu": Scale(objects=16, views=24, categories=CATEGORIES, preset="small-2048",
+                 epochs=2, batch_size=16),
     # The paper: its networks, schedules and batch sizes, one model per category.
     "paper": Scale(objects=0, views=24, categories=CATEGORIES, preset="paper", per_category=True),
     # A smoke test of every path (tests/xmfnet/test_reproduce.py): tiny data, a few steps.

@@ -263,7 +263,7 @@ def reference_configs(variant: str, unimodal: bool = False) -> list[XMFnetConfig
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     suffix = "-weak" if variant == "weakly" else ""
-    return [get_config(f"{size}{suffix}", unimodal=unimodal) for size in ("paper", "small")]
+    return [get_config(f"{size}{suffix}", unimodal=unimodal) for size in ("paper", "small", "small-2048")]
 
 
 def reference_config(variant: str, unimodal: bool = False) -> XMFnetConfig:

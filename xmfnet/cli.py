@@ -94,10 +94,12 @@ def main():
               help="Run folder: checkpoints/, metrics.jsonl, curves.png.")
 @click.option("--mode", default="supervised", show_default=True,
               type=click.Choice(["supervised", "weakly"]))
-@click.option("--preset", type=click.Choice(["paper", "small", "paper-weak", "small-weak"]),
-              help="The network: paper (the authors' supervised network) or small (the same "
-                   "structure scaled down for CPUs); with --mode weakly these mean their weakly "
-                   "supervised networks, paper-weak / small-weak. Default: paper.")
+@click.option("--preset", type=click.Choice(["paper", "small", "small-2048", "paper-weak", "small-weak",
+                                            "small-2048-weak"]),
+              help="The network: paper (the authors' supervised network), small (the same "
+                   "structure scaled down for CPUs: 512 points in and out) or small-2048 (small "
+                   "with the protocol's 2048 output points); with --mode weakly these mean their "
+                   "weakly supervised networks (-weak). Default: paper.")
 @click.option("--unimodal", is_flag=True, help="The ablation without the image branch.")
 @click.option("--init-from", type=click.Path(exists=True, dir_okay=False),
               help="Start from these weights: a checkpoint of ours or the authors' (detected); "

@@ -333,12 +333,19 @@ _SMALL = XMFnetConfig(
     decoder_attention=(32, 64),
 )
 
+# The small network at the protocol's output size, for the CPU demo and study: the 512
+# input points are all copied into the output and the 4 decoder branches add 384 points each
+# (2048 in all); the weak variant makes all 2048 with its decoder.
+_SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384)
+
 PRESETS: dict[str, XMFnetConfig] = {
     # The authors' networks, parameter for parameter (10,039,130 and 10,962,266).
     "paper": _PAPER,
     "paper-weak": _weak(_PAPER, 2048),
     "small": _SMALL,
     "small-weak": _weak(_SMALL, 512),
+    "small-2048": _SMALL_2048,
+    "small-2048-weak": _weak(_SMALL_2048, 2048),
 }
 
 
