@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# The main job on the bundled procedural shapes, about three minutes on 2 CPU cores:
-# generate a dataset -> shard it -> train XMFnet (small preset) -> evaluate -> pictures.
+# The main job on the bundled procedural shapes, under ten minutes on 2 CPU cores:
+# generate a dataset -> shard it -> train XMFnet (small-2048: 512 points in, the protocol's
+# 2048 out) -> evaluate -> pictures. Sizes, epochs and schedule: docs/RESULTS.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-demo}
-EPOCHS=${EPOCHS:-6}
+EPOCHS=${EPOCHS:-10}
+MILESTONES=${MILESTONES:-8}
 export PATH="$PWD/.venv/bin:$PATH"
 vipc generate --procedural all:8 --out "$OUT/data" --workers 2 --preview 8
 vipc shard --src "$OUT/data" --out "$OUT/shards" --workers 2
 vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.png"
-xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small \
-  --epochs "$EPOCHS" --batch-size 16 --milestones 4 --workers 2
+xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small-2048 \
+  --epochs "$EPOCHS" --batch-size 16 --milestones "$MILESTONES" --workers 2
 xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
 python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" \
   --out "$OUT/completions.png"
