@@ -8,14 +8,22 @@ OUT=${OUT:-demo}
 EPOCHS=${EPOCHS:-10}
 MILESTONES=${MILESTONES:-8}
 export PATH="$PWD/.venv/bin:$PATH"
-vipc generate --procedural all:8 --out "$OUT/data" --workers 2 --preview 8
-vipc shard --src "$OUT/data" --out "$OUT/shards" --workers 2
-vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.png"
-xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small-2048 \
+TIMES=()
+step() {  # run a stage and keep its wall time for the summary
+  local name=$1 t0=$SECONDS
+  shift
+  "$@"
+  TIMES+=("$name $((SECONDS - t0)) s")
+}
+step generate vipc generate --procedural all:8 --out "$OUT/data" --workers 2 --preview 8
+step shard vipc shard --src "$OUT/data" --out "$OUT/shards" --workers 2
+step inspect vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.png"
+step train xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small-2048 \
   --epochs "$EPOCHS" --batch-size 16 --milestones "$MILESTONES" --workers 2
-xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
-python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" \
+step eval xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
+step figures python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" \
   --out "$OUT/completions.png"
+echo "wall time: $(IFS=,; echo "${TIMES[*]}" | sed 's/,/, /g'); total $SECONDS s"
 cat <<MSG
 
 Done. Look at:
