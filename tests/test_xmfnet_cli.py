@@ -451,3 +451,17 @@ def test_one_category_vocabulary_from_generate_to_eval(tmp_path):
                  "--categories", "lamp"]):
         result = CliRunner().invoke(xmf, cmd)
         assert result.exit_code == 2 and "no objects of" in result.output and "my_chairs" in result.output
+
+
+def test_small_2048_presets_train_with_the_protocols_output_size(shards, tmp_path):
+    from xmfnet.config import get_config
+    from xmfnet.inference import load_model
+
+    for mode, preset in (("supervised", "small-2048"), ("weakly", "small-2048-weak")):
+        run = tmp_path / mode
+        _train(shards, run, "--preset", "small-2048", "--mode", mode, "--max-steps", "1")
+        saved = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model_config"]
+        assert saved == get_config(preset).to_dict()
+        model = load_model(run / "checkpoints" / "last.pt")
+        out = model(torch.rand(2, 512, 3), torch.rand(2, 3, 64, 64))
+        assert out.shape == (2, 2048, 3)
