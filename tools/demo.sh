@@ -8,6 +8,9 @@ OUT=${OUT:-demo}
 EPOCHS=${EPOCHS:-10}
 MILESTONES=${MILESTONES:-8}
 export PATH="$PWD/.venv/bin:$PATH"
+# Idle OpenMP threads sleep instead of spinning: next to other busy processes a spinning
+# 2-thread torch ran 6 s per training step here instead of 0.8 s (docs/RESULTS.md).
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 TIMES=()
 step() {  # run a stage and keep its wall time for the summary
   local name=$1 t0=$SECONDS
