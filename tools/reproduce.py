@@ -549,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
             m = res["summary"]["mean"]
             tqdm.write(f"{run.key}: CD {m['cd']:.3f} F {m['fscore']:.3f} ({res['train_s']:.0f} s training)")
             report(args.out, shards, runs, None, figures=False)  # a stopped study still has its tables
-    data = report(args.out, shards, runs, time.perf_counter() - t0)
+    data = report(args.out, shards, runs, None if args.report_only else time.perf_counter() - t0)
     print((args.out / "RESULTS.md").read_text())
     return 0 if data["runs_done"] else 1
 
