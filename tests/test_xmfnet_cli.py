@@ -488,3 +488,17 @@ def test_realism_in_training_and_evaluation(shards, tmp_path, monkeypatch):
     result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
                                       str(shards / "shards"), "--realism", "fog"])
     assert result.exit_code == 2 and "unknown realism" in result.output
+
+
+def test_small_2048_presets_train_with_the_protocols_output_size(shards, tmp_path):
+    from xmfnet.config import get_config
+    from xmfnet.inference import load_model
+
+    for mode, preset in (("supervised", "small-2048"), ("weakly", "small-2048-weak")):
+        run = tmp_path / mode
+        _train(shards, run, "--preset", "small-2048", "--mode", mode, "--max-steps", "1")
+        saved = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model_config"]
+        assert saved == get_config(preset).to_dict()
+        model = load_model(run / "checkpoints" / "last.pt")
+        out = model(torch.rand(2, 512, 3), torch.rand(2, 3, 64, 64))
+        assert out.shape == (2, 2048, 3)
