@@ -22,8 +22,9 @@ from xmfnet.metrics import completion_metrics
 CELL = 192
 
 
-def _one_per_category(stream, count: int) -> dict:
-    """A batch of up to ``count`` pairs, the first pair of each category in turn."""
+def first_per_category(stream, count: int) -> list[dict]:
+    """Up to ``count`` pairs (each a dict of one pair's entries), the first pair of each
+    category in turn."""
     picked, seen = [], set()
     for batch in stream:
         for i, cat in enumerate(batch["category"]):
@@ -32,7 +33,10 @@ def _one_per_category(stream, count: int) -> dict:
                 picked.append({k: v[i] for k, v in batch.items()})
         if len(picked) >= count:
             break
-    picked = picked[:count]
+    return picked[:count]
+
+
+def _stacked(picked: list[dict]) -> dict:
     return {k: (torch.stack([p[k] for p in picked]) if torch.is_tensor(picked[0][k])
                 else [p[k] for p in picked]) for k in picked[0]}
 
@@ -52,7 +56,7 @@ def main():
     stream = ShardStream(f"{args.shards}/{args.split}.json",
                          StreamConfig(batch_size=args.count, mode="once", shuffle=False,
                                       pairs=pairs))
-    batch = _one_per_category(stream, args.count)
+    batch = _stacked(first_per_category(stream, args.count))
     with torch.no_grad():
         image = None if cfg.unimodal else batch["image"]
         pred = model(batch["partial"], image)

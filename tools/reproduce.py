@@ -44,6 +44,9 @@ from xmfnet.inference import load_model
 from xmfnet.plot import line_chart
 from xmfnet.train import Trainer
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other tools, also when imported
+from demo_figures import first_per_category  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 CATEGORIES = ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table", "watercraft")
 
@@ -440,14 +443,7 @@ def figure_completions(out: Path, shards: Path, results: list[dict[str, Any]], p
     cfg = XMFnetConfig.from_dict(first["network"])
     stream = ShardStream(str(shards / "test.json"), StreamConfig(batch_size=count, mode="once", shuffle=False,
                                                                  pairs=PairConfig(points=cfg.num_points, image_size=224)))
-    picked, seen = [], set()
-    for batch in stream:
-        for i, cat in enumerate(batch["category"]):
-            if cat not in seen:
-                seen.add(cat)
-                picked.append({k: v[i] for k, v in batch.items()})
-        if len(picked) >= count:
-            break
+    picked = first_per_category(stream, count)
     preds = {}
     for name, r in runs.items():
         folder = out / "runs" / r["run"] / "train" / "checkpoints" / "last.pt"
