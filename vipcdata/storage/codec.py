@@ -148,8 +148,7 @@ def png_rows(data) -> np.ndarray | None:
         pos += 12 + n
     stride = (width * depth + 7) // 8 + 1  # a filter-type byte, then the row
     inflate = zlib.decompressobj()
-    raw = b"".join(inflate.decompress(chunk) for chunk in idat) if len(idat) > 1 else \
-        inflate.decompress(idat[0]) if idat else b""
+    raw = b"".join([inflate.decompress(chunk) for chunk in idat])  # one chunk: no copy
     if not inflate.eof or len(raw) != height * stride:
         raise ValueError("PNG image data is truncated or has the wrong size")
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)

@@ -48,7 +48,7 @@ class Backgrounds:
     def __post_init__(self):
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
-        self._pool = None
+        self._pool, self._patterns = None, None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -82,7 +82,7 @@ class Backgrounds:
         """(count, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
         noise plus a grating of random angle and frequency (~0.1 ms per sample to colour and
         blend, against ~4 ms to synthesise one)."""
-        if getattr(self, "_patterns", None) is None or self._patterns.shape[-1] != size:
+        if self._patterns is None or self._patterns.shape[-1] != size:
             g = torch.Generator().manual_seed(1234)
             coarse = torch.rand(count, 1, 6, 6, generator=g)
             noise = F.interpolate(coarse, size=(size, size), mode="bicubic",
