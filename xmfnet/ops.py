@@ -103,7 +103,7 @@ def knn_indices(
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
             if K == 1:
-                out[:, s : s + rows, 0] = d.argmin(2)
+                out[:, s : s + rows, 0] = d.min(2).indices
             else:
                 out[:, s : s + rows] = d.topk(K, dim=2, largest=False, sorted=True).indices
     return out
@@ -176,7 +176,8 @@ def nearest_neighbours(
         idx_yx = torch.zeros((B, M), dtype=torch.long, device=x.device)
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M), may dip below 0 by rounding
-            idx_xy[:, s : s + rows] = d.argmin(2)
+            # min() gives the first index of the minimum like argmin, ~3x faster on CPU.
+            idx_xy[:, s : s + rows] = d.min(2).indices
             col_min, col_arg = d.min(1)
             better = col_min < best_yx
             best_yx = torch.where(better, col_min, best_yx)

@@ -142,3 +142,21 @@ def test_gather_points_shapes_and_values():
         for i in range(2):
             for j in range(2):
                 assert torch.equal(out[b, i, j], pts[b, idx[b, i, j]])
+
+
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_nearest_ties_resolve_to_the_lowest_index(chunk):
+    # y holds every point twice (second copy 5 rows later): the first copy must win, in both
+    # directions and for K=1 knn, as argmin on the full matrix would pick.
+    g = torch.Generator().manual_seed(3)
+    base = torch.rand(2, 5, 3, generator=g)
+    y = torch.cat([base, base], dim=1)
+    x = base + 1e-3 * torch.rand(2, 5, 3, generator=g)
+    nn = ops.nearest_neighbours(x, y, chunk_elements=chunk)
+    full = torch.cdist(x, y) ** 2
+    assert torch.equal(nn.idx_xy, full.argmin(2))
+    assert torch.equal(nn.idx_xy, torch.arange(5).expand(2, 5))
+    assert torch.equal(ops.knn_indices(x, y, 1, chunk_elements=chunk)[..., 0], full.argmin(2))
+    back = ops.nearest_neighbours(y, y, chunk_elements=chunk)
+    assert torch.equal(back.idx_xy, torch.arange(5).repeat(2).expand(2, 10))
+    assert torch.equal(back.idx_yx, torch.arange(5).repeat(2).expand(2, 10))
