@@ -28,12 +28,16 @@ make the effects visible, not measurements):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from .images import decode_depth
 
 
 @dataclass(frozen=True)
@@ -103,53 +107,140 @@ class SensorModel:
         return cls(**d)
 
     def apply(self, depth: np.ndarray, K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """What the sensor measures of a view.
+        """What the sensor measures of every pixel of a view (the closed forms' reference;
+        :func:`sensor_partial` measures only as many pixels as a partial needs).
 
         Args:
             depth: (H, W) float exact camera z in object units, 0 where no surface.
             K: (3, 3) intrinsics of the view (no skew).
             rng: the view's generator.
         Returns:
-            (M, 3) float64 camera-frame points (OpenCV axes), object units; M <= pixels hit.
+            (M, 3) float64 camera-frame points (OpenCV axes), object units, in pixel order;
+            M <= pixels hit.
         """
-        rows, cols = np.nonzero(depth > 0)
-        here = depth[rows, cols].astype(np.float64)
-        # The 4-neighbours' depths (up, down, left, right), 0 where missing or off the image.
         padded = np.pad(np.where(depth > 0, depth, 0.0), 1)
+        rows, cols = np.nonzero(depth > 0)
         near = np.stack([padded[rows, cols + 1], padded[rows + 2, cols + 1],
                          padded[rows + 1, cols], padded[rows + 1, cols + 2]])
+        return self.measure(depth[rows, cols], near, rows, cols, K, rng)
+
+    def measure(self, here: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The measurements of some pixels of a view, each independent of the others given the
+        depth map, so any subset of pixels can be measured alone.
+
+        Args:
+            here: (M,) float exact camera z of the pixels (object units, > 0).
+            near: (4, M) float their 4-neighbours' z (up, down, left, right), 0 where there is
+                no surface or no pixel.
+            rows, cols: (M,) int the pixels' image coordinates.
+            K: (3, 3) intrinsics. rng: the generator every random number comes from.
+        Returns:
+            (M', 3) float64 camera-frame points of the pixels kept, in the order given.
+        """
+        here, near = here.astype(np.float64), near.astype(np.float64)
         silhouette = (near <= 0).any(axis=0)
-        jump = self.edge_jump_m / self.metres_per_unit
-        edge = silhouette | ((near > 0) & (np.abs(near - here) > jump)).any(axis=0)
-        z = here * self.metres_per_unit  # metres from here
-        keep = np.ones(len(z), bool)
+        keep = np.ones(len(here), bool)
         if self.grazing_deg[0] < 90:
             angle = np.where(silhouette, 90.0, incidence_deg(here, near, rows, cols, K))
             lo, hi = self.grazing_deg
-            p = np.clip((angle - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
-            keep &= rng.random(len(z)) >= p
+            keep &= rng.random(len(here)) * max(hi - lo, 1e-9) >= angle - lo  # p = ramp(angle)
         if self.edge_dropout > 0:
-            keep &= ~(edge & (rng.random(len(z)) < self.edge_dropout))
+            jump = self.edge_jump_m / self.metres_per_unit
+            edge = silhouette | (np.abs(near - here) > jump).any(axis=0)
+            keep &= ~(edge & (rng.random(len(here)) < self.edge_dropout))
+        # Dropout decided: the rest of the model only for the pixels kept.
+        z, silhouette = here[keep] * self.metres_per_unit, silhouette[keep]  # metres from here
+        u, v = cols[keep].astype(np.float64), rows[keep].astype(np.float64)
+        n = len(z)
         if self.flying_fraction > 0:
-            fly = silhouette & keep & (rng.random(len(z)) < self.flying_fraction)
-            z = z + fly * rng.uniform(0.0, self.flying_extent_m, len(z))
+            fly = silhouette & (rng.random(n) < self.flying_fraction)
+            z = z + fly * rng.uniform(0.0, self.flying_extent_m, n)
         sigma = self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + \
             z * z * self.stereo_subpixel_px / (self.stereo_focal_px * self.stereo_baseline_m)
         if np.any(sigma > 0):
-            z = z + rng.normal(0.0, 1.0, len(z)) * sigma
+            z = z + rng.standard_normal(n) * sigma
         if self.disparity_step_px > 0:
             fb = self.stereo_focal_px * self.stereo_baseline_m
             step = self.disparity_step_px
             z = fb / np.maximum(np.round(fb / np.maximum(z, 1e-9) / step), 1.0) / step
-        u, v = cols.astype(np.float64), rows.astype(np.float64)
         if self.lateral_sigma_px > 0:
-            u = u + rng.normal(0.0, self.lateral_sigma_px, len(u))
-            v = v + rng.normal(0.0, self.lateral_sigma_px, len(v))
-        keep &= z > 0
-        z = z[keep] / self.metres_per_unit
-        x = (u[keep] - K[0, 2]) / K[0, 0] * z
-        y = (v[keep] - K[1, 2]) / K[1, 1] * z
+            jitter = rng.standard_normal((2, n)) * self.lateral_sigma_px
+            u, v = u + jitter[0], v + jitter[1]
+        ok = z > 0
+        z = z[ok] / self.metres_per_unit
+        x = (u[ok] - K[0, 2]) / K[0, 0] * z
+        y = (v[ok] - K[1, 2]) / K[1, 1] * z
         return np.stack([x, y, z], axis=1)
+
+
+# Pixels measured first: this many times the points asked for (the presets keep 70-95% of a
+# view's pixels, thin parts being mostly edges); then more at the yield seen, if short.
+DRAW_MARGIN = 1.35
+
+
+def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float,
+                   K: np.ndarray, R: np.ndarray, t: np.ndarray, count: int,
+                   rng: np.random.Generator, at: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, int]:
+    """The partial of exactly ``count`` points that ``model`` measures of one view's stored
+    depth map, every random number (noise, dropout, which pixels, repeats) from ``rng``.
+
+    Statistically the same as measuring every pixel and keeping a random ``count``-subset of
+    the measurements (all of them plus random repeats when fewer), for O(count) work: pixels
+    are measured in a random order (only as many as it takes, each with its 4-neighbours) and
+    the first ``count`` kept are the partial; as each pixel's fate is independent of the order,
+    they are a uniform subset of what the whole map would give. The order is drawn over the
+    covered pixels in pixel order, so the whole map or any crop of it holding its surface
+    (``at`` saying where) gives the same partial.
+
+    Args:
+        code: (h, w) uint16 depth codes (:func:`vipcdata.images.encode_depth`; 0 = background)
+            of the view or of a box of it holding every covered pixel.
+        near, far: the view's ``depth_near`` / ``depth_far``.
+        K, R, t: (3, 3), (3, 3), (3,) the view's world -> camera transform, K at the map's size.
+        count: points in the partial.
+        at: (y0, x0) where ``code`` sits in the view's image.
+    Returns:
+        (count, 3) float64 world points in random order, and how many distinct measurements
+        they hold (``count`` unless the map ran out).
+    Raises:
+        ValueError: the map is empty or the sensor measured none of its pixels.
+    """
+    h, w = code.shape
+    covered = np.flatnonzero(code.ravel() > 0)  # pixel order, whatever box holds them
+    if len(covered) == 0:
+        raise ValueError("the depth map is empty")
+    order = covered[rng.permutation(len(covered))]
+    padded = np.zeros((h + 2, w + 2), code.dtype)  # the neighbours beyond it are background
+    padded[1:-1, 1:-1] = code
+    padded, stride = padded.ravel(), w + 2
+    parts, have, drawn = [], 0, 0
+    k = int(count * DRAW_MARGIN) + 16
+    while have < count and drawn < len(order):
+        idx = order[drawn:drawn + k]
+        drawn += len(idx)
+        r, c = np.divmod(idx, w)
+        p = (r + 1) * stride + c + 1
+        z = decode_depth(padded[np.stack([p, p - stride, p + stride, p - 1, p + 1])], near, far)
+        parts.append(model.measure(z[0], z[1:], r + at[0], c + at[1], K, rng))
+        have += len(parts[-1])
+        k = int((count - have) * DRAW_MARGIN * drawn / max(have, 1)) + 16  # at the yield seen
+    if have == 0:
+        raise ValueError("the sensor measured nothing in this view")
+    cam = np.concatenate(parts)[:count]
+    distinct = len(cam)
+    if distinct < count:
+        cam = np.concatenate([cam, cam[rng.integers(0, distinct, count - distinct)]])
+    world = cv2.transform(cam.reshape(-1, 1, 3), np.concatenate([R.T, -R.T @ t[:, None]], 1))
+    return world.reshape(-1, 3), distinct  # R^T (x - t) by cv2: SIMD, numpy's matmul is not
+
+
+def sensor_rng(seed: int, synset: str, model: str, view: int) -> np.random.Generator:
+    """The sensor stream of one (object, view) of a tree generated with ``seed``: what
+    ``vipc generate --sensor`` draws from, so a loader applying the sensor to the tree's depth
+    maps with it gets the generated partial."""
+    digest = hashlib.sha256(f"{seed}/{synset}/{model}/sensor/{view}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:16], "little"))
 
 
 def incidence_deg(z: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
@@ -157,15 +248,18 @@ def incidence_deg(z: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.nd
     """Angle (degrees) between the surface normal and the viewing ray at pixels (rows, cols)
     of depth ``z`` (M,), the normal from central differences of the back-projected 4-neighbours
     ``near`` (4, M) (up, down, left, right; all present)."""
-    def point(zz, r, c):
-        return np.stack([(c - K[0, 2]) / K[0, 0] * zz, (r - K[1, 2]) / K[1, 1] * zz, zz], -1)
-
-    du = point(near[3], rows, cols + 1) - point(near[2], rows, cols - 1)
-    dv = point(near[1], rows + 1, cols) - point(near[0], rows - 1, cols)
-    n = np.cross(du, dv)
-    ray = point(z, rows, cols)
-    cos = np.abs((n * ray).sum(1)) / np.maximum(
-        np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1), 1e-30)
+    # The cross product of the central differences in closed form (~10x faster than points
+    # stacked into (M, 3) and np.cross / norm): with p, q the horizontal and vertical depth
+    # differences and sx, sy the neighbours' depth sums over the focal lengths, the normal is
+    # (-p sy, -q sx, a p sy + b q sx + sx sy) for the ray (a, b, 1), and its dot product with
+    # the ray is sx sy.
+    a, b = (cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]
+    up, down, left, right = near
+    p, q = right - left, down - up
+    sx, sy = (right + left) / K[0, 0], (down + up) / K[1, 1]
+    nz = a * p * sy + b * q * sx + sx * sy
+    norms = np.sqrt(((p * sy) ** 2 + (q * sx) ** 2 + nz * nz) * (a * a + b * b + 1.0))
+    cos = np.abs(sx * sy) / np.maximum(norms, 1e-30)
     return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
 
 

@@ -9,7 +9,8 @@ import pytest
 from vipcdata import layout
 from vipcdata.cameras import backproject
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
-from vipcdata.sensors import PRESETS, SensorModel, incidence_deg, sensor_model
+from vipcdata.images import decode_depth, encode_depth
+from vipcdata.sensors import PRESETS, SensorModel, incidence_deg, sensor_model, sensor_partial
 
 K = np.array([[200.0, 0.0, 99.5], [0.0, 200.0, 99.5], [0.0, 0.0, 1.0]])
 SIZE = 200
@@ -156,3 +157,128 @@ def test_generation_with_a_sensor_is_seeded_and_leaves_the_rest_alone(tmp_path):
     cfg = json.loads((tmp_path / "a" / "generate.json").read_text())["config"]
     assert cfg["sensor"]["name"] == "kinect-like"
     assert "sensor" not in json.loads((tmp_path / "clean" / "generate.json").read_text())["config"]
+
+
+def reference_partial(model: SensorModel, depth: np.ndarray, count: int, rng) -> np.ndarray:
+    """Brute force: every pixel measured on whole images, stage by stage as the model defines
+    them, then a random ``count``-subset of the measurements (or all plus repeats). (M, 3)
+    camera points; lateral jitter and quantisation are not modelled (the tests turn them off)."""
+    hit = depth > 0
+    pad = np.pad(depth, 1)
+    near = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+    silhouette = hit & (near <= 0).any(axis=0)
+    jump = (near > 0) & (np.abs(near - depth) > model.edge_jump_m / model.metres_per_unit)
+    edge = silhouette | (hit & jump.any(axis=0))
+    rows, cols = np.nonzero(hit)
+    angle = np.full(depth.shape, 90.0)
+    inner = hit & ~silhouette
+    angle[inner] = incidence_deg(depth[inner], near[:, inner], *np.nonzero(inner), K)
+    lo, hi = model.grazing_deg
+    keep = rng.random(depth.shape) >= (np.clip((angle - lo) / (hi - lo), 0, 1) if lo < 90 else 0)
+    keep &= ~(edge & (rng.random(depth.shape) < model.edge_dropout))
+    z = depth * model.metres_per_unit
+    z = z + (silhouette & (rng.random(depth.shape) < model.flying_fraction)) * rng.uniform(
+        0, model.flying_extent_m, depth.shape)
+    sigma = model.axial_a_m + model.axial_b_per_m * (z - model.axial_z0_m) ** 2
+    z = (z + rng.normal(0, 1, depth.shape) * sigma) / model.metres_per_unit
+    keep &= hit
+    pts = backproject(np.where(keep, z, 0.0), K)
+    if len(pts) >= count:
+        return pts[rng.choice(len(pts), count, replace=False)]
+    return np.concatenate([pts, pts[rng.integers(0, len(pts), count - len(pts))]])
+
+
+def _classes(pts: np.ndarray, depth: np.ndarray, labels: np.ndarray):
+    """Each point's pixel class (``labels`` of the pixel it was measured at) and its depth
+    error (object units); the ray through the pixel is kept by every error modelled here."""
+    cols = np.round(pts[:, 0] / pts[:, 2] * K[0, 0] + K[0, 2]).astype(int)
+    rows = np.round(pts[:, 1] / pts[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+    return labels[rows, cols], pts[:, 2] - depth[rows, cols]
+
+
+def test_measuring_only_the_needed_pixels_has_the_statistics_of_measuring_all():
+    """sensor_partial measures ~count pixels in a random order; its partials must be
+    distributed like the brute-force reference's: the same shares of silhouette-edge, step-edge,
+    grazing and interior points, the same axial noise and flying pixels, and, when the view
+    has fewer measurements than points, the same number of distinct ones. (Grazing dropout
+    takes every silhouette pixel, which has no normal: edges and grazing are tested apart.)"""
+    noise = dict(axial_a_m=0.002, axial_b_per_m=0.004, axial_z0_m=0.4)
+    edges = SensorModel(**noise, edge_jump_m=0.05, edge_dropout=0.6, flying_fraction=0.4,
+                        flying_extent_m=0.05)
+    grazing = SensorModel(**noise, grazing_deg=(60.0, 80.0))
+    depth = np.zeros((SIZE, SIZE))
+    depth[30:170, 30:100] = plane_depth(2.0)[30:170, 30:100]
+    depth[30:170, 100:170] = plane_depth(2.6, -75.0)[30:170, 100:170]  # steep: grazing dropout
+    pad = np.pad(depth, 1)
+    near = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+    labels = np.zeros(depth.shape, int)  # 0 flat interior, 1 steep interior, 2 step, 3 outline
+    labels[:, 100:] = 1
+    labels[(np.abs(near - depth) > 0.1).any(axis=0)] = 2
+    labels[(depth > 0) & (near <= 0).any(axis=0)] = 3
+    near_, far_ = 1.0, 4.0
+    code = encode_depth(depth, near_, far_)
+    stored = decode_depth(code, near_, far_).astype(np.float64)
+    R, t = np.eye(3), np.zeros(3)
+    for model in (edges, grazing):
+        stats = {"subset-first": [], "all pixels": []}
+        for seed in range(10):
+            for name in stats:
+                rng = np.random.default_rng(seed)
+                if name == "subset-first":
+                    pts, distinct = sensor_partial(model, code, near_, far_, K, R, t, 3000, rng)
+                    assert distinct == 3000 and pts.shape == (3000, 3)
+                else:
+                    pts = reference_partial(model, stored, 3000, rng)
+                cls, err = _classes(pts, stored, labels)
+                flat = err[cls == 0]
+                flying = (err[cls == 3] > 0.02).mean() if model is edges else 0.0
+                stats[name].append([*(np.bincount(cls, minlength=4) / len(cls)),
+                                    flat[np.abs(flat) < 0.02].std(), flying])
+        a, b = (np.array(stats[k]) for k in stats)
+        se = np.sqrt(a.var(0) / len(a) + b.var(0) / len(b))
+        assert (np.abs(a.mean(0) - b.mean(0)) < 4 * se + 1e-4).all(), (a.mean(0), b.mean(0), se)
+        sigma = (0.002 + 0.004 * (1.0 - 0.4) ** 2) / 0.5  # at z = 2 units = 1 m
+        assert a.mean(0)[4] == pytest.approx(sigma, rel=0.05)
+        if model is edges:  # edges thinned, not gone; some flying
+            assert 0.003 < b.mean(0)[2] < 0.01 and 0.005 < b.mean(0)[3] < 0.02
+            assert b.mean(0)[5] > 0.2
+        else:  # the steep half thinned
+            assert 0.2 < b.mean(0)[1] < 0.45 and b.mean(0)[3] == 0, b.mean(0)
+    # More points than the view yields: every pixel measured, the survivors all distinct.
+    few = depth.copy()
+    few[:, 60:] = 0.0
+    code = encode_depth(few, near_, far_)
+    kept = [sensor_partial(edges, code, near_, far_, K, R, t, 10 ** 4,
+                           np.random.default_rng(s))[1] for s in range(8)]
+    ref = [len(np.unique(reference_partial(edges, decode_depth(code, near_, far_).astype(
+        np.float64), 10 ** 4, np.random.default_rng(s)), axis=0)) for s in range(8)]
+    assert abs(np.mean(kept) - np.mean(ref)) < 4 * np.sqrt((np.var(kept) + np.var(ref)) / 8) + 2
+    assert max(kept) < np.count_nonzero(few) < 10 ** 4
+
+
+def test_sensor_partial_is_seeded_exact_in_count_and_the_same_from_a_crop():
+    model = PRESETS["kinect-like"]
+    depth = np.zeros((SIZE, SIZE))
+    depth[50:120, 40:150] = plane_depth(2.0, 40.0)[50:120, 40:150]
+    code = encode_depth(depth, 1.0, 3.0)
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+    t = np.array([0.1, -0.2, 2.0])
+    args = (model, code, 1.0, 3.0, K, R, t, 2048)
+    pts, distinct = sensor_partial(*args, np.random.default_rng(7))
+    again, _ = sensor_partial(*args, np.random.default_rng(7))
+    crop, _ = sensor_partial(model, code[45:125, 35:155], 1.0, 3.0, K, R, t, 2048,
+                             np.random.default_rng(7), at=(45, 35))
+    assert pts.shape == (2048, 3) and distinct == 2048
+    assert np.array_equal(pts, again) and np.array_equal(pts, crop)
+    assert not np.array_equal(pts, sensor_partial(*args, np.random.default_rng(8))[0])
+    cam = pts @ R.T + t  # world -> camera: the points lie on the plane, up to the noise
+    assert np.abs(cam[:, 2] - 2.0 / (1 - math.tan(math.radians(40)) * cam[:, 0] / cam[:, 2])
+                  ).max() < 0.1
+    small = np.zeros_like(code)
+    small[100:103, 100:103] = code[100, 100]
+    many, distinct = sensor_partial(model, small, 1.0, 3.0, K, R, t, 50, np.random.default_rng(0))
+    assert many.shape == (50, 3) and distinct <= 9
+    assert len(np.unique(many, axis=0)) == distinct  # the rest are repeats
+    with pytest.raises(ValueError, match="empty"):
+        sensor_partial(model, np.zeros_like(code), 1.0, 3.0, K, R, t, 50,
+                       np.random.default_rng(0))

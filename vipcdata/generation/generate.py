@@ -29,7 +29,7 @@ from ..executors import Executor, map_objects
 from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
 from ..images import DEPTH_LEVELS, composite, encode_depth
 from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
-from ..sensors import SensorModel
+from ..sensors import SensorModel, sensor_rng
 from . import procedural
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
 from .partial import (
@@ -228,16 +228,19 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
         t = tick("visibility", t)
         rgba = renderer.rgba(view, hit_face, face_normals)
         t = tick("render", t)
+        near, far = view.distance - 1.0, view.distance + 1.0
+        code = encode_depth(depth, near, far)
         if cfg.partial_method == "samples":
             part = partial_from_samples(caster, view, tri, areas, partial_dense, cfg.points, rng)
-        elif cfg.sensor is not None:  # its own stream: clean partials stay as they are
-            part = partial_from_sensor(view, depth, cfg.sensor, cfg.points,
-                                       object_rng(cfg.seed, key, f"sensor/{v}"), rng)
+        elif cfg.sensor is not None:
+            # From the depth as stored and its own stream: a loader applying the sensor to the
+            # tree's depth maps gets this partial (clean partials stay as they are).
+            part = partial_from_sensor(view, code, near, far, cfg.sensor, cfg.points,
+                                       sensor_rng(cfg.seed, key.synset, key.model, v))
         else:
             part = partial_from_depth(view, depth, cfg.points, rng)
         t = tick("visibility", t)
         partials.append(part.points)
-        near, far = view.distance - 1.0, view.distance + 1.0
         if cfg.background == "black":
             image = np.moveaxis(composite(np.moveaxis(rgba, -1, 0), "black"), 0, -1)
         else:
@@ -245,7 +248,7 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
         files[f"{rel[VIEW_DIR]}/rendering/{name}.png"] = _png(image)
         files[f"{rel[VIEW_DIR]}/silhouette/{name}.png"] = _png(
             np.where(depth > 0, 255, 0).astype(np.uint8))
-        files[f"{rel[VIEW_DIR]}/depth/{name}.png"] = _png(encode_depth(depth, near, far))
+        files[f"{rel[VIEW_DIR]}/depth/{name}.png"] = _png(code)
         files[f"{rel[PARTIAL_DIR]}/{name}.dat"] = layout.dat_bytes(
             to_view_frame(part.points, view.azimuth, view.elevation))
         files[f"{rel[GT_DIR]}/{name}.dat"] = layout.dat_bytes(

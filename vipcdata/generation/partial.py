@@ -23,6 +23,7 @@ import numpy as np
 
 from ..cameras import View, project
 from ..geometry import RayCaster, sample_surface
+from ..sensors import sensor_partial
 
 METHODS = ("samples", "depth")
 EXTRA_ROUNDS = 3
@@ -90,13 +91,12 @@ def partial_from_depth(view: View, depth: np.ndarray, count: int,
                    float(len(rows) / depth.size))
 
 
-def partial_from_sensor(view: View, depth: np.ndarray, sensor, count: int,
-                        sensor_rng: np.random.Generator, rng: np.random.Generator) -> Partial:
-    """The depth map as ``sensor`` (a :class:`vipcdata.sensors.SensorModel`) measures it,
-    back-projected to world points and brought to ``count``."""
-    cam = sensor.apply(depth, view.K, sensor_rng)
-    if len(cam) == 0:
-        raise ValueError("the sensor measured nothing in this view")
-    world = (cam - view.t) @ view.R
-    return Partial(_reach_count(world, count, rng), min(len(world), count),
-                   float(len(cam) / depth.size))
+def partial_from_sensor(view: View, code: np.ndarray, near: float, far: float, sensor,
+                        count: int, rng: np.random.Generator) -> Partial:
+    """What ``sensor`` (a :class:`vipcdata.sensors.SensorModel`) measures of the view's depth
+    map as stored, (H, W) uint16 codes with range [near, far], as ``count`` world points, every
+    random number from ``rng``: :func:`vipcdata.sensors.sensor_partial`, which a loader applies
+    to the same codes."""
+    points, distinct = sensor_partial(sensor, code, near, far, view.K, view.R, view.t, count,
+                                      rng)
+    return Partial(points, distinct, float(np.count_nonzero(code) / code.size))
