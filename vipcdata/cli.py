@@ -195,13 +195,16 @@ def preview(target, out, views, objects):
               type=click.Choice(["png", "raw"]),
               help="png, or raw uint8 arrays: no decoding when loading, ~4.7x the bytes "
                    "(WebDataset only).")
+@click.option("--depth", is_flag=True,
+              help="Also store every view's depth map (trees of `vipc generate` only): for "
+                   "sensor partials at load time (xmfnet train/eval --sensor).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of --by-object.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256))
 @click.option("--no-progress", is_flag=True)
 @executor_options
 def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, maxcount,
-          image_size, image_format, seed, workers, no_progress, executor_kind, ray_address,
-          ray_cpus_per_task):
+          image_size, image_format, depth, seed, workers, no_progress, executor_kind,
+          ray_address, ray_cpus_per_task):
     """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
     from .storage.remote import is_url
     from .storage.shards import ShardConfig, parse_size, shard_tree
@@ -225,7 +228,8 @@ def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, m
                              seed=seed)
         formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
         cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
-                          image_size=image_size, image_format=image_format, split=spec)
+                          image_size=image_size, image_format=image_format, split=spec,
+                          depth=depth)
         if staging and not is_url(out):
             raise ValueError("--staging is for an fsspec URL --out")
         executor = _executor(executor_kind, workers, ray_address, ray_cpus_per_task)

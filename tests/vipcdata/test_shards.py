@@ -377,3 +377,50 @@ def test_sample_keys_round_trip_custom_categories():
         key = sample_key(synset, model)
         assert "." not in key and "/" not in key and key_synset(key) == synset
     assert sample_key("02691156", "m_1") == "02691156_m_1"  # ViPC keys unchanged
+
+
+def test_depth_maps_are_stored_cropped_and_decode_to_the_tree(ours_tree, ours_shards, tmp_path):
+    """`vipc shard --depth`: each view's depth codes cropped to their box, the range and the
+    generation seed in meta, K of the depth maps when the images are resized; the same in
+    HDF5. Without --depth nothing of it is written (default shards stay as they were)."""
+    from vipcdata.images import decode_depth
+
+    for size in (0, 96):
+        out = tmp_path / f"depth{size}"
+        shard(ours_tree, out, ShardConfig(formats=("webdataset", "hdf5"), image_size=size,
+                                          depth=True))
+        assert read_manifest(out / "train.json")["config"]["depth"] is True
+        tar = all_shard_samples(out, "train")
+        h5 = HDF5Objects(out / "train.h5")
+        assert len(tar) == len(h5)
+        for k, sample in enumerate(tar):
+            key = layout.ObjectKey(sample.synset, sample.model)
+            cams = json.loads((key.dir(ours_tree, layout.VIEW_DIR) / "cameras.json").read_text())
+            assert sample.meta["generation_seed"] == OURS_CFG.seed
+            assert sample.meta["depth_size"] == OURS_CFG.size
+            assert (sample.depth_K is None) == (size == 0)
+            for v, view in enumerate(cams["views"]):
+                code = cv2.imread(str(key.dir(ours_tree, layout.VIEW_DIR) / "depth" /
+                                      f"{v:02d}.png"), cv2.IMREAD_UNCHANGED)
+                near, far = view["depth_near"], view["depth_far"]
+                assert sample.depth_range(v) == (near, far)
+                crop, (y0, x0) = sample.depth_codes(v)
+                assert crop.shape != code.shape and all(  # the tight box
+                    edge.any() for edge in (crop[0], crop[-1], crop[:, 0], crop[:, -1]))
+                assert np.array_equal(sample.depth(v), decode_depth(code, near, far))
+                assert np.array_equal(h5[k].depth(v), sample.depth(v))
+                assert np.array_equal(sample.depth_camera(v), np.array(view["K"]))
+                assert np.array_equal(h5[k].depth_camera(v), np.array(view["K"]))
+    plain = all_shard_samples(ours_shards, "train")[0]
+    assert not plain.has_depth and "generation_seed" not in plain.meta
+    assert "depth" not in read_manifest(ours_shards / "train.json")["config"]
+    with pytest.raises(codec.SampleError, match="no depth maps.*vipc shard --depth"):
+        plain.depth(0)
+
+
+def test_depth_from_a_tree_without_depth_maps_is_one_error_naming_it(release_tree, tmp_path):
+    res = CliRunner().invoke(vipc, ["shard", "--src", str(release_tree), "--out",
+                                    str(tmp_path / "out"), "--depth", "--no-progress"])
+    assert res.exit_code == 2
+    assert str(release_tree) in res.output and "no depth maps" in res.output
+    assert not (tmp_path / "out" / "train.json").exists()

@@ -33,7 +33,7 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
     lines = [f"  sample {sample.key}: {sample.meta['category']} {sample.synset}/{sample.model}, "
              f"{sample.views} views, listed {sample.meta['listed_views']}"]
     arrays = [("partial", sample.partial), ("gt", sample.gt), ("metadata", sample.metadata),
-              ("K", sample.K), ("R", sample.R), ("t", sample.t)]
+              ("K", sample.K), ("R", sample.R), ("t", sample.t), ("depth_K", sample.depth_K)]
     for name, arr in arrays:
         if arr is not None:
             lines.append(f"    {name:<13} {str(arr.dtype):<8} {tuple(arr.shape)}")
@@ -50,6 +50,10 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
         shape = sample.silhouette_bits(0).shape
         lines.append(f"    {'silhouettes' if sample.raw else 'silhouette_VV':<13} {fmt:<8} "
                      f"{tuple(shape)} x {sample.views} (uint8 packed bits)")
+    if sample.has_depth:
+        size = sample.meta["depth_size"]
+        lines.append(f"    {'depth_VV':<13} {'png':<8} {(size, size)} x {sample.views} "
+                     f"(uint16 depth codes, each PNG its nonzero box)")
     lines.append(f"    meta.json     {sorted(sample.meta)}")
     return lines
 

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..images import decode_depth
+
 SCHEMA_VERSION = 4  # PNG planes (the default, ``vipc shard --image-format png``)
 RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
 SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION)
@@ -45,6 +47,7 @@ PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ARRAY_FIELDS = ("partial.npy", "gt.npy", "metadata.npy")
 CAMERA_FIELDS = ("K.npy", "R.npy", "t.npy")
+DEPTH_K = "depth_K.npy"  # with depth maps of another size than the images
 
 
 class SampleError(ValueError):
@@ -76,6 +79,10 @@ def image_field(view: int) -> str:
 
 def silhouette_field(view: int) -> str:
     return f"silhouette_{view:02d}.png"
+
+
+def depth_field(view: int) -> str:
+    return f"depth_{view:02d}.png"
 
 
 def npy_bytes(arr: np.ndarray) -> bytes:
@@ -122,8 +129,9 @@ def png_bytes(image: np.ndarray, mask: bool = False) -> bytes:
 
 def png_rows(data) -> np.ndarray | None:
     """The scanlines of a greyscale, non-interlaced PNG whose rows are all unfiltered (how
-    :func:`png_bytes` writes), straight out of zlib: (H, W) uint8 for 8-bit, (H, ceil(W / 8))
-    ``np.packbits`` rows for 1-bit. None for any other PNG (decode it with cv2 instead).
+    :func:`png_bytes` writes), straight out of zlib: (H, W) uint8 for 8-bit, (H, W) uint16 for
+    16-bit, (H, ceil(W / 8)) ``np.packbits`` rows for 1-bit. None for any other PNG (decode it
+    with cv2 instead).
 
     Raises:
         zlib.error: corrupt compressed data (zlib's checksum), ValueError: truncated chunks.
@@ -133,7 +141,7 @@ def png_rows(data) -> np.ndarray | None:
         return None
     width, height = int.from_bytes(view[16:20], "big"), int.from_bytes(view[20:24], "big")
     depth, colour, interlace = view[24], view[25], view[28]
-    if colour != 0 or depth not in (1, 8) or interlace:
+    if colour != 0 or depth not in (1, 8, 16) or interlace:
         return None
     pos, idat = 33, []
     while pos + 8 <= len(view):
@@ -152,7 +160,9 @@ def png_rows(data) -> np.ndarray | None:
     if not inflate.eof or len(raw) != height * stride:
         raise ValueError("PNG image data is truncated or has the wrong size")
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
-    return None if rows[:, 0].any() else rows[:, 1:]
+    if rows[:, 0].any():
+        return None
+    return rows[:, 1:].view(">u2").astype(np.uint16) if depth == 16 else rows[:, 1:]
 
 
 def nonzero_box(planes: np.ndarray) -> tuple[int, int, int, int]:
@@ -195,18 +205,23 @@ def decode_png(data, what: str) -> np.ndarray:
     return img
 
 
-def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
+def encode_object(obj, image_format: str = "png",
+                  generation_seed: int | None = None) -> list[tuple[str, bytes]]:
     """Fields of one object sample in a fixed order (tar member order).
 
     Args:
-        obj: a :class:`vipcdata.storage.tree.TreeObject`.
+        obj: a :class:`vipcdata.storage.tree.TreeObject`; with depth maps (``obj.depth``) the
+            sample holds them (``vipc shard --depth``, docs/FORMAT.md).
         image_format: ``png`` (schema 4: per view one greyscale PNG of its RGB(A) planes cropped
             to their nonzero box, the boxes in ``meta["image_boxes"]``, and a bilevel PNG
             silhouette) or ``raw`` (schema 3: all views' RGB(A) planes in one uint8
             ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the bytes, no
             decoding at load time).
+        generation_seed: the tree's ``vipc generate --seed``, recorded with depth maps (the
+            seed of its sensor streams, :func:`vipcdata.sensors.sensor_rng`).
     Returns:
-        [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes.
+        [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes,
+        depth maps.
     """
     if image_format not in IMAGE_FORMATS:
         raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
@@ -227,6 +242,14 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
     else:
         encoded = [plane_png(to_planes(img)) for img in obj.images]
         meta["image_boxes"] = [box for _, box in encoded]
+    depths = None
+    if obj.depth is not None:
+        if generation_seed is None:
+            raise ValueError("depth maps are stored with the tree's generation seed")
+        depths = [plane_png(code[None]) for code in obj.depth]
+        meta.update(depth_boxes=[box for _, box in depths], depth_range=[
+            [float(near), float(far)] for near, far in obj.depth_range],
+            depth_size=int(obj.depth[0].shape[0]), generation_seed=int(generation_seed))
     fields = [("meta.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
               ("partial.npy", npy_bytes(np.concatenate(obj.partials).astype(np.float32))),
               ("gt.npy", npy_bytes(np.concatenate(obj.gts).astype(np.float32))),
@@ -234,16 +257,20 @@ def encode_object(obj, image_format: str = "png") -> list[tuple[str, bytes]]:
     if obj.K is not None:
         fields += [("K.npy", npy_bytes(obj.K)), ("R.npy", npy_bytes(obj.R)),
                    ("t.npy", npy_bytes(obj.t))]
+    if depths is not None and meta["depth_size"] != meta["image_size"]:
+        fields.append((DEPTH_K, npy_bytes(obj.depth_K)))
     if raw:
         fields.append((RAW_IMAGES, npy_bytes(np.stack([to_planes(i) for i in obj.images]))))
         if obj.silhouettes is not None:
             fields.append((RAW_SILHOUETTES, npy_bytes(np.packbits(
                 np.stack(obj.silhouettes) > 127, axis=-1))))
-        return fields
-    fields += [(image_field(v), png) for v, (png, _) in enumerate(encoded)]
-    if obj.silhouettes is not None:
-        fields += [(silhouette_field(v), png_bytes(obj.silhouettes[v], mask=True))
-                   for v in range(views)]
+    else:
+        fields += [(image_field(v), png) for v, (png, _) in enumerate(encoded)]
+        if obj.silhouettes is not None:
+            fields += [(silhouette_field(v), png_bytes(obj.silhouettes[v], mask=True))
+                       for v in range(views)]
+    if depths is not None:
+        fields += [(depth_field(v), png) for v, (png, _) in enumerate(depths)]
     return fields
 
 
@@ -264,6 +291,9 @@ class ObjectSample:
         silhouettes: V PNG payloads (uint8 0/255), V (S, ceil(S / 8)) bit-packed uint8 rows
             (raw samples), or None.
         source: where the sample came from (shard URL or HDF5 path), for error messages.
+        depths: V 16-bit PNG payloads of the depth codes (``vipc shard --depth``), or None.
+        depth_K: (V, 3, 3) float64 intrinsics of the depth maps when their size is not the
+            images' (else None: ``K`` is theirs).
     """
 
     key: str
@@ -277,6 +307,8 @@ class ObjectSample:
     images: list
     silhouettes: list | None
     source: str = ""
+    depths: list | None = None
+    depth_K: np.ndarray | None = None
     _offsets: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -367,6 +399,49 @@ class ObjectSample:
         return bits
 
 
+    @property
+    def has_depth(self) -> bool:
+        return self.depths is not None
+
+    def depth_codes(self, v: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """View v's uint16 depth codes (:func:`vipcdata.images.encode_depth` with
+        :meth:`depth_range`) inside the box outside which they are 0, as stored: (h, w) and
+        the box's corner (y0, x0) in the (D, D) map."""
+        what = f"{self.source}: {self.key}.{depth_field(v)}"
+        if self.depths is None:
+            raise SampleError(f"{self.source}: sample {self.key} has no depth maps (re-shard "
+                              f"the tree with `vipc shard --depth`)")
+        y0, x0, h, w = self.meta["depth_boxes"][v]
+        try:
+            code = png_rows(self.depths[v])
+        except (ValueError, zlib.error) as e:
+            raise SampleError(f"{what}: corrupt PNG ({e})") from None
+        if code is None or code.dtype != np.uint16:
+            code = decode_png(self.depths[v], what)
+        if code.shape != (h, w) or code.dtype != np.uint16:
+            raise SampleError(f"{what}: PNG is {code.shape} {code.dtype}, its box needs "
+                              f"{(h, w)} uint16")
+        return code, (y0, x0)
+
+    def depth_range(self, v: int) -> tuple[float, float]:
+        """(depth_near, depth_far) of view v's codes."""
+        near, far = self.meta["depth_range"][v]
+        return near, far
+
+    def depth_camera(self, v: int) -> np.ndarray:
+        """(3, 3) float64 intrinsics of view v's depth map (its world -> camera R, t are
+        ``R[v]``, ``t[v]``)."""
+        return self.K[v] if self.depth_K is None else self.depth_K[v]
+
+    def depth(self, v: int) -> np.ndarray:
+        """(D, D) float32 camera z of view v (object units), 0 where there is no surface."""
+        code, (y0, x0) = self.depth_codes(v)
+        size = int(self.meta["depth_size"])
+        full = np.zeros((size, size), np.uint16)
+        full[y0:y0 + code.shape[0], x0:x0 + code.shape[1]] = code
+        return decode_depth(full, *self.depth_range(v))
+
+
 def _png_pixels(data, what: str, bilevel: bool) -> np.ndarray:
     """A greyscale PNG's pixels: (H, W) uint8, or for ``bilevel`` its (H, ceil(W / 8)) packed
     rows; through :func:`png_rows` when the PNG allows, else cv2."""
@@ -407,7 +482,8 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
             raise SampleError(f"{where}: schema_version {version} is not one of "
                               f"{SCHEMA_VERSIONS}")
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
-        cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS if name in fields}
+        cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
+                if name in fields}
     except SampleError:
         raise
     except Exception as e:
@@ -419,9 +495,11 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
         images = [_need(fields, image_field(v), where) for v in range(views)]
         sils = ([_need(fields, silhouette_field(v), where) for v in range(views)]
                 if meta.get("silhouettes") else None)
+    depths = [_need(fields, depth_field(v), where) for v in range(views)] \
+        if "depth_boxes" in meta else None
     return make_sample(key, meta, arrays["partial.npy"], arrays["gt.npy"],
                        arrays["metadata.npy"], cams.get("K.npy"), cams.get("R.npy"),
-                       cams.get("t.npy"), images, sils, source)
+                       cams.get("t.npy"), images, sils, source, depths, cams.get(DEPTH_K))
 
 
 def _raw_views(fields: dict, meta: dict, where: str):
@@ -445,7 +523,7 @@ def _raw_views(fields: dict, meta: dict, where: str):
 
 
 def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
-                source="") -> ObjectSample:
+                source="", depths=None, depth_K=None) -> ObjectSample:
     """Build an :class:`ObjectSample` and check that its arrays agree with ``meta``."""
     where = f"{source}: sample {key}" if source else f"sample {key}"
     views = int(meta["views"])
@@ -460,8 +538,12 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
         (K is None or (K.shape == (views, 3, 3) and R.shape == (views, 3, 3)
                        and t.shape == (views, 3)), "camera shapes"),
         (len(images) == views, "image count"),
+        (depths is None or (len(depths) == views and K is not None
+                            and len(meta.get("depth_boxes", ())) == views), "depth maps"),
+        (depth_K is None or depth_K.shape == (views, 3, 3), "depth_K shape"),
     ]
     for ok, what in checks:
         if not ok:
             raise SampleError(f"{where}: inconsistent {what}")
-    return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source)
+    return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source,
+                        depths, depth_K)

@@ -4,8 +4,10 @@ Layout of ``<split>.h5`` (docs/FORMAT.md, "HDF5"): root attributes ``schema``,
 ``schema_version``, ``split``, ``samples``, ``pairs``, ``categories`` (JSON), ``config`` (JSON);
 ``/keys`` the sample keys in order; ``/objects/<key>/`` one group per object with datasets
 ``partial``, ``gt``, ``metadata`` and, when known, ``K``, ``R``, ``t``, ``images`` and
-``silhouettes`` (every view's PNG, i.e. compressed, bytes one after another, with
-``image_offsets`` / ``silhouette_offsets`` (V + 1,)), and the ``meta`` JSON as an attribute
+``silhouettes`` and, from ``vipc shard --depth``, ``depths`` (every view's PNG, i.e.
+compressed, bytes one after another, with ``image_offsets`` / ``silhouette_offsets`` /
+``depth_offsets`` (V + 1,); ``depth_K`` when the depth maps' size is not the images'), and the
+``meta`` JSON as an attribute
 (also in the root ``meta`` dataset, in ``keys`` order). The object group is the unit of storage;
 its datasets are contiguous, so one view's cloud or image is one small read.
 Written under a temporary name and renamed when complete; byte-identical for the same input
@@ -26,7 +28,9 @@ from . import codec
 SCHEMA = "vipc-hdf5"
 SCHEMA_VERSION = 2  # 1 held schema-1 object samples (BGR(A) PNGs)
 _ARRAYS = {"partial.npy": "partial", "gt.npy": "gt", "metadata.npy": "metadata",
-           "K.npy": "K", "R.npy": "R", "t.npy": "t"}
+           "K.npy": "K", "R.npy": "R", "t.npy": "t", codec.DEPTH_K: "depth_K"}
+_BLOBS = (("images", codec.image_field), ("silhouettes", codec.silhouette_field),
+          ("depths", codec.depth_field))
 
 
 def _group(parent, name: str):
@@ -62,7 +66,7 @@ class HDF5Writer:
         for name, ds in _ARRAYS.items():
             if name in fields:
                 g.create_dataset(ds, data=codec.npy_array(fields[name]), track_times=False)
-        for ds, fname in (("images", codec.image_field), ("silhouettes", codec.silhouette_field)):
+        for ds, fname in _BLOBS:
             names = [fname(v) for v in range(meta["views"])]
             if all(n in fields for n in names):
                 blobs = [fields[n] for n in names]
@@ -159,9 +163,12 @@ class HDF5Objects:
             images = _Blobs(g["images"], g["image_offsets"][()])
             sils = (_Blobs(g["silhouettes"], g["silhouette_offsets"][()])
                     if meta["silhouettes"] else None)
+            depths = _Blobs(g["depths"], g["depth_offsets"][()]) if "depth_boxes" in meta \
+                else None
             return codec.make_sample(key, meta, g["partial"], g["gt"], small["metadata"],
                                      small["K"], small["R"], small["t"], images, sils,
-                                     str(self.path))
+                                     str(self.path), depths,
+                                     g["depth_K"][()] if "depth_K" in g else None)
         except (KeyError, OSError) as e:
             raise codec.SampleError(f"{self.path}: object {key}: unreadable ({e})") from None
 

@@ -61,6 +61,8 @@ class ShardConfig:
         image_format: ``png`` (default) or ``raw`` (uint8 arrays: no decoding when loading,
             ~4.7x the bytes; WebDataset only), see docs/FORMAT.md.
         split: which objects/views go into which split.
+        depth: also store every view's depth map (trees of `vipc generate` only; for sensor
+            partials at load time, ``PairConfig.sensor``).
     """
 
     formats: tuple = ("webdataset",)
@@ -69,6 +71,7 @@ class ShardConfig:
     image_size: int = 224
     image_format: str = "png"
     split: SplitSpec = field(default_factory=SplitSpec)
+    depth: bool = False
 
     def __post_init__(self):
         bad = set(self.formats) - {"webdataset", "hdf5"}
@@ -86,6 +89,8 @@ class ShardConfig:
         d = asdict(self)
         d["formats"] = list(self.formats)
         d["split"] = self.split.to_json()
+        if not self.depth:  # absent, as in shards made before depth maps could be stored
+            del d["depth"]
         # Sample layouts have changed: shards of another one are not resumed.
         d["sample_schema_version"] = sample_schema(self.image_format)
         return d
@@ -357,10 +362,11 @@ def manifest(split: str, records: list, cfg: ShardConfig, src: str, hdf5: str | 
 
 def _encode_task(args):
     """Worker: read + encode one object; returns (index, key, fields | None, reason)."""
-    index, root, key, listed, image_size, image_format = args
+    index, root, key, listed, image_size, image_format, seed = args
     try:
-        obj = read_object(root, key, listed, image_size)
-        return index, key, codec.encode_object(obj, image_format), len(obj.listed_views), ""
+        obj = read_object(root, key, listed, image_size, depth=seed is not None)
+        return index, key, codec.encode_object(obj, image_format, seed), \
+            len(obj.listed_views), ""
     except TreeError as e:
         return index, key, None, 0, str(e)
     except Exception as e:  # a bug or an environment problem: one line, the run goes on
@@ -446,8 +452,8 @@ class _Progress:
 
 
 def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig,
-                 executor: Executor, progress: bool, log,
-                 upload=None) -> tuple[SplitSummary, list]:
+                 executor: Executor, progress: bool, log, upload=None,
+                 seed: int | None = None) -> tuple[SplitSummary, list]:
     from tqdm import tqdm
 
     from .hdf5 import HDF5Writer
@@ -499,7 +505,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
                     for sample in iter_tar(f, rec["url"]):
                         key = sample.pop("__key__")
                         h5.add(key, list(sample.items()))
-        tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format)
+        tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format, seed)
                  for i, (key, listed) in enumerate(items) if i >= start]
         results = map_objects(_encode_task, tasks, executor, ordered=True)  # deterministic
         for index, key, fields, pairs, reason in results:
@@ -549,6 +555,26 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
     return summary, failures
 
 
+def generation_seed(src: Path) -> int:
+    """The ``--seed`` of the `vipc generate` run that made ``src`` (its ``generate.json``):
+    the seed of the sensor streams, stored with depth maps.
+
+    Raises:
+        ValueError: ``src`` is not a tree of `vipc generate` (the public release has no depth
+            maps), or its ``generate.json`` is unreadable.
+    """
+    path = src / "generate.json"
+    if not path.is_file():
+        raise ValueError(f"{src}: --depth needs the depth maps of a `vipc generate` tree "
+                         f"(ShapeNetViPC-View/<synset>/<model>/depth/, recorded in "
+                         f"generate.json); this tree has no generate.json (the public "
+                         f"ShapeNet-ViPC release has no depth maps)")
+    try:
+        return int(json.loads(path.read_text())["config"]["seed"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+
+
 def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = True,
                log=None, executor: Executor | None = None, staging=None) -> Summary:
     """Shard every split of the tree ``src`` into ``out``.
@@ -567,15 +593,17 @@ def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = Tr
 
         def log(msg):  # above the progress bar, not through it
             tqdm.write(msg, file=sys.stderr)
+    src = Path(src).resolve()
+    seed = generation_seed(src) if cfg.depth else None
     executor = executor or Executor(workers=workers)
     remote = RemoteOutput(str(out), staging) if is_url(out) else None
-    src, out = Path(src).resolve(), remote.staging if remote else Path(out)
+    out = remote.staging if remote else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = Summary()
     for split, items in split_items(src, cfg.split, log).items():
         s, fails = _shard_split(src, out, split, items, cfg, executor, progress, log,
-                                remote.upload if remote else None)
+                                remote.upload if remote else None, seed)
         if remote:
             remote.commit_split(split)
         summary.splits.append(s)

@@ -86,6 +86,9 @@ class TreeObject:
             or None.
         source_image_size: side of the images in the tree. camera_source: ``cameras.json`` or
             ``rendering_metadata``.
+        depth: per view (D, D) uint16 depth codes at the tree's size D (``depth/<VV>.png``), or
+            None (not asked for). depth_range: per view (depth_near, depth_far), or None.
+        depth_K: (V, 3, 3) float64 intrinsics at the depth maps' size, or None.
     """
 
     key: ObjectKey
@@ -101,6 +104,9 @@ class TreeObject:
     t: np.ndarray | None
     source_image_size: int
     camera_source: str
+    depth: list | None = None
+    depth_range: list | None = None
+    depth_K: np.ndarray | None = None
 
 
 def _read_png(path: Path, mask: bool = False) -> np.ndarray:
@@ -151,9 +157,10 @@ def _views_and_cameras(root: Path, key: ObjectKey):
             R = np.array([v["R"] for v in views], dtype=np.float64)
             t = np.array([v["t"] for v in views], dtype=np.float64)
             width = int(views[0]["width"])
+            ranges = [(v.get("depth_near"), v.get("depth_far")) for v in views]
         except (ValueError, KeyError, TypeError, IndexError) as e:
             raise TreeError(f"{cam_path}: unreadable cameras ({type(e).__name__}: {e})") from None
-        return meta, (K, R, t, width)
+        return meta, (K, R, t, width, ranges)
     meta_path = layout.rendering_dir(root, key) / "rendering_metadata.txt"
     if not meta_path.is_file():
         raise TreeError(f"{meta_path}: missing (and no {layout.EXTRA_FILES['cameras']})")
@@ -166,12 +173,23 @@ def _views_and_cameras(root: Path, key: ObjectKey):
     return np.array(rows, dtype=np.float64), None
 
 
-def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224) -> TreeObject:
+def _read_depth(path: Path, size: int) -> np.ndarray:
+    if not path.is_file():
+        raise TreeError(f"{path}: missing")
+    code = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if code is None or code.dtype != np.uint16 or code.shape != (size, size):
+        raise TreeError(f"{path}: expected a {size}x{size} uint16 depth PNG")
+    return code
+
+
+def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224,
+                depth: bool = False) -> TreeObject:
     """Read every view of one object.
 
     Args:
         root: dataset root. listed_views: the views a list names (None: all).
         image_size: side of the stored images (0: keep the tree's size).
+        depth: also read the depth maps (at the tree's size) and their ranges (ours only).
     Raises:
         TreeError: a view's file is missing or unreadable, a pickle is refused, sizes disagree.
     """
@@ -206,17 +224,31 @@ def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224) 
             silhouettes.append(sil)
     K = R = t = None
     source = "rendering_metadata"
+    codes = ranges = depth_K = None
+    vdir = key.dir(root, layout.VIEW_DIR)
+    if depth and cams is None:
+        raise TreeError(f"{vdir}: no {layout.EXTRA_FILES['cameras']}, so no depth maps")
     if cams is not None:
-        K, R, t, width = cams
+        K, R, t, width, ranges = cams
         if width != src_size:
-            raise TreeError(f"{key.dir(root, layout.VIEW_DIR)}: cameras.json width {width} "
-                            f"differs from the images' {src_size}")
+            raise TreeError(f"{vdir}: cameras.json width {width} differs from the images' "
+                            f"{src_size}")
+        depth_K = K
         K = scale_intrinsics(K, size / src_size) if size != src_size else K
         source = "cameras.json"
+    if depth:
+        if any(near is None or far is None for near, far in ranges):
+            raise TreeError(f"{vdir / layout.EXTRA_FILES['cameras']}: views lack depth_near / "
+                            f"depth_far")
+        codes = [_read_depth(vdir / "depth" / f"{layout.view_name(v)}.png", src_size)
+                 for v in range(views)]
+    else:
+        ranges = depth_K = None
     return TreeObject(key=key, category=layout.CATEGORY_NAMES.get(key.synset, key.synset),
                       listed_views=listed, partials=partials, gts=gts, images=images,
                       silhouettes=silhouettes, metadata=metadata, K=K, R=R, t=t,
-                      source_image_size=src_size, camera_source=source)
+                      source_image_size=src_size, camera_source=source, depth=codes,
+                      depth_range=ranges, depth_K=depth_K)
 
 
 def tree_objects(root) -> list[ObjectKey]:
