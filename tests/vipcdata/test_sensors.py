@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from vipcdata import layout
 from vipcdata.cameras import backproject
@@ -282,3 +283,104 @@ def test_sensor_partial_is_seeded_exact_in_count_and_the_same_from_a_crop():
     with pytest.raises(ValueError, match="empty"):
         sensor_partial(model, np.zeros_like(code), 1.0, 3.0, K, R, t, 50,
                        np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module")
+def sensor_trees(tmp_path_factory):
+    """The same objects generated clean (depth-map partials) and with the kinect-like sensor,
+    the clean tree sharded with depth maps, the sensor tree without."""
+    from vipcdata.storage.shards import ShardConfig, shard_tree
+
+    root = tmp_path_factory.mktemp("sensor_trees")
+    tasks = procedural_tasks([("chair", 2), ("airplane", 1)], 3)
+    base = dict(views=4, size=80, points=384, partial_method="depth", seed=5)
+    for name, sensor in (("clean", None), ("kinect", PRESETS["kinect-like"])):
+        generate(tasks, root / name, GenerateConfig(**base, sensor=sensor), progress=False,
+                 log=lambda m: None)
+        shard_tree(root / name, root / f"{name}-shards",
+                   ShardConfig(formats=("webdataset", "hdf5"), depth=name == "clean"),
+                   progress=False, log=lambda m: None)
+    return root
+
+
+def test_the_loader_sensor_on_clean_depth_shards_gives_the_generated_sensor_partials(
+        sensor_trees):
+    """PairConfig.sensor with the generation's noise reproduces `vipc generate --sensor`:
+    every view's partial equals the stored one, and whole batches (random pairing, resampled
+    to other point counts) equal those of the sensor tree's shards, WebDataset and HDF5."""
+    from vipcdata.loaders import HDF5Pairs, ShardStream, StreamConfig
+    from vipcdata.pairs import PairConfig
+    from vipcdata.streaming.pairs import PreparedObject, sensor_view
+
+    kinect = PRESETS["kinect-like"]
+    h5 = HDF5Pairs(sensor_trees / "clean-shards" / "train.h5", PairConfig(sensor=kinect))
+    checked = 0
+    for k in range(len(h5.objects)):
+        sample = h5.objects[k]
+        obj = PreparedObject(sample, h5.pairs)
+        key = layout.ObjectKey(sample.synset, sample.model)
+        for v in range(sample.views):
+            want = layout.read_dat(layout.partial_path(sensor_trees / "kinect", key, v))
+            clean = layout.read_dat(layout.partial_path(sensor_trees / "clean", key, v))
+            got = sensor_view(obj, v, seed=v)
+            assert got.dtype == np.float32 and np.array_equal(got, want)
+            assert not np.array_equal(got, clean)
+            checked += 1
+    assert checked >= 8
+    for points in (384, 200, 500):
+        pairs = dict(points=points, sampling="random")
+        streams = [ShardStream(sensor_trees / name / "train.json", StreamConfig(
+            batch_size=4, mode="once", shuffle=False, pairs=PairConfig(**pairs, sensor=s)))
+            for name, s in (("clean-shards", kinect), ("kinect-shards", None))]
+        batches = [list(stream) for stream in streams]
+        assert len(batches[0]) == len(batches[1]) > 0
+        for a, b in zip(*batches):
+            assert a.keys() == b.keys()
+            for name in a:
+                same = torch.equal(a[name], b[name]) if isinstance(a[name], torch.Tensor) \
+                    else a[name] == b[name]
+                assert same, (points, name)
+    maps = [HDF5Pairs(sensor_trees / name / "train.h5", PairConfig(sensor=s))
+            for name, s in (("clean-shards", kinect), ("kinect-shards", None))]
+    for k in range(len(maps[0])):
+        assert np.array_equal(maps[0][k]["partial"], maps[1][k]["partial"])
+
+
+def test_per_epoch_sensor_noise_changes_with_the_epoch_and_fixed_does_not(sensor_trees):
+    from vipcdata.loaders import HDF5Pairs
+    from vipcdata.pairs import PairConfig
+
+    path = sensor_trees / "clean-shards" / "train.h5"
+    kinect = PRESETS["kinect-like"]
+    fresh = HDF5Pairs(path, PairConfig(sensor=kinect, sensor_noise="per-epoch", points=384))
+    fixed = HDF5Pairs(path, PairConfig(sensor=kinect, points=384))
+    clean = HDF5Pairs(path, PairConfig(points=384))
+    seen = {}
+    for epoch in (0, 1):
+        for name, data in (("fresh", fresh), ("fixed", fixed), ("clean", clean)):
+            data.set_epoch(epoch)
+            seen[name, epoch] = data[1]["partial"]
+    assert np.array_equal(seen["fixed", 0], seen["fixed", 1])
+    assert not np.array_equal(seen["fresh", 0], seen["fresh", 1])
+    assert not np.array_equal(seen["fresh", 0], seen["fixed", 0])
+    assert not np.array_equal(seen["fixed", 0], seen["clean", 0])
+    fresh.set_epoch(0)
+    assert np.array_equal(fresh[1]["partial"], seen["fresh", 0])  # seeded all the same
+    with pytest.raises(ValueError, match="sensor_noise"):
+        PairConfig(sensor_noise="daily")
+
+
+def test_a_sensor_on_shards_without_depth_maps_is_one_error_with_the_fix(sensor_trees):
+    from vipcdata.loaders import HDF5Pairs, ShardStream, StreamConfig
+    from vipcdata.pairs import PairConfig, expand
+    from vipcdata.storage.codec import SampleError
+
+    cfg = PairConfig(sensor=PRESETS["kinect-like"])
+    shards = sensor_trees / "kinect-shards"
+    for make in (lambda: ShardStream(shards / "train.json", StreamConfig(pairs=cfg)),
+                 lambda: HDF5Pairs(shards / "train.h5", cfg)):
+        with pytest.raises(ValueError, match=r"kinect-shards.*no depth maps.*vipc shard --depth"):
+            make()
+    sample = HDF5Pairs(shards / "train.h5").objects[0]  # e.g. from shard URLs: per sample
+    with pytest.raises(SampleError, match=r"train\.h5: sample .* no depth maps.*--depth"):
+        expand(sample, cfg, 0)[0].make()

@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import json
 import os
 import sys
 from dataclasses import dataclass, field
@@ -178,6 +179,14 @@ def reader_segments(shards: list[ShardInfo], order, reader: int, readers: int,
     return segs
 
 
+def check_depth(shard_config: dict, where, pairs: PairConfig) -> None:
+    """Refuse a sensor (``pairs.sensor``) on shards written without depth maps, before any is
+    read (``shard_config``: the ``vipc shard`` options of a manifest or HDF5 file)."""
+    if pairs.sensor is not None and not shard_config.get("depth"):
+        raise ValueError(f"{where}: these shards hold no depth maps, which PairConfig.sensor "
+                         f"needs: re-shard the tree with `vipc shard --depth`")
+
+
 def _warn(msg: str) -> None:
     print(f"vipcdata.loaders: {msg}", file=sys.stderr)
 
@@ -268,6 +277,7 @@ class ShardStream(IterableDataset):
             else None
         if isinstance(source, (str, Path)):
             self.shards = shards_from_manifest(source, shard_url, self.keep)
+            check_depth(read_manifest(source)["config"], source, config.pairs)
         else:
             self.shards = [s if isinstance(s, ShardInfo) else ShardInfo(str(s)) for s in source]
         if not self.shards:
@@ -453,6 +463,7 @@ class HDF5Pairs(Dataset):
         from ..storage.hdf5 import HDF5Objects
 
         self.objects = HDF5Objects(path)
+        check_depth(json.loads(self.objects.attrs["config"]), path, pairs)
         self.pairs = pairs
         self.seed = seed
         self._state = torch.zeros(1, dtype=torch.int64).share_memory_()  # seen by workers

@@ -39,10 +39,12 @@ from ..cameras import (
 )
 from ..geometry import farthest_point_indices
 from ..images import composite, resize_image
+from ..sensors import SensorModel, sensor_partial, sensor_rng
 from ..storage.codec import ObjectSample, SampleError, to_planes
 from ..storage.tree import ReleaseCameras
 
 POLICIES = ("random", "aligned")
+SENSOR_NOISE = ("fixed", "per-epoch")
 SAMPLINGS = ("random", "fps", "repeat")
 BACKGROUNDS = ("black", "white", "drop")
 REFERENCE_POINTS = 3500
@@ -64,6 +66,14 @@ class PairConfig:
         alpha_threshold: without stored silhouettes, silhouette = alpha >= this (0..255).
         black_threshold: without silhouettes and alpha, silhouette = any channel > this.
         release_cameras: how cameras are made for samples without ``cameras.json``.
+        sensor: a depth-sensor model (:mod:`vipcdata.sensors`): the partial of view p is what
+            it measures of the view's stored depth map (shards of ``vipc shard --depth``), in
+            view p's frame like a stored partial, with the stored partial's point count; None:
+            the stored partial.
+        sensor_noise: ``fixed``: the sensor's random numbers are those `vipc generate --sensor`
+            draws for the (object, view) with the tree's seed, so a clean tree's depth shards
+            give the partials of a ``--sensor`` tree, the same every epoch (evaluation);
+            ``per-epoch``: fresh ones for every pair drawn (an augmentation for training).
     """
 
     policy: str = "random"
@@ -75,8 +85,13 @@ class PairConfig:
     alpha_threshold: int = 128
     black_threshold: int = 0
     release_cameras: ReleaseCameras = field(default_factory=ReleaseCameras)
+    sensor: SensorModel | None = None
+    sensor_noise: str = "fixed"
 
     def __post_init__(self):
+        if self.sensor_noise not in SENSOR_NOISE:
+            raise ValueError(f"sensor_noise must be one of {SENSOR_NOISE}, got "
+                             f"{self.sensor_noise!r}")
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if self.sampling not in SAMPLINGS:
@@ -214,7 +229,7 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     """
     cfg, s = obj.cfg, obj.sample
     gt = s.gt_view(i)
-    part = s.partial_view(p)
+    part = s.partial_view(p) if cfg.sensor is None else sensor_view(obj, p, seed)
     n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
     n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
     # A Generator costs ~12 us to make: made on the first draw (fps_start is the seed's).
@@ -233,6 +248,29 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
             "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
             "view_partial": p, "view_image": i, "fps_start": seed >> 33,
             "where": f"{s.source}: sample {s.key}"}
+
+
+def sensor_view(obj: PreparedObject, p: int, seed: int) -> np.ndarray:
+    """(N_p, 3) float32: what ``obj.cfg.sensor`` measures of view p's stored depth map, in view
+    p's frame (as `vipc generate` stores partials), N_p the stored partial's point count;
+    random numbers per ``cfg.sensor_noise`` (the generation's stream, or from the pair
+    ``seed``)."""
+    cfg, s = obj.cfg, obj.sample
+    if not s.has_depth:
+        raise SampleError(f"{s.source}: sample {s.key} has no depth maps, which "
+                          f"PairConfig.sensor needs: re-shard the tree with `vipc shard --depth`")
+    if cfg.sensor_noise == "fixed":
+        rng = sensor_rng(s.meta["generation_seed"], s.synset, s.model, p)
+    else:
+        rng = np.random.default_rng(derive_seed(seed, "sensor"))
+    code, at = s.depth_codes(p)
+    near, far = s.depth_range(p)
+    try:
+        world, _ = sensor_partial(cfg.sensor, code, near, far, s.depth_camera(p), s.R[p], s.t[p],
+                                  int(s.meta["partial_counts"][p]), rng, at)
+    except ValueError as e:
+        raise SampleError(f"{s.source}: sample {s.key} view {p:02d}: {e}") from None
+    return (world @ obj.rotation(p).T).astype(np.float32)  # generate.py's to_view_frame
 
 
 def normalise(pairs: list[dict]):
