@@ -502,3 +502,44 @@ def test_small_2048_presets_train_with_the_protocols_output_size(shards, tmp_pat
         model = load_model(run / "checkpoints" / "last.pt")
         out = model(torch.rand(2, 512, 3), torch.rand(2, 3, 64, 64))
         assert out.shape == (2, 2048, 3)
+
+
+def test_sensor_partials_from_a_clean_trees_depth_shards(tmp_path):
+    """--sensor in eval scores a clean tree's depth shards exactly as the --sensor tree's own
+    shards; train takes it with fresh noise per epoch; shards without depth maps or an unknown
+    sensor get one error each."""
+    from vipcdata.sensors import PRESETS
+
+    tasks = procedural_tasks([("chair", 2), ("airplane", 2)], seed=0)
+    cfg = dict(views=3, size=64, points=256, partial_method="depth")
+    for name, sensor in (("clean", None), ("kinect", PRESETS["kinect-like"])):
+        generate(tasks, tmp_path / name, GenerateConfig(**cfg, sensor=sensor), progress=False,
+                 log=lambda m: None)
+        shard_tree(tmp_path / name, tmp_path / name / "shards",
+                   ShardConfig(image_size=0, depth=name == "clean"), progress=False,
+                   log=lambda m: None)
+    run = tmp_path / "run"
+    _train(tmp_path / "clean", run, "--max-steps", "2", "--sensor", "kinect-like",
+           "--sensor-noise", "per-epoch")
+    ckpt = str(run / "checkpoints" / "last.pt")
+
+    def evaluate(tree, *extra):
+        out = tmp_path / f"eval-{tree}-{len(extra)}"
+        result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                          str(tmp_path / tree / "shards"), "--split", "train",
+                                          "--workers", "0", "--out", str(out), *extra])
+        assert result.exit_code == 0, result.output
+        return json.loads((out / "metrics.json").read_text())
+
+    sensed = evaluate("clean", "--sensor", "kinect-like")
+    assert sensed == evaluate("kinect") and sensed != evaluate("clean")
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                      str(tmp_path / "kinect" / "shards"), "--split", "train",
+                                      "--sensor", "kinect-like"])
+    assert result.exit_code == 2 and "no depth maps" in result.output
+    assert "vipc shard --depth" in result.output
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
+                                      str(tmp_path / "clean" / "shards"), "--sensor", "kinect"])
+    assert result.exit_code == 2 and "--sensor must be one of" in result.output
+    for command in ("train", "eval"):
+        assert "--sensor" in CliRunner().invoke(xmf, [command, "--help"]).output

@@ -53,14 +53,26 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
         raise click.UsageError(str(e)) from None
 
 
-def _pairs(model_config, pairing: str):
+def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str = "fixed"):
     from vipcdata.pairs import PairConfig
+    from vipcdata.sensors import sensor_model
 
+    try:
+        partials = dict(sensor=sensor_model(sensor), sensor_noise=sensor_noise)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--sensor") from None
     if pairing == "reference":
         # The reference's 3,500-point padded partials; the model reduces them to num_points by
         # FPS, as the authors' training script does before its network.
-        return PairConfig.reference(image_size=model_config.image_size)
-    return PairConfig(policy=pairing, points=model_config.num_points, image_size=model_config.image_size)
+        return PairConfig.reference(image_size=model_config.image_size, **partials)
+    return PairConfig(policy=pairing, points=model_config.num_points,
+                      image_size=model_config.image_size, **partials)
+
+
+SENSOR_HELP = ("Partials as a depth sensor measures them, from the shards' depth maps (`vipc "
+               "shard --depth` of a clean `vipc generate` tree): none (the stored partials), "
+               "kinect-like, realsense-like, or a JSON file of vipcdata.sensors.SensorModel "
+               "fields.")
 
 
 def realism_options(fn):
@@ -170,10 +182,16 @@ def main():
               type=click.Choice(["render", "threshold"]),
               help="Silhouettes of the rendering loss: the stored (rendered) ones, or the image "
                    "binarised as in the paper (wrong once backgrounds or occluders are on).")
+@click.option("--sensor", default="none", show_default=True, help=SENSOR_HELP)
+@click.option("--sensor-noise", default="fixed", show_default=True,
+              type=click.Choice(["fixed", "per-epoch"]),
+              help="With --sensor: fixed = the noise `vipc generate --sensor` draws (the same "
+                   "partials as a --sensor tree, every epoch), per-epoch = fresh noise each "
+                   "time a pair is drawn (an augmentation). Validation always uses fixed.")
 def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init_from,
           categories, recipe, epochs, batch_size, lr, milestones, init, pairing, workers, steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
-          no_progress, realism, backgrounds_dir, silhouette_source):
+          no_progress, realism, backgrounds_dir, silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -200,7 +218,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         raise click.UsageError(str(e)) from None
     batch_size = train_cfg.batch_size
     cats = _categories(categories)
-    pairs = _pairs(model_cfg, pairing)
+    pairs = _pairs(model_cfg, pairing, sensor, sensor_noise)
     resample = mixup = None
     if train_cfg.mode == "weak":
         from vipcdata.augment import Mixup, RangeImageResample, Resample
@@ -215,7 +233,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     val_loader = None
     if val_shards:
         val = _stream(val_shards, val_split, batch_size=batch_size, mode="once", seed=seed,
-                      pairs=pairs, categories=cats, shuffle=False)
+                      pairs=_pairs(model_cfg, pairing, sensor), categories=cats, shuffle=False)
         val_loader = make_loader(val, num_workers=workers, device=device)
 
     trainer = Trainer(model_cfg, train_cfg, out, resample=resample, mixup=mixup, device=device,
@@ -274,11 +292,14 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
               help="View pairing seed (fixed: the table is deterministic).")
 @click.option("--device", default=None)
 @realism_options
+@click.option("--sensor", default="none", show_default=True,
+              help=SENSOR_HELP + " The noise is the generation's: the scores equal those on "
+                                 "a `vipc generate --sensor` tree.")
 def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, workers, seed,
-             device, realism, backgrounds_dir):
+             device, realism, backgrounds_dir, sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
-    (seeded: the same perturbations for every model)."""
+    (seeded: the same perturbations for every model); --sensor on sensor partials."""
     import torch
 
     from vipcdata.loaders import make_loader
@@ -288,7 +309,8 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
-                     pairs=_pairs(model.config, pairing), categories=_categories(categories),
+                     pairs=_pairs(model.config, pairing, sensor),
+                     categories=_categories(categories),
                      shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
                             device=device, progress=True)
