@@ -1,4 +1,6 @@
-"""vipcdata.sensors: each error of the depth-sensor model against its closed form on planes."""
+"""vipcdata.sensors: each error of the depth-sensor model against its closed form on planes,
+the subset-first partial against measuring every pixel, and the loader's sensor against
+generation's."""
 
 import json
 import math
@@ -11,7 +13,13 @@ from vipcdata import layout
 from vipcdata.cameras import backproject
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.images import decode_depth, encode_depth
-from vipcdata.sensors import PRESETS, SensorModel, incidence_deg, sensor_model, sensor_partial
+from vipcdata.sensors import (
+    PRESETS,
+    SensorModel,
+    incidence_deg,
+    sensor_model,
+    sensor_partial,
+)
 
 K = np.array([[200.0, 0.0, 99.5], [0.0, 200.0, 99.5], [0.0, 0.0, 1.0]])
 SIZE = 200
