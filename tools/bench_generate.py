@@ -1,12 +1,14 @@
 """Benchmark `vipc generate`: per object on one core, or the executors side by side.
 
     python tools/bench_generate.py [--repeats 5] [--views 24] [--markdown]
-    python tools/bench_generate.py --partial-method depth [--sensor kinect-like]
+    python tools/bench_generate.py --partial-method depth [--sensor none,kinect-like]
     python tools/bench_generate.py --executors [--objects 16] [--workers 2] [--repeats 3]
 
 The first form pins itself to one core (and Mesa's llvmpipe to one thread): seconds per object
 (24 views, 224 px, 2048 points), views/s and the split between loading, sampling, rendering,
-visibility/depth and encoding.
+visibility/depth and encoding. With several ``--sensor`` entries the objects are made with each
+in turn (alternating, so drift on a busy machine hits them alike) and every row gets its ratio
+to the first entry's.
 
 ``--executors`` generates the same procedural objects into fresh trees with the local executor
 (a spawn pool of ``--workers`` processes) and with Ray (a local Ray of ``--workers`` CPUs,
@@ -55,25 +57,27 @@ def multi_part_mesh(path: Path) -> int:
     return sum(len(p.faces) for p in parts)
 
 
-def bench(task_factory, cfg, repeats: int):
+def bench(task_factory, cfgs: list, repeats: int) -> list:
+    """[(median s per object, {stage: median s})] per config, the configs alternating."""
     from vipcdata.generation.generate import build_object, commit_object
 
-    totals, stages = [], []
+    totals = [[] for _ in cfgs]
+    stages = [[] for _ in cfgs]
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats + 1):  # the first run warms the GL context up
             task = task_factory(r)
-            timings: dict = {}
-            t0 = time.perf_counter()
-            files = build_object(task, cfg, timings)
-            t1 = time.perf_counter()
-            commit_object(Path(tmp), task.key, files)
-            timings["write"] = time.perf_counter() - t1
-            if r:
-                totals.append(time.perf_counter() - t0)
-                stages.append(timings)
-    median = statistics.median(totals)
-    split = {k: statistics.median(s[k] for s in stages) for k in stages[0]}
-    return median, split
+            for c, cfg in enumerate(cfgs):
+                timings: dict = {}
+                t0 = time.perf_counter()
+                files = build_object(task, cfg, timings)
+                t1 = time.perf_counter()
+                commit_object(Path(tmp) / str(c), task.key, files)
+                timings["write"] = time.perf_counter() - t1
+                if r:
+                    totals[c].append(time.perf_counter() - t0)
+                    stages[c].append(timings)
+    return [(statistics.median(t), {k: statistics.median(s[k] for s in st) for k in st[0]})
+            for t, st in zip(totals, stages)]
 
 
 def _noop(x):
@@ -126,7 +130,9 @@ def main():
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--partial-method", default="samples", choices=("samples", "depth"))
-    ap.add_argument("--sensor", default="none", help="A vipcdata.sensors preset (with depth).")
+    ap.add_argument("--sensor", default="none",
+                    help="vipcdata.sensors presets (with depth), comma separated: each row's "
+                         "ratio is to the first.")
     ap.add_argument("--executors", action="store_true",
                     help="Local pool against Ray at the same worker count.")
     ap.add_argument("--objects", type=int, default=16)
@@ -143,8 +149,10 @@ def main():
 
     from vipcdata.sensors import sensor_model
 
-    cfg = GenerateConfig(views=args.views, partial_method=args.partial_method,
-                         sensor=sensor_model(args.sensor))
+    sensors = args.sensor.split(",")
+    cfgs = [GenerateConfig(views=args.views, partial_method=args.partial_method,
+                           sensor=sensor_model(name)) for name in sensors]
+    cfg = cfgs[0]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         mesh_path = Path(tmp) / "stool.glb"
@@ -160,14 +168,17 @@ def main():
             (f"multi-part mesh, {faces} faces", mesh_task),
         ]
         for name, factory in cases:
-            median, split = bench(factory, cfg, args.repeats)
-            rows.append((name, median, split))
+            results = bench(factory, cfgs, args.repeats)
+            for sensor, (median, split) in zip(sensors, results):
+                rows.append((name, sensor, median, split, median / results[0][0]))
 
-    stages = list(rows[0][2])
-    header = ["case", "s/object", "views/s", "objects/s"] + [f"{s} s" for s in stages]
+    stages = list(rows[0][3])
+    header = ["case", "sensor", "s/object", "vs first", "views/s", "objects/s"] + \
+        [f"{s} s" for s in stages]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for name, median, split in rows:
-        cells = [name, f"{median:.3f}", f"{args.views / median:.0f}", f"{1 / median:.2f}"]
+    for name, sensor, median, split, ratio in rows:
+        cells = [name, sensor, f"{median:.3f}", f"{ratio:.3f}", f"{args.views / median:.0f}",
+                 f"{1 / median:.2f}"]
         cells += [f"{split[s]:.3f}" for s in stages]
         lines.append("| " + " | ".join(cells) + " |")
     print("\n".join(lines))
