@@ -3,9 +3,12 @@
 :meth:`SensorModel.apply` turns one view's exact depth map (camera z, object units, 0 = no
 surface) into camera-frame points with the errors of a structured-light or active-stereo
 camera: axial noise growing with z^2, lateral jitter, disparity quantisation, dropout at grazing
-incidence and at depth discontinuities, and flying pixels at silhouette edges. `vipc generate
---sensor NAME --partial-method depth` uses it for every view (seeded per object and view);
-without ``--sensor`` partials are the clean ones, byte for byte.
+incidence and at depth discontinuities, and flying pixels at silhouette edges.
+:func:`sensor_partial` makes a view's partial from its depth map as stored, measuring only the
+pixels it needs; `vipc generate --sensor NAME --partial-method depth` uses it for every view
+(seeded per object and view, :func:`sensor_rng`), and so does the loader
+(``PairConfig.sensor``, on shards of ``vipc shard --depth``), getting the same partials; without
+``--sensor`` partials are the clean ones, byte for byte.
 
 Units: the sensor's parameters are in metres and in the real sensor's pixels; an object unit
 (the normalised object's radius) is ``metres_per_unit`` metres, so a chair of radius 0.5 m seen
