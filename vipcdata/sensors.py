@@ -57,7 +57,8 @@ class SensorModel:
         disparity_step_px: disparity quantisation step (0: none).
         lateral_sigma_px: jitter of each measurement's pixel position (image pixels).
         grazing_deg: (start, end): dropout probability grows linearly from 0 to 1 between these
-            angles between the surface normal and the viewing ray.
+            angles between the surface normal and the viewing ray (pixels with a missing
+            4-neighbour have no normal and are left to ``edge_dropout`` / flying pixels).
         edge_jump_m: a 4-neighbour this much nearer or farther marks a depth discontinuity.
         edge_dropout: probability that a pixel at a discontinuity or silhouette edge is lost.
         flying_fraction: probability that a kept silhouette-edge pixel becomes a flying pixel.
@@ -145,7 +146,9 @@ class SensorModel:
         silhouette = (near <= 0).any(axis=0)
         keep = np.ones(len(here), bool)
         if self.grazing_deg[0] < 90:
-            angle = np.where(silhouette, 90.0, incidence_deg(here, near, rows, cols, K))
+            # A pixel with a missing neighbour has no normal: its fate is the edge terms'
+            # (dropout, flying pixels), or flying pixels could never survive a grazing test.
+            angle = np.where(silhouette, 0.0, incidence_deg(here, near, rows, cols, K))
             lo, hi = self.grazing_deg
             keep &= rng.random(len(here)) * max(hi - lo, 1e-9) >= angle - lo  # p = ramp(angle)
         if self.edge_dropout > 0:

@@ -2,6 +2,7 @@
 the subset-first partial against measuring every pixel, and the loader's sensor against
 generation's."""
 
+import dataclasses
 import json
 import math
 
@@ -85,7 +86,7 @@ def test_grazing_dropout_follows_the_incidence_ramp():
         hit = depth > 0  # a steep plane passes behind the camera on one side
         pad = np.pad(hit, 1)
         whole = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
-        exact[~whole] = 90.0  # a missing neighbour: no normal, counted as grazing
+        exact[~whole] = 0.0  # a missing neighbour: no normal, left to the edge terms
         expect = np.mean(1 - np.clip((exact[hit] - 70.0) / 15.0, 0, 1))
         kept = len(model.apply(depth, K, rng)) / np.count_nonzero(depth > 0)
         assert kept == pytest.approx(expect, abs=0.01), tilt
@@ -119,6 +120,23 @@ def test_edges_drop_and_fly_only_at_discontinuities_and_silhouettes():
     on_edge = silhouette[depth > 0]
     assert (moved[~on_edge] == 0).all() and (moved[on_edge] > 0).all()
     assert moved.max() <= 0.05 / 0.5  # at most the extent, in object units
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_give_flying_pixels_at_silhouettes_with_grazing_dropout_on(name):
+    """Every preset has grazing dropout and flying pixels: silhouette pixels (no normal) must
+    reach the flying-pixel stage, so some measurements land far behind their surface."""
+    model = dataclasses.replace(PRESETS[name], axial_a_m=0.0, axial_b_per_m=0.0,
+                                stereo_subpixel_px=0.0, disparity_step_px=0.0, lateral_sigma_px=0.0)
+    depth = np.zeros((SIZE, SIZE))
+    depth[40:160, 40:160] = 2.0
+    pts = model.apply(depth, K, np.random.default_rng(0))
+    behind = pts[:, 2] - 2.0
+    silhouette = 4 * 119  # pixels on the square's border
+    flying = np.count_nonzero(behind > 1e-6)
+    expect = silhouette * (1 - model.edge_dropout) * model.flying_fraction
+    assert flying == pytest.approx(expect, rel=0.25)
+    assert behind.max() <= model.flying_extent_m / model.metres_per_unit + 1e-9
 
 
 def test_lateral_jitter_moves_pixels_by_sigma():
@@ -179,7 +197,7 @@ def reference_partial(model: SensorModel, depth: np.ndarray, count: int, rng) ->
     jump = (near > 0) & (np.abs(near - depth) > model.edge_jump_m / model.metres_per_unit)
     edge = silhouette | (hit & jump.any(axis=0))
     rows, cols = np.nonzero(hit)
-    angle = np.full(depth.shape, 90.0)
+    angle = np.zeros(depth.shape)  # silhouette pixels: no normal, only the edge terms
     inner = hit & ~silhouette
     angle[inner] = incidence_deg(depth[inner], near[:, inner], *np.nonzero(inner), K)
     lo, hi = model.grazing_deg
@@ -209,8 +227,7 @@ def test_measuring_only_the_needed_pixels_has_the_statistics_of_measuring_all():
     """sensor_partial measures ~count pixels in a random order; its partials must be
     distributed like the brute-force reference's: the same shares of silhouette-edge, step-edge,
     grazing and interior points, the same axial noise and flying pixels, and, when the view
-    has fewer measurements than points, the same number of distinct ones. (Grazing dropout
-    takes every silhouette pixel, which has no normal: edges and grazing are tested apart.)"""
+    has fewer measurements than points, the same number of distinct ones."""
     noise = dict(axial_a_m=0.002, axial_b_per_m=0.004, axial_z0_m=0.4)
     edges = SensorModel(**noise, edge_jump_m=0.05, edge_dropout=0.6, flying_fraction=0.4,
                         flying_extent_m=0.05)
@@ -252,7 +269,8 @@ def test_measuring_only_the_needed_pixels_has_the_statistics_of_measuring_all():
             assert 0.003 < b.mean(0)[2] < 0.01 and 0.005 < b.mean(0)[3] < 0.02
             assert b.mean(0)[5] > 0.2
         else:  # the steep half thinned
-            assert 0.2 < b.mean(0)[1] < 0.45 and b.mean(0)[3] == 0, b.mean(0)
+            # the outline has no normal and this model no edge terms: it stays
+            assert 0.2 < b.mean(0)[1] < 0.45 and b.mean(0)[3] > 0.005, b.mean(0)
     # More points than the view yields: every pixel measured, the survivors all distinct.
     few = depth.copy()
     few[:, 60:] = 0.0
