@@ -335,8 +335,10 @@ _SMALL = XMFnetConfig(
 
 # The small network at the protocol's output size, for the CPU demo and study: the 512
 # input points are all copied into the output and the 4 decoder branches add 384 points each
-# (2048 in all); the weak variant makes all 2048 with its decoder.
-_SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384)
+# (2048 in all); the weak variant makes all 2048 with its decoder. 64 tokens, not small's 32:
+# every decoded point is a convex mix of its branch's per-token points, and 32 anchors for
+# 384 points kept them off the surface (docs/RESULTS.md: CD 8.8 -> 6.2 at the same steps).
+_SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384, encoder_points=(256, 64))
 
 PRESETS: dict[str, XMFnetConfig] = {
     # The authors' networks, parameter for parameter (10,039,130 and 10,962,266).
