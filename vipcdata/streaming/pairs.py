@@ -10,7 +10,9 @@ A pair (partial view p, image view i) of one object becomes, in order (the refer
    reference's ``np.repeat`` up to N, then the first N);
 4. the image of view i becomes (3, S, S) float RGB in [0, 1] on the chosen background, with its
    silhouette and its camera (K, R, t) expressed in the same normalised frame as the clouds
-   (:func:`vipcdata.cameras.camera_in_frame`): projecting the GT with it lands on the silhouette.
+   (:func:`vipcdata.cameras.camera_in_frame`): projecting the GT with it lands on the silhouette;
+   image realism (:class:`vipcdata.streaming.realism.PairRealism`) changes it right after
+   compositing, in uint8.
 
 Batches are dicts (THE CONTRACT, docs/FORMAT.md "Loader batches"): ``partial`` (B, N, 3) float32,
 ``gt`` (B, P, 3) float32 (P = 2048 for the release and default trees), ``image`` (B, 3, S, S)
@@ -365,7 +367,7 @@ _TORCH_DTYPES = {np.float32: torch.float32, np.uint8: torch.uint8}
 
 
 def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
-                  image_dtype: str = "float32", arena=None) -> dict:
+                  image_dtype: str = "float32", arena=None, realism=None) -> dict:
     """Stack pairs from :func:`make_pair` into a batch (THE CONTRACT, module docstring).
 
     Args:
@@ -379,6 +381,9 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
         arena: a :class:`vipcdata.streaming.transport.SlotArena`: inside a worker, ``uint8`` batches go
             into one of its slots when one is free and large enough (``_slot`` entry instead
             of the tensors; :func:`to_float` reads it with ``arena``).
+        realism: a :class:`vipcdata.streaming.realism.PairRealism`: its transforms change each
+            pair's uint8 image right after it is composited, and the cameras; the silhouettes
+            stay the stored ones unless it replaces them.
     """
     cfg = cfg or PairConfig()
     B = len(pairs)
@@ -393,6 +398,10 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
     h = w = pairs[0]["image_size"]
     fields = transport_fields(B, cfg.points, cfg.gt_points if fps_gt else sizes.pop(), h, w,
                               bits=image_dtype == "uint8")
+    # Unpacked when needed: the float contract's silhouettes, or the realism's masks.
+    sils = _silhouettes(pairs, w) if realism is not None or image_dtype != "uint8" else None
+    if realism is not None:
+        realism.begin(sils)
     slot = arena.write(worker.id, fields) if arena is not None and shared else None
     if slot is not None:
         ref, out = slot
@@ -402,15 +411,13 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
                  for name, (shape, dtype) in fields.items()}
         out = {name: t.numpy() for name, t in batch.items()}
     try:
-        mean, scale = _fill(pairs, cfg, fps_gt, starts, out)
+        mean, scale = _fill(pairs, cfg, fps_gt, starts, out, realism, sils)
     except BaseException:
         if slot is not None:
             arena.release(ref)
         raise
     if image_dtype != "uint8":
-        batch["silhouette"] = torch.from_numpy(np.stack([
-            q["silhouette"] if q.get("silhouette") is not None
-            else np.unpackbits(q["silhouette_bits"], axis=-1, count=w) for q in pairs])[:, None])
+        batch["silhouette"] = torch.from_numpy(np.stack(sils)[:, None])
     # The image view's camera in the normalised frame of the clouds.
     cams = [camera_in_frame(q["R_world"], q["t_world"], q["rotation"], m.astype(np.float64),
                             float(sc)) for q, m, sc in zip(pairs, mean, scale)]
@@ -422,6 +429,8 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
         "view_partial": np.array([q["view_partial"] for q in pairs], dtype=np.int64),
         "view_image": np.array([q["view_image"] for q in pairs], dtype=np.int64),
     }
+    if realism is not None:
+        realism.finish(small)
     if shared:  # by value in the worker's message: no shared memory segment each
         batch["_small"] = SmallArrays(small)
     else:
@@ -430,19 +439,34 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
     return to_float(batch) if image_dtype == "float32" else batch
 
 
-def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict):
+def _silhouettes(pairs: list[dict], width: int) -> list[np.ndarray]:
+    """The pairs' silhouettes, unpacked: (S, S) uint8 {0, 1} each (a list: one fresh (B, S, S)
+    array would cost its page faults every batch)."""
+    return [q["silhouette"] if q.get("silhouette") is not None
+            else np.unpackbits(q["silhouette_bits"], axis=-1, count=width) for q in pairs]
+
+
+def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict, realism=None,
+          sils: list | None = None):
     """Write the batch's clouds, image planes and packed silhouettes (when ``out`` has
-    ``silhouette_bits``) into ``out``; return the GT means (B, 3) and scales (B,)."""
+    ``silhouette_bits``) into ``out``, each image through ``realism`` (with the silhouettes
+    ``sils``, (S, S) uint8 each, which it may replace) when given; return the GT means (B, 3)
+    and scales (B,)."""
     parts, gts, mean, scale = normalise(pairs)
     _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, out["partial"])
     _stack_points(gts, cfg.gt_points, fps_gt, starts, out["gt"])
     for b, q in enumerate(pairs):
         composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
+        if realism is not None:  # on the image just written, still in cache
+            realism.paint(b, out["image"][b], sils)
     bits = out.get("silhouette_bits")
     if bits is not None:
+        new = realism is not None and realism.replaces_silhouettes
         for b, q in enumerate(pairs):
-            bits[b, 0] = q["silhouette_bits"] if q.get("silhouette_bits") is not None \
-                else np.packbits(q["silhouette"], axis=-1)
+            if not new and q.get("silhouette_bits") is not None:
+                bits[b, 0] = q["silhouette_bits"]
+            else:
+                bits[b, 0] = np.packbits(sils[b] if new else q["silhouette"], axis=-1)
     return mean, scale
 
 

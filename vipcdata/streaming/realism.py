@@ -1,32 +1,56 @@
 """Image realism for training and evaluation: backgrounds, lighting, occluders, calibration error,
 and the image-thresholded silhouette of the paper.
 
-Batch transforms ``t(batch, generator) -> batch`` (the :class:`vipcdata.loaders.StreamConfig`
-``transforms`` contract, float32 batches), seeded by the stream. They change what the network
-sees and leave the data's truth alone: ``silhouette`` stays the stored (rendered) one unless
-:class:`ThresholdSilhouette` replaces it, and the cameras the rendering loss uses are perturbed
-only by :class:`CalibrationError`.
+Each transform runs two ways, drawing the same random numbers in the same order (``draw``):
+
+* as a batch transform ``t(batch, generator) -> batch`` (the :class:`vipcdata.loaders.StreamConfig`
+  ``transforms`` contract, float32 batches): the reference, and what a stream runs when its
+  transforms include others (e.g. :class:`vipcdata.augment.Mixup`);
+* inside :func:`vipcdata.streaming.pairs.collate_pairs` through :class:`PairRealism`, on each
+  pair's uint8 image right after it is composited (while it is in cache), which is what a
+  stream of realism transforms alone runs: tens of microseconds per pair instead of float32
+  passes over the batch, and the stream can send uint8 images. The two agree to within uint8
+  rounding (tests/vipcdata/test_realism.py; timings in docs/BENCHMARKS.md).
+
+Seeded by the stream. They change what the network sees and leave the data's truth alone:
+``silhouette`` stays the stored (rendered) one unless :class:`ThresholdSilhouette` replaces it,
+and the cameras the rendering loss uses are perturbed only by :class:`CalibrationError`.
 
 The foreground is the stored silhouette (exact ray casting): images arrive composited on black,
-so ``image + background * (1 - silhouette)`` puts a background behind the object (edge pixels
-keep their rendered colour).
+so ``min(image + background * (1 - silhouette), 1)`` puts a background behind the object (edge
+pixels keep their rendered colour).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 BACKGROUND_KINDS = ("solid", "texture", "images")
+PATTERNS = 64  # procedural textures in the bank
 
 
 def _uniform(lo_hi, shape, generator) -> torch.Tensor:
     lo, hi = lo_hi
     return lo + (hi - lo) * torch.rand(shape, generator=generator)
+
+
+def _levels(colour: np.ndarray) -> list[int]:
+    """(3,) float32 in [0, 1] -> the nearest uint8 levels (ties to even, as torch.round)."""
+    return np.rint(colour * np.float32(255)).astype(np.uint8).tolist()
+
+
+@functools.lru_cache(maxsize=4)
+def _coords(size: int) -> np.ndarray:
+    """(size,) float32 pixel centres from -1 to 1 (torch.linspace's)."""
+    return torch.linspace(-1, 1, size).numpy()
 
 
 @dataclass
@@ -48,63 +72,114 @@ class Backgrounds:
     def __post_init__(self):
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
-        self._pool, self._patterns = None, None
+        self._pool, self._patterns, self._levels = None, None, None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
-    def make(self, n: int, size: int, generator: torch.Generator) -> torch.Tensor:
-        """(n, 3, size, size) float backgrounds in [0, 1]."""
+    def draw(self, n: int, generator: torch.Generator) -> dict:
+        """The random numbers of n samples: ``on`` (n,) bool and, by kind, ``colour`` (n, 3)
+        (solid); ``pattern`` (n,) bank indices, ``flip`` (n,) bool (transposed), ``a``, ``b``
+        (n, 3) colours (texture); ``crops`` [(pool index, y, x, side, flip)] (images)."""
+        on = torch.rand(n, generator=generator) < self.p
         if self.kind == "solid":
-            return torch.rand(n, 3, 1, 1, generator=generator).expand(n, 3, size, size)
+            return {"on": on, "colour": torch.rand(n, 3, generator=generator)}
         if self.kind == "texture":
-            bank = self._bank(size)
-            pattern = bank[torch.randint(len(bank), (n,), generator=generator)]
+            pattern = torch.randint(PATTERNS, (n,), generator=generator)
             flip = torch.rand(n, generator=generator) < 0.5
-            pattern = torch.where(flip.view(n, 1, 1, 1), pattern.transpose(-1, -2), pattern)
-            a, b = torch.rand(2, n, 3, 1, 1, generator=generator)
-            return b + (a - b) * pattern  # two random colours
-        pool = self._pool
-        pick = torch.randint(len(pool), (n,), generator=generator)
-        out = torch.empty(n, 3, size, size)
-        for k, i in enumerate(pick.tolist()):
-            img = pool[i]
-            side = min(img.shape[1:])
+            a, b = torch.rand(2, n, 3, generator=generator)
+            return {"on": on, "pattern": pattern, "flip": flip, "a": a, "b": b}
+        crops = []
+        for i in torch.randint(len(self._pool), (n,), generator=generator).tolist():
+            side = min(self._pool[i].shape[1:])
             crop = int(_uniform((0.5, 1.0), (), generator) * side)
-            y = int(torch.randint(img.shape[1] - crop + 1, (), generator=generator))
-            x = int(torch.randint(img.shape[2] - crop + 1, (), generator=generator))
-            patch = img[None, :, y:y + crop, x:x + crop]
-            if torch.rand((), generator=generator) < 0.5:
-                patch = patch.flip(-1)
-            out[k] = F.interpolate(patch, size=(size, size), mode="area")[0]
-        return out
+            y = int(torch.randint(self._pool[i].shape[1] - crop + 1, (), generator=generator))
+            x = int(torch.randint(self._pool[i].shape[2] - crop + 1, (), generator=generator))
+            crops.append((i, y, x, crop, bool(torch.rand((), generator=generator) < 0.5)))
+        return {"on": on, "crops": crops}
 
-    def _bank(self, size: int, count: int = 64) -> torch.Tensor:
-        """(count, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
-        noise plus a grating of random angle and frequency (~0.1 ms per sample to colour and
-        blend, against ~4 ms to synthesise one)."""
+    def make(self, drawn: dict, size: int) -> torch.Tensor:
+        """(n, 3, size, size) float backgrounds in [0, 1] of :meth:`draw`'s numbers."""
+        n = len(drawn["on"])
+        if self.kind == "solid":
+            return drawn["colour"].view(n, 3, 1, 1).expand(n, 3, size, size)
+        if self.kind == "texture":
+            pattern = self._bank(size)[drawn["pattern"]]
+            pattern = torch.where(drawn["flip"].view(n, 1, 1, 1), pattern.transpose(-1, -2),
+                                  pattern)
+            a, b = drawn["a"].view(n, 3, 1, 1), drawn["b"].view(n, 3, 1, 1)
+            return b + (a - b) * pattern  # two random colours
+        return torch.stack([self._crop(c, size) for c in drawn["crops"]])
+
+    def _crop(self, crop: tuple, size: int) -> torch.Tensor:
+        """(3, size, size) float: one drawn crop of a pool image, resized."""
+        i, y, x, side, flip = crop
+        patch = self._pool[i][None, :, y:y + side, x:x + side]
+        if flip:
+            patch = patch.flip(-1)
+        return F.interpolate(patch, size=(size, size), mode="area")[0]
+
+    def _bank(self, size: int) -> torch.Tensor:
+        """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
+        noise plus a grating of random angle and frequency (~4 ms to synthesise one)."""
         if self._patterns is None or self._patterns.shape[-1] != size:
             g = torch.Generator().manual_seed(1234)
-            coarse = torch.rand(count, 1, 6, 6, generator=g)
+            coarse = torch.rand(PATTERNS, 1, 6, 6, generator=g)
             noise = F.interpolate(coarse, size=(size, size), mode="bicubic",
                                   align_corners=False).clamp(0, 1)
-            angle = _uniform((0, math.pi), (count, 1, 1, 1), g)
-            freq = _uniform((4, 24), (count, 1, 1, 1), g) * 2 * math.pi / size
+            angle = _uniform((0, math.pi), (PATTERNS, 1, 1, 1), g)
+            freq = _uniform((4, 24), (PATTERNS, 1, 1, 1), g) * 2 * math.pi / size
             yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
             phase = (xx * torch.cos(angle) + yy * torch.sin(angle)) * freq
             self._patterns = (0.6 * noise + 0.4 * (0.5 + 0.5 * torch.sin(phase))).clamp(0, 1)
         return self._patterns
 
+    def _bank_levels(self, size: int) -> np.ndarray:
+        """(2, PATTERNS, size, size) uint8: the bank as levels 0..255, then transposed (6.4 MB
+        at 224 px, once per worker: a pair's texture is then one arithmetic pass per channel)."""
+        if self._levels is None or self._levels.shape[-1] != size:
+            levels = (self._bank(size)[:, 0] * 255).round().to(torch.uint8)
+            self._levels = torch.stack([levels, levels.transpose(-1, -2)]).contiguous().numpy()
+        return self._levels
+
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
         img, sil = batch["image"], batch["silhouette"]
         n, _, size, _ = img.shape
-        on = torch.rand(n, generator=generator) < self.p
-        bg = self.make(n, size, generator).to(img.device, img.dtype)
-        out = torch.addcmul(img, bg, 1 - sil)
-        return {**batch, "image": torch.where(on.view(n, 1, 1, 1).to(img.device), out, img)}
+        drawn = self.draw(n, generator)
+        bg = self.make(drawn, size).to(img.device, img.dtype)
+        # Clipped: an edge pixel outside the silhouette already has some of the object's colour.
+        out = torch.addcmul(img, bg, 1 - sil).clamp_(max=1)
+        on = drawn["on"].view(n, 1, 1, 1).to(img.device)
+        return {**batch, "image": torch.where(on, out, img)}
+
+    def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
+        """Sample b's background behind ``image`` (3, S, S) uint8 in place: ``min(image +
+        background, 255)`` outside ``sil`` (S, S) uint8 {0, 1} (``box`` unused; ``drawn``:
+        :meth:`draw`'s, as numpy)."""
+        if not drawn["on"][b]:
+            return
+        outside = 1 - sil
+        if self.kind == "solid":
+            # A plane of the level, not a scalar: cv2's masked add of a scalar starts its thread
+            # pool, which hangs every later fork of the process (DataLoader workers).
+            for c, level in enumerate(_levels(drawn["colour"][b])):
+                cv2.add(image[c], np.full_like(sil, level), dst=image[c], mask=outside)
+            return
+        if self.kind == "images":
+            levels = (self._crop(drawn["crops"][b], image.shape[-1]) * 255).round_()
+            levels = levels.to(torch.uint8).numpy()
+            for c in range(3):
+                cv2.add(image[c], levels[c], dst=image[c], mask=outside)
+            return
+        pattern = self._bank_levels(image.shape[-1])[int(drawn["flip"][b]),
+                                                     int(drawn["pattern"][b])]
+        lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
+        for c in range(3):  # 255 lo + (hi - lo) pattern, rounded: the colours' blend in levels
+            bg = cv2.addWeighted(pattern, hi[c] - lo[c], pattern, 0.0, 255.0 * lo[c])
+            cv2.add(image[c], bg, dst=image[c], mask=outside)
 
 
 def _read_folder(folder) -> list[torch.Tensor]:
-    import cv2
+    from PIL import Image
 
     if folder is None or not Path(folder).is_dir():
         raise ValueError(f"background images: {folder} is not a folder")
@@ -116,8 +191,11 @@ def _read_folder(folder) -> list[torch.Tensor]:
         if img is None:
             raise ValueError(f"{path}: not a readable image")
         side = 256 / min(img.shape[:2])  # keep them small: crops are resized anyway
-        img = cv2.resize(img, None, fx=side, fy=side, interpolation=cv2.INTER_AREA)
-        pool.append(torch.from_numpy(img[..., ::-1].copy()).permute(2, 0, 1).float() / 255)
+        # Pillow's box filter, not cv2.resize: on large images that starts cv2's thread pool in
+        # this (often the main) process, and DataLoader workers forked after it hang.
+        small = Image.fromarray(np.ascontiguousarray(img[..., ::-1])).resize(
+            (round(img.shape[1] * side), round(img.shape[0] * side)), Image.BOX)
+        pool.append(torch.from_numpy(np.array(small)).permute(2, 0, 1).float() / 255)
     if not pool:
         raise ValueError(f"background images: no PNG or JPEG in {folder}")
     return pool
@@ -138,12 +216,18 @@ class Lighting:
     colour: tuple[float, float] = (0.85, 1.15)
     ramp: float = 0.4
 
+    def draw(self, n: int, generator: torch.Generator) -> dict:
+        """The random numbers of n samples: ``gain`` (n,), ``colour`` (n, 3), ``angle`` (n,)."""
+        return {"gain": _uniform(self.gain, (n,), generator),
+                "colour": _uniform(self.colour, (n, 3), generator),
+                "angle": _uniform((0, 2 * math.pi), (n,), generator)}
+
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
         img, sil = batch["image"], batch["silhouette"]
         n, _, size, _ = img.shape
-        gain = _uniform(self.gain, (n, 1, 1, 1), generator)
-        colour = _uniform(self.colour, (n, 3, 1, 1), generator)
-        angle = _uniform((0, 2 * math.pi), (n, 1, 1, 1), generator)
+        drawn = self.draw(n, generator)
+        gain, colour = drawn["gain"].view(n, 1, 1, 1), drawn["colour"].view(n, 3, 1, 1)
+        angle = drawn["angle"].view(n, 1, 1, 1)
         coords = torch.linspace(-1, 1, size)
         yy, xx = torch.meshgrid(coords, coords, indexing="ij")
         ramp = self.ramp * (xx * torch.cos(angle) + yy * torch.sin(angle)) / math.sqrt(2)
@@ -151,13 +235,63 @@ class Lighting:
         field = (gain * colour * (1 + ramp)).to(img.device).sub_(1).mul_(sil).add_(1)
         return {**batch, "image": field.mul_(img).clamp_(0, 1)}
 
+    def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
+        """Sample b's light on ``image`` (3, S, S) uint8 in place, inside ``sil`` (S, S) uint8
+        {0, 1}; only its bounding box ``box`` (x, y, w, h) is computed (``drawn``: :meth:`draw`'s,
+        as numpy)."""
+        x0, y0, w, h = box
+        if not w:
+            return
+        coords = _coords(image.shape[-1])
+        slope = self.ramp / math.sqrt(2)
+        angle = float(drawn["angle"][b])
+        # 1 + ramp is a plane: a column of row terms plus a row of column terms
+        field = (1 + slope * math.sin(angle) * coords[y0:y0 + h])[:, None] + \
+            slope * math.cos(angle) * coords[x0:x0 + w]
+        inside = sil[y0:y0 + h, x0:x0 + w]
+        for c, gain in enumerate((drawn["gain"][b] * drawn["colour"][b]).tolist()):
+            plane = image[c, y0:y0 + h, x0:x0 + w]
+            lit = cv2.multiply(plane, field, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
+            cv2.copyTo(lit, inside, plane)
+
+
+def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float, rect: bool):
+    """The occluder of :meth:`Occluders.draw`'s numbers over ``sil`` (S, S) uint8 {0, 1} with
+    bounding box ``box`` (x, y, w, h): (row slice, column slice, mask (h', w') bool over those,
+    covered share of the silhouette)."""
+    x0, y0, w, h = box
+    # x, y of the pixels in row-major order (as torch.nonzero), ~4x faster than np.nonzero
+    pts = cv2.findNonZero(np.ascontiguousarray(sil[y0:y0 + h, x0:x0 + w])).reshape(-1, 2)
+    cx, cy = pts[centre].tolist()
+    metric = np.array([aspect, 1 / aspect], np.float32)  # x, y scales of the shape's metric
+    d = np.array(pts.T, np.float32, order="C")  # (2, area): numpy is slow on rows of 2
+    d -= d[:, centre:centre + 1]
+    d *= metric[:, None]
+
+    def reach(dx, dy):  # the shape's size (squared for the ellipse) at which it reaches there
+        return np.maximum(np.abs(dx), np.abs(dy)) if rect else dx * dx + dy * dy
+
+    # Coverage at size r = share of silhouette pixels with reach <= r: a quantile.
+    need = max(1, math.ceil(fraction * len(pts)))
+    r = np.partition(reach(d[0], d[1]), need - 1)[need - 1]
+    # The shape lies within r / scale pixels of its centre on each axis (+1: rounding).
+    half = (math.sqrt(r) if not rect else float(r)) / metric + 1
+    size = sil.shape[0]
+    cols = slice(max(0, x0 + cx - int(half[0])), min(size, x0 + cx + int(half[0]) + 1))
+    rows = slice(max(0, y0 + cy - int(half[1])), min(size, y0 + cy + int(half[1]) + 1))
+    dx = (np.arange(cols.start, cols.stop) - (x0 + cx)).astype(np.float32) * metric[0]
+    dy = (np.arange(rows.start, rows.stop) - (y0 + cy)).astype(np.float32) * metric[1]
+    mask = reach(dx, dy[:, None]) <= r
+    covered = np.count_nonzero(mask & (sil[rows, cols] > 0)) / len(pts)
+    return rows, cols, mask, covered
+
 
 @dataclass
 class Occluders:
     """A random ellipse or rectangle in front of the object, centred on one of its pixels,
     covering a drawn fraction of its silhouette (the size is that quantile of the pixels'
-    distances in the shape's metric, so the fraction is met to one pixel), in a random colour. The stored
-    silhouette is unchanged; ``occluded`` (B,) gives the fraction covered.
+    distances in the shape's metric, so the fraction is met to one pixel), in a random colour.
+    The stored silhouette is unchanged; ``occluded`` (B,) gives the fraction covered.
 
     Attributes:
         fraction: range of the covered share of the silhouette.
@@ -167,36 +301,50 @@ class Occluders:
     fraction: tuple[float, float] = (0.1, 0.3)
     p: float = 1.0
 
+    def draw(self, silhouettes: np.ndarray, generator: torch.Generator) -> dict:
+        """The random numbers of the samples of ``silhouettes`` (B of (S, S), nonzero inside):
+        ``on`` (B,) bool (never on an empty silhouette), ``fraction`` (B,), ``centre`` (B,)
+        int64 (which silhouette pixel, in row-major order), ``aspect`` (B,), ``rect`` (B,)
+        bool, ``colour`` (B, 3)."""
+        n = len(silhouettes)
+        area = torch.tensor([np.count_nonzero(sil) for sil in silhouettes], dtype=torch.int64)
+        on = (torch.rand(n, generator=generator) < self.p) & (area > 0)
+        fraction = _uniform(self.fraction, (n,), generator)
+        centre = (torch.rand(n, generator=generator) * area).long()
+        return {"on": on, "fraction": fraction,
+                "centre": torch.minimum(centre, area - 1).clamp_(min=0),  # u area may round up
+                "aspect": _uniform((0.5, 2.0), (n,), generator),
+                "rect": torch.rand(n, generator=generator) < 0.5,
+                "colour": torch.rand(n, 3, generator=generator)}
+
+    @staticmethod
+    def _shape(sil: np.ndarray, box, drawn: dict, b: int):
+        return _occluder(sil, box, float(drawn["fraction"][b]), int(drawn["centre"][b]),
+                         float(drawn["aspect"][b]), bool(drawn["rect"][b]))
+
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
-        img, sil = batch["image"].clone(), batch["silhouette"]
-        n, _, size, _ = img.shape
-        covered = torch.zeros(n)
-        yy, xx = torch.meshgrid(torch.arange(size, dtype=torch.float32),
-                                torch.arange(size, dtype=torch.float32), indexing="ij")
-        for b in range(n):
-            inside = sil[b, 0] > 0.5
-            area = int(inside.sum())
-            if area == 0 or torch.rand((), generator=generator) >= self.p:
-                continue
-            want = float(_uniform(self.fraction, (), generator))
-            ys, xs = torch.nonzero(inside, as_tuple=True)
-            k = int(torch.randint(len(ys), (), generator=generator))
-            cy, cx = float(ys[k]), float(xs[k])
-            aspect = float(_uniform((0.5, 2.0), (), generator))
-            rect = bool(torch.rand((), generator=generator) < 0.5)
-
-            def reach(y, x):  # the shape's size at which it reaches (y, x)
-                dy, dx = (y - cy) / aspect, (x - cx) * aspect
-                return dy.abs().maximum(dx.abs()) if rect else torch.sqrt(dy * dy + dx * dx)
-
-            # Coverage at size r = share of silhouette pixels with reach <= r: a quantile.
-            need = max(1, math.ceil(want * area))
-            r = float(torch.kthvalue(reach(ys.float(), xs.float()), need).values)
-            mask = reach(yy, xx) <= r
-            colour = torch.rand(3, generator=generator).to(img.dtype)
-            img[b] = torch.where(mask, colour.view(3, 1, 1), img[b])
-            covered[b] = float((mask & inside).sum()) / area
+        img = batch["image"].clone()
+        inside = (batch["silhouette"][:, 0] > 0.5).cpu().numpy().view(np.uint8)
+        covered = torch.zeros(len(img))
+        drawn = self.draw(inside, generator)
+        for b in torch.nonzero(drawn["on"])[:, 0].tolist():
+            rows, cols, mask, covered[b] = self._shape(inside[b], cv2.boundingRect(inside[b]),
+                                                       drawn, b)
+            colour = drawn["colour"][b].to(img.device, img.dtype)
+            img[b, :, rows, cols][:, torch.from_numpy(mask).to(img.device)] = colour[:, None]
         return {**batch, "image": img, "occluded": covered}
+
+    def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> float:
+        """Sample b's occluder on ``image`` (3, S, S) uint8 in place, over ``sil`` (S, S) uint8
+        {0, 1} with bounding box ``box`` (``drawn``: :meth:`draw`'s, as numpy); returns the
+        share of the silhouette covered."""
+        if not drawn["on"][b]:
+            return 0.0
+        rows, cols, mask, covered = self._shape(sil, box, drawn, b)
+        for c, level in enumerate(_levels(drawn["colour"][b])):  # cv2: ~2x numpy's mask fill
+            region = image[c, rows, cols]
+            cv2.copyTo(np.full_like(region, level), mask.view(np.uint8), region)
+        return covered
 
 
 @dataclass
@@ -216,19 +364,28 @@ class CalibrationError:
     rotation_sigma_deg: float = 1.0
     translation_sigma: float = 0.02
 
-    def __call__(self, batch: dict, generator: torch.Generator) -> dict:
-        K, R, t = batch["K"].clone(), batch["R"], batch["t"]
-        n = K.shape[0]
-        f = 1 + self.focal_sigma * torch.randn(n, generator=generator)
+    def draw(self, n: int, generator: torch.Generator) -> dict:
+        """Standard normal draws of n samples: ``focal`` (n,), ``principal`` (n, 2), ``axis``
+        (n, 3), ``angle`` (n,), ``shift`` (n, 3)."""
+        names = (("focal", (n,)), ("principal", (n, 2)), ("axis", (n, 3)), ("angle", (n,)),
+                 ("shift", (n, 3)))
+        return {k: torch.randn(shape, generator=generator) for k, shape in names}
+
+    def perturb(self, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor, drawn: dict):
+        """(B, 3, 3), (B, 3, 3), (B, 3) cameras -> new ones with :meth:`draw`'s errors."""
+        K = K.clone()
+        f = 1 + self.focal_sigma * drawn["focal"]
         K[:, 0, 0] *= f
         K[:, 1, 1] *= f
-        K[:, :2, 2] += self.principal_sigma_px * torch.randn(n, 2, generator=generator)
-        axis = torch.randn(n, 3, generator=generator)
-        axis = axis / axis.norm(dim=1, keepdim=True)
-        angle = torch.randn(n, generator=generator) * math.radians(self.rotation_sigma_deg)
-        dR = _axis_angle(axis, angle).to(R.dtype)
-        t_new = t + self.translation_sigma * torch.randn(n, 3, generator=generator).to(t.dtype)
-        return {**batch, "K": K, "R": dR @ R, "t": t_new}
+        K[:, :2, 2] += self.principal_sigma_px * drawn["principal"]
+        axis = drawn["axis"] / drawn["axis"].norm(dim=1, keepdim=True)
+        dR = _axis_angle(axis, drawn["angle"] * math.radians(self.rotation_sigma_deg))
+        return K, dR.to(R.dtype) @ R, t + self.translation_sigma * drawn["shift"].to(t.dtype)
+
+    def __call__(self, batch: dict, generator: torch.Generator) -> dict:
+        drawn = self.draw(len(batch["K"]), generator)
+        K, R, t = self.perturb(batch["K"], batch["R"], batch["t"], drawn)
+        return {**batch, "K": K, "R": R, "t": t}
 
 
 def _axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -252,6 +409,85 @@ class ThresholdSilhouette:
         sil = (batch["image"].amax(dim=1, keepdim=True) > self.threshold).to(
             batch["silhouette"].dtype)
         return {**batch, "silhouette": sil}
+
+    def of_uint8(self, image: np.ndarray) -> np.ndarray:
+        """(3, S, S) uint8 image -> (S, S) uint8 {0, 1}: the levels whose float value
+        (level / 255) is above the threshold."""
+        above = np.arange(256, dtype=np.float32) / np.float32(255) > self.threshold
+        brightest = cv2.max(cv2.max(image[0], image[1]), image[2])
+        return (brightest >= np.argmax(above)).view(np.uint8) if above.any() else \
+            np.zeros_like(brightest)
+
+
+PAIR_TRANSFORMS = (Lighting, Backgrounds, Occluders, CalibrationError, ThresholdSilhouette)
+
+
+class PairRealism:
+    """Realism transforms inside :func:`vipcdata.streaming.pairs.collate_pairs`: each pair's
+    uint8 image is changed right after it is composited, the cameras once they are made. The
+    random numbers are the batch transforms' (same ``generator``, same order), so the batch is
+    theirs to within uint8 rounding.
+
+    collate_pairs calls :meth:`begin` with the batch's silhouettes, :meth:`paint` for each pair
+    and :meth:`finish` with the batch's cameras.
+    """
+
+    def __init__(self, transforms, generator: torch.Generator):
+        self.transforms, self.generator = tuple(transforms), generator
+        self.drawn, self.occluded = [], None
+        self.boxes = any(isinstance(t, (Lighting, Occluders)) for t in self.transforms)
+
+    @staticmethod
+    def handles(transforms) -> bool:
+        """Whether every one of ``transforms`` (at least one) is a realism transform."""
+        return bool(transforms) and all(isinstance(t, PAIR_TRANSFORMS) for t in transforms)
+
+    def begin(self, silhouettes: list) -> None:
+        """Draw every transform's numbers, in order; ``silhouettes``: B of (S, S) uint8
+        {0, 1}."""
+        n, self.drawn = len(silhouettes), []
+        for t in self.transforms:
+            if isinstance(t, ThresholdSilhouette):
+                self.drawn.append(None)
+            elif isinstance(t, CalibrationError):  # perturbs torch cameras
+                self.drawn.append(t.draw(n, self.generator))
+            else:  # numpy: a pair's numbers are then read without torch's per-call overhead
+                drawn = t.draw(silhouettes if isinstance(t, Occluders) else n, self.generator)
+                self.drawn.append({k: v.numpy() if isinstance(v, torch.Tensor) else v
+                                   for k, v in drawn.items()})
+        if any(isinstance(t, Occluders) for t in self.transforms):
+            self.occluded = np.zeros(n, np.float32)
+
+    @property
+    def replaces_silhouettes(self) -> bool:
+        """Whether the loss's silhouettes are not the stored ones (they are packed anew)."""
+        return any(isinstance(t, ThresholdSilhouette) for t in self.transforms)
+
+    def paint(self, b: int, image: np.ndarray, silhouettes: list) -> None:
+        """Pair b's composited ``image`` (3, S, S) uint8 changed in place; ``silhouettes`` (B of
+        (S, S) uint8 {0, 1}) are the masks, and the loss's: ThresholdSilhouette replaces
+        ``silhouettes[b]``."""
+        sil = silhouettes[b]
+        # The object's box, where lighting and occluders work (~10 us: only when they are on).
+        box = cv2.boundingRect(sil) if self.boxes else None
+        for t, drawn in zip(self.transforms, self.drawn):
+            if isinstance(t, ThresholdSilhouette):
+                sil = silhouettes[b] = t.of_uint8(image)
+                box = cv2.boundingRect(sil) if self.boxes else None
+            elif isinstance(t, Occluders):
+                self.occluded[b] = t.paint(image, sil, box, drawn, b)
+            elif not isinstance(t, CalibrationError):
+                t.paint(image, sil, box, drawn, b)
+
+    def finish(self, small: dict) -> None:
+        """Perturb ``small``'s cameras ``K``, ``R`` (B, 3, 3), ``t`` (B, 3) float32 (replaced);
+        add ``occluded`` (B,) float32 when there are occluders."""
+        for t, drawn in zip(self.transforms, self.drawn):
+            if isinstance(t, CalibrationError):
+                cams = t.perturb(*(torch.from_numpy(small[k]) for k in "KRt"), drawn)
+                small.update({k: c.numpy() for k, c in zip("KRt", cams)})
+        if self.occluded is not None:
+            small["occluded"] = self.occluded
 
 
 def realism_transforms(spec: str, folder: str | None = None) -> tuple:
