@@ -1,6 +1,10 @@
-"""vipcdata.streaming.realism: each transform does what it says and leaves the truth alone."""
+"""vipcdata.streaming.realism: each transform does what it says and leaves the truth alone, and
+its uint8 pair path (PairRealism, inside collate_pairs) gives the float batch transform's images
+to within uint8 rounding."""
 
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -12,10 +16,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from _shards_data import ours_shards, ours_tree  # noqa: E402,F401
 
-from vipcdata.loaders import ShardStream, StreamConfig  # noqa: E402
-from vipcdata.pairs import PairConfig  # noqa: E402
+from vipcdata.augment import Mixup  # noqa: E402
+from vipcdata.loaders import ShardStream, StreamConfig, make_loader  # noqa: E402
+from vipcdata.pairs import PairConfig, collate_pairs, expand, to_float  # noqa: E402
+from vipcdata.storage.codec import decode_sample  # noqa: E402
+from vipcdata.streaming.loaders import read_segment, shards_from_manifest  # noqa: E402
 from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting,  # noqa: E402
-                                        Occluders, ThresholdSilhouette, realism_transforms)
+                                        Occluders, PairRealism, ThresholdSilhouette,
+                                        realism_transforms)
 
 S = 48
 
@@ -130,3 +138,113 @@ def test_realism_names_and_the_stream(ours_shards):  # noqa: F811
     assert not torch.equal(a["image"], clean["image"])
     assert torch.equal(a["silhouette"], clean["silhouette"]) and torch.equal(a["gt"], clean["gt"])
     assert not torch.equal(a["K"], clean["K"])
+
+
+def shard_pairs(manifest, cfg, count=8):
+    """The first ``count`` pairs of a split, as make_pair gives them (stored crops, bits)."""
+    pairs = []
+    for info in shards_from_manifest(manifest):
+        for raw in read_segment(info):
+            pairs += [spec.make() for spec in expand(decode_sample(raw, info.url), cfg, seed=3)]
+            if len(pairs) >= count:
+                return pairs[:count]
+    return pairs
+
+
+def levels(image):
+    """float images -> their uint8 levels, clipped as uint8 clips."""
+    return (image.clamp(0, 1) * 255).round().to(torch.int16)
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("pool")
+    rng = np.random.default_rng(0)
+    for k, shape in enumerate(((30, 40, 3), (26, 26, 3))):  # smooth once enlarged by 10
+        coarse = rng.integers(0, 256, shape, dtype=np.uint8)
+        cv2.imwrite(str(folder / f"{k}.png"), np.kron(coarse, np.ones((10, 10, 1), np.uint8)))
+    return str(folder)
+
+
+@pytest.mark.parametrize("name", ["lighting", "solid", "texture", "images", "occluders",
+                                  "calibration", "threshold", "all"])
+def test_the_pair_path_is_the_float_transforms_in_uint8(ours_shards, pool, name):  # noqa: F811
+    cfg = PairConfig(points=64)
+    pairs = shard_pairs(ours_shards / "train.json", cfg)
+    transforms = {
+        "lighting": (Lighting(),), "solid": (Backgrounds("solid", p=0.7),),
+        "texture": (Backgrounds("texture"),), "images": (Backgrounds("images", pool),),
+        "occluders": (Occluders(),), "calibration": (CalibrationError(),),
+        "threshold": (Lighting(), ThresholdSilhouette(0.1)),
+        "all": realism_transforms("all", pool) + (ThresholdSilhouette(),)}[name]
+    clean = collate_pairs(pairs, cfg)
+    ref, g = clean, gen(5)
+    for t in transforms:
+        ref = t(ref, g)
+    fast = collate_pairs(pairs, cfg, realism=PairRealism(transforms, gen(5)))
+    diff = (levels(fast["image"]) - levels(ref["image"])).abs()
+    assert diff.max() <= 1, name
+    assert (diff == 0).float().mean() > 0.9, name  # off by one at rounding ties
+    if name != "calibration":
+        assert not torch.equal(fast["image"], clean["image"]), name
+    for k in ("K", "R", "t", "gt", "partial"):
+        assert torch.equal(fast[k], ref[k]), (name, k)
+    if "occluded" in ref:
+        assert torch.equal(fast["occluded"], ref["occluded"]), name
+        assert (fast["occluded"] > 0).all()
+    if any(isinstance(t, ThresholdSilhouette) for t in transforms):
+        # The fast image's own threshold; near the threshold rounding can flip a pixel.
+        level = 26 if name == "threshold" else 1
+        assert torch.equal(fast["silhouette"][:, 0] > 0,
+                           levels(fast["image"]).amax(1) >= level)
+        assert (fast["silhouette"] == ref["silhouette"]).float().mean() > 0.99
+    else:
+        assert torch.equal(fast["silhouette"], clean["silhouette"]), name
+    # uint8 transport: the same batch once converted
+    sent = to_float(collate_pairs(pairs, cfg, "uint8",
+                                  realism=PairRealism(transforms, gen(5))))
+    for k, v in fast.items():
+        assert torch.equal(sent[k], v) if isinstance(v, torch.Tensor) else sent[k] == v, k
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
+def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
+    """No OpenCV thread pool in the process that runs it: DataLoader workers forked after one
+    hang (in cv2.setNumThreads)."""
+    code = f"""if True:
+        import os, sys, torch
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_realism import shard_pairs
+        from vipcdata.pairs import PairConfig, collate_pairs
+        from vipcdata.streaming.realism import PairRealism, ThresholdSilhouette, realism_transforms
+        cfg = PairConfig(points=64)
+        pairs = shard_pairs({str(ours_shards / "train.json")!r}, cfg)
+        before = len(os.listdir("/proc/self/task"))
+        for ts in (realism_transforms("all", {pool!r}) + (ThresholdSilhouette(),),
+                   realism_transforms("lighting,solid,occluders")):
+            collate_pairs(pairs, cfg, "uint8", realism=PairRealism(ts, torch.Generator()))
+        print(len(os.listdir("/proc/self/task")) - before)
+    """
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "0"
+
+
+def test_realism_streams_send_uint8(ours_shards):  # noqa: F811
+    pairs = PairConfig(points=256)
+    cfg = StreamConfig(batch_size=4, mode="once", shuffle=False, pairs=pairs,
+                       transforms=realism_transforms("all"))
+    a = next(iter(ShardStream(ours_shards / "train.json", cfg)))
+    sent = next(iter(ShardStream(ours_shards / "train.json",
+                                 StreamConfig(**{**vars(cfg), "image_dtype": "uint8"}))))
+    assert sent["image"].dtype == torch.uint8 and "silhouette_bits" in sent
+    for k, v in to_float(sent).items():
+        assert torch.equal(v, a[k]) if isinstance(v, torch.Tensor) else v == a[k], k
+    loaded = next(iter(make_loader(ShardStream(ours_shards / "train.json", cfg), num_workers=1)))
+    assert torch.equal(loaded["image"], a["image"]) and torch.equal(loaded["K"], a["K"])
+    assert make_loader(ShardStream(ours_shards / "train.json", cfg),
+                       num_workers=0).loader.dataset.config.image_dtype == "uint8"
+    with pytest.raises(ValueError, match="other than image realism"):
+        StreamConfig(image_dtype="uint8", transforms=(Mixup(),))
+    assert not PairRealism.handles(realism_transforms("lighting") + (Mixup(),))

@@ -7,6 +7,9 @@ style::
     reader plan (rank x worker) -> read tar samples -> decode objects -> expand into pair specs
     -> shuffle buffer -> materialise pairs -> collate -> batch transforms (augmentations)
 
+Image realism alone (:mod:`vipcdata.streaming.realism`) runs inside collation instead, on each
+pair's uint8 image as it is composited; its batches can then travel as uint8.
+
 Distribution: the manifest's shard list is permuted per epoch (seed, epoch) and laid end to end;
 the S = world_size x num_workers readers each take a contiguous 1/S of its samples (a reader
 reads only the shards its range covers, at most two of them partly). So ranks and workers see disjoint
@@ -57,6 +60,7 @@ from .pairs import (
     to_float,
     transport_fields,
 )
+from .realism import PairRealism
 from .transport import SlotArena, layout_bytes
 
 MODES = ("exact", "once", "resampled")
@@ -81,12 +85,15 @@ class StreamConfig:
         pairs: pairing and preprocessing (:class:`vipcdata.pairs.PairConfig`).
         transforms: batch transforms ``f(batch, generator) -> batch`` run in the worker after
             collation, e.g. :class:`vipcdata.augment.Mixup`; the generator is seeded per batch.
+            When all are realism transforms (:class:`vipcdata.streaming.realism.PairRealism`)
+            they run inside collation on uint8 images instead (the same draws, the same images
+            to within uint8 rounding).
         categories: keep only these categories (names or synset ids; empty: all). With a
             manifest, counts, the rank/worker split and ``exact`` quotas follow the kept samples.
         image_dtype: ``float32`` (the contract) or ``uint8`` (the transport form of
             :func:`vipcdata.pairs.collate_pairs`, converted by :func:`vipcdata.pairs.to_float`;
             what :func:`make_loader` uses between processes). ``uint8`` cannot be combined with
-            ``transforms``.
+            ``transforms`` other than realism ones.
     """
 
     batch_size: int = 32
@@ -109,8 +116,10 @@ class StreamConfig:
             raise ValueError("errors must be 'raise' or 'warn'")
         if self.image_dtype not in ("float32", "uint8"):
             raise ValueError("image_dtype must be 'float32' or 'uint8'")
-        if self.image_dtype == "uint8" and self.transforms:
-            raise ValueError("batch transforms need float32 images (image_dtype='float32')")
+        if self.image_dtype == "uint8" and self.transforms and \
+                not PairRealism.handles(self.transforms):
+            raise ValueError("batch transforms other than image realism need float32 images "
+                             "(image_dtype='float32')")
         if self.batch_size < 1 or self.buffer < 0 or self.epoch_batches < 0:
             raise ValueError("batch_size must be >= 1, buffer and epoch_batches >= 0")
 
@@ -441,12 +450,16 @@ class ShardStream(IterableDataset):
 
     def _collate(self, pairs: list[dict], epoch: int, logical: int, k: int) -> dict:
         cfg = self.config
+        if not cfg.transforms:
+            return collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena)
+        gen = torch.Generator().manual_seed(
+            derive_seed(cfg.seed, epoch, self.rank, logical, k, "transforms"))
+        if PairRealism.handles(cfg.transforms):
+            return collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena,
+                                 PairRealism(cfg.transforms, gen))
         batch = collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena)
-        if cfg.transforms:
-            gen = torch.Generator().manual_seed(
-                derive_seed(cfg.seed, epoch, self.rank, logical, k, "transforms"))
-            for transform in cfg.transforms:
-                batch = transform(batch, gen)
+        for transform in cfg.transforms:
+            batch = transform(batch, gen)
         return batch
 
 
@@ -560,7 +573,8 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
     or an :class:`HDF5Pairs` (a DistributedSampler under torch.distributed, else a seeded
     shuffle).
 
-    Workers send uint8 images and packed silhouettes unless the stream runs batch transforms;
+    Workers send uint8 images and packed silhouettes unless the stream runs batch transforms
+    other than image realism;
     :class:`PairLoader` converts them (on ``device`` when given, e.g. ``"cuda"``). Workers are
     persistent by default. With ``shared_slots`` (and persistent workers), a stream's workers
     write their batches into shared memory slots made here (:func:`transport_arena`:
@@ -571,7 +585,7 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
     """
     kwargs.setdefault("persistent_workers", num_workers > 0)  # no fork and warm-up per epoch
     if isinstance(dataset, ShardStream):
-        if dataset.config.transforms:
+        if dataset.config.transforms and not PairRealism.handles(dataset.config.transforms):
             stream = dataset
         else:
             stream = dataset.with_config(image_dtype="uint8")
