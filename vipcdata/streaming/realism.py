@@ -90,10 +90,10 @@ class Backgrounds:
             return {"on": on, "pattern": pattern, "flip": flip, "a": a, "b": b}
         crops = []
         for i in torch.randint(len(self._pool), (n,), generator=generator).tolist():
-            side = min(self._pool[i].shape[1:])
-            crop = int(_uniform((0.5, 1.0), (), generator) * side)
-            y = int(torch.randint(self._pool[i].shape[1] - crop + 1, (), generator=generator))
-            x = int(torch.randint(self._pool[i].shape[2] - crop + 1, (), generator=generator))
+            height, width = self._pool[i].shape[:2]
+            crop = int(_uniform((0.5, 1.0), (), generator) * min(height, width))
+            y = int(torch.randint(height - crop + 1, (), generator=generator))
+            x = int(torch.randint(width - crop + 1, (), generator=generator))
             crops.append((i, y, x, crop, bool(torch.rand((), generator=generator) < 0.5)))
         return {"on": on, "crops": crops}
 
@@ -108,15 +108,17 @@ class Backgrounds:
                                   pattern)
             a, b = drawn["a"].view(n, 3, 1, 1), drawn["b"].view(n, 3, 1, 1)
             return b + (a - b) * pattern  # two random colours
-        return torch.stack([self._crop(c, size) for c in drawn["crops"]])
+        crops = np.stack([self._crop(c, size) for c in drawn["crops"]])
+        return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255
 
-    def _crop(self, crop: tuple, size: int) -> torch.Tensor:
-        """(3, size, size) float: one drawn crop of a pool image, resized."""
+    def _crop(self, crop: tuple, size: int) -> np.ndarray:
+        """(size, size, 3) uint8 RGB: one drawn crop of a pool image, resized (cv2's area
+        filter on uint8: ~0.1 ms, against 1.5 ms for torch's on float)."""
         i, y, x, side, flip = crop
-        patch = self._pool[i][None, :, y:y + side, x:x + side]
+        patch = self._pool[i][y:y + side, x:x + side]
         if flip:
-            patch = patch.flip(-1)
-        return F.interpolate(patch, size=(size, size), mode="area")[0]
+            patch = cv2.flip(patch, 1)
+        return cv2.resize(patch, (size, size), interpolation=cv2.INTER_AREA)
 
     def _bank(self, size: int) -> torch.Tensor:
         """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
@@ -165,10 +167,8 @@ class Backgrounds:
                 cv2.add(image[c], np.full_like(sil, level), dst=image[c], mask=outside)
             return
         if self.kind == "images":
-            levels = (self._crop(drawn["crops"][b], image.shape[-1]) * 255).round_()
-            levels = levels.to(torch.uint8).numpy()
-            for c in range(3):
-                cv2.add(image[c], levels[c], dst=image[c], mask=outside)
+            for c, plane in enumerate(cv2.split(self._crop(drawn["crops"][b], image.shape[-1]))):
+                cv2.add(image[c], plane, dst=image[c], mask=outside)
             return
         pattern = self._bank_levels(image.shape[-1])[int(drawn["flip"][b]),
                                                      int(drawn["pattern"][b])]
@@ -178,7 +178,8 @@ class Backgrounds:
             cv2.add(image[c], bg, dst=image[c], mask=outside)
 
 
-def _read_folder(folder) -> list[torch.Tensor]:
+def _read_folder(folder) -> list[np.ndarray]:
+    """The folder's images as (H, W, 3) uint8 RGB, their short side 256 px."""
     from PIL import Image
 
     if folder is None or not Path(folder).is_dir():
@@ -195,7 +196,7 @@ def _read_folder(folder) -> list[torch.Tensor]:
         # this (often the main) process, and DataLoader workers forked after it hang.
         small = Image.fromarray(np.ascontiguousarray(img[..., ::-1])).resize(
             (round(img.shape[1] * side), round(img.shape[0] * side)), Image.BOX)
-        pool.append(torch.from_numpy(np.array(small)).permute(2, 0, 1).float() / 255)
+        pool.append(np.array(small))
     if not pool:
         raise ValueError(f"background images: no PNG or JPEG in {folder}")
     return pool
@@ -415,8 +416,10 @@ class ThresholdSilhouette:
         (level / 255) is above the threshold."""
         above = np.arange(256, dtype=np.float32) / np.float32(255) > self.threshold
         brightest = cv2.max(cv2.max(image[0], image[1]), image[2])
-        return (brightest >= np.argmax(above)).view(np.uint8) if above.any() else \
-            np.zeros_like(brightest)
+        if not above.any():
+            return np.zeros_like(brightest)
+        # 1 where brightest > first level above - 1, i.e. >= it (cv2: ~3x numpy's compare)
+        return cv2.threshold(brightest, int(np.argmax(above)) - 1, 1, cv2.THRESH_BINARY)[1]
 
 
 PAIR_TRANSFORMS = (Lighting, Backgrounds, Occluders, CalibrationError, ThresholdSilhouette)
