@@ -1,13 +1,28 @@
-"""Time per sample of the augmentations on contract batches: the weakly supervised ones
-(vipcdata.augment) and image realism (vipcdata.streaming.realism).
+"""Time per sample of the augmentations: the weakly supervised ones (vipcdata.augment) on contract
+batches, and image realism (vipcdata.streaming.realism) on real 224 px pairs, both ways it runs.
 
     python tools/bench_augment.py [--repeats 7] [--threads 1] [--batch-size 32] [--points 2048]
+                                  [--work /tmp/vipc_bench_augment] [--backgrounds-dir DIR]
     python tools/bench_augment.py --sensors [--repeats 7]
 
-Each variant runs on a (B, N, 3) batch of partial-like clouds (a noisy half sphere: a partial seen
-from one side) and, for mixup, 224 px images and silhouettes; one warm-up call, then the median
-of ``--repeats`` timed calls, each with its own seed. Target (the issue): a few ms per sample at
-most.
+Point augmentations run on a (B, N, 3) batch of partial-like clouds (a noisy half sphere: a
+partial seen from one side) and, for mixup, 224 px images and silhouettes; one warm-up call,
+then the median of ``--repeats`` timed calls, each with its own seed. Target (the issue): a few
+ms per sample at most.
+
+Image realism runs on B pairs of real renders: ``vipc generate`` defaults at 8 views for 4
+procedural objects (made once under ``--work``, sharded, the pairs made by the stream's own
+``make_pair``: stored crops and packed silhouettes). Each round times, in turn:
+
+* ``collate_pairs(pairs, image_dtype="uint8")`` alone (the baseline: clouds, cameras and the
+  composition on black), and with each realism set through ``PairRealism`` (the pair path, what
+  a stream of realism transforms runs); the added cost is median(with) - median(without);
+* the composition on black alone (``vipcdata.images.composite`` per pair), for scale;
+* the float32 contract batch alone and then through the same transforms as batch transforms
+  (the float path, what runs when a stream mixes them with other transforms), added cost alike.
+
+Backgrounds ``images`` crop from ``--backgrounds-dir`` (default: 4 generated 400 x 300 noise
+photographs). Target (the issue): 0.2 ms per pair.
 
 ``--sensors`` times the loader's sensor partials instead (``PairConfig.sensor``): a procedural
 tree (224 px, 2048 points, depth-map partials) sharded with ``--depth``, every pair of it made
@@ -20,12 +35,21 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 
 from vipcdata.augment import Mixup, Resample
+from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
+from vipcdata.images import composite
+from vipcdata.pairs import PairConfig, collate_pairs, expand
+from vipcdata.storage.codec import decode_sample
+from vipcdata.storage.shards import ShardConfig, shard_tree
+from vipcdata.streaming.loaders import read_segment, shards_from_manifest
 from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting, Occluders,
-                                        ThresholdSilhouette)
+                                        PairRealism, ThresholdSilhouette, realism_transforms)
 
 
 def half_spheres(batch: int, n: int, generator: torch.Generator) -> torch.Tensor:
@@ -47,16 +71,11 @@ def timed(fn, repeats: int) -> float:
 
 def bench_sensors(repeats: int) -> None:
     import tempfile
-    from pathlib import Path
 
-    import numpy as np
-
-    from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
     from vipcdata.sensors import PRESETS
     from vipcdata.storage.hdf5 import HDF5Objects
-    from vipcdata.storage.shards import ShardConfig, shard_tree
     from vipcdata.storage.tree import SplitSpec
-    from vipcdata.streaming.pairs import PairConfig, PreparedObject, make_pair
+    from vipcdata.streaming.pairs import PreparedObject, make_pair
 
     tasks = procedural_tasks([(c, 1) for c in ("chair", "airplane", "table", "lamp")], 0)
     quiet = lambda m: None  # noqa: E731
@@ -99,36 +118,17 @@ def bench_sensors(repeats: int) -> None:
         print(f"| {name} | {t * 1e3:.3f} | {(t - base) * 1e3:.3f} | {t / base:.2f} |")
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (a loader worker: 1)")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--points", type=int, default=2048)
-    ap.add_argument("--sensors", action="store_true",
-                    help="Time PairConfig.sensor per pair instead (see above).")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    if args.sensors:
-        return bench_sensors(args.repeats)
+def point_augmentations(args) -> None:
     B, N = args.batch_size, args.points
     g = torch.Generator().manual_seed(0)
     pts = half_spheres(B, N, g)
     yy, xx = torch.meshgrid(torch.arange(224), torch.arange(224), indexing="ij")
     blob = ((((yy - 112) / 70.0) ** 2 + ((xx - 112) / 50.0) ** 2) <= 1).float()  # an object
     batch = {"partial": pts, "gt": half_spheres(B, N, g), "image": torch.rand(B, 3, 224, 224),
-             "silhouette": blob.expand(B, 1, 224, 224).clone(),
-             "K": torch.eye(3).expand(B, 3, 3).clone(), "R": torch.eye(3).expand(B, 3, 3).clone(),
-             "t": torch.zeros(B, 3)}
+             "silhouette": blob.expand(B, 1, 224, 224).clone()}
     variants = {f"Resample({m!r}, sampling={s!r})": Resample(method=m, sampling=s)
                 for m in ("viewpoint", "halfspace") for s in ("random", "fps")}
     variants.update({f"Mixup(sampling={s!r})": Mixup(sampling=s) for s in ("random", "fps")})
-    variants.update({"Lighting()": Lighting(), "Backgrounds('solid')": Backgrounds("solid"),
-                     "Backgrounds('texture')": Backgrounds("texture"), "Occluders()": Occluders(),
-                     "CalibrationError()": CalibrationError(),
-                     "ThresholdSilhouette()": ThresholdSilhouette()})
-    print(f"B={B}, N={N}, torch {torch.__version__}, {args.threads} thread(s), median of "
-          f"{args.repeats}")
     print("| augmentation | ms per batch | ms per sample |\n|---|---|---|")
     for name, aug in variants.items():
         if isinstance(aug, Resample):
@@ -139,6 +139,113 @@ def main(argv=None) -> None:
                 aug(batch, torch.Generator().manual_seed(seed))
         t = timed(fn, args.repeats)
         print(f"| `{name}` | {t * 1e3:.1f} | {t * 1e3 / B:.2f} |")
+
+
+def real_pairs(work: Path, count: int, cfg: PairConfig) -> list[dict]:
+    """``count`` pairs of 224 px renders (made once under ``work``)."""
+    tree, shards = work / "tree", work / "shards"
+    if not (shards / "train.json").is_file():
+        tasks = procedural_tasks([(c, 1) for c in ("airplane", "chair", "car", "lamp")], seed=0)
+        generate(tasks, tree, GenerateConfig(views=8), workers=1, progress=False)
+        shard_tree(tree, shards, ShardConfig(), workers=1, progress=False)
+    pairs = []
+    while len(pairs) < count:  # both splits, again until there are enough
+        for manifest in sorted(shards.glob("*.json")):
+            for info in shards_from_manifest(manifest):
+                for raw in read_segment(info):
+                    sample = decode_sample(raw, info.url)
+                    pairs += [s.make() for s in expand(sample, cfg, seed=len(pairs))]
+    return pairs[:count]
+
+
+def photographs(work: Path) -> str:
+    folder = work / "photos"
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for k in range(4):
+        noise = rng.integers(0, 256, (300, 400, 3), dtype=np.uint8)
+        cv2.imwrite(str(folder / f"{k}.png"), cv2.GaussianBlur(noise, (0, 0), 4))
+    return str(folder)
+
+
+def image_realism(args) -> None:
+    B, work = args.batch_size, Path(args.work)
+    cfg = PairConfig(points=args.points)
+    pairs = real_pairs(work, B, cfg)
+    folder = args.backgrounds_dir or photographs(work)
+    sets = {"Lighting()": (Lighting(),), "Backgrounds('solid')": (Backgrounds("solid"),),
+            "Backgrounds('texture')": (Backgrounds("texture"),),
+            "Backgrounds('images')": (Backgrounds("images", folder),),
+            "Occluders()": (Occluders(),), "CalibrationError()": (CalibrationError(),),
+            "ThresholdSilhouette()": (ThresholdSilhouette(),),
+            "lighting,backgrounds,occluders": realism_transforms(
+                "lighting,backgrounds,occluders"),
+            "all + ThresholdSilhouette()": realism_transforms("all") + (ThresholdSilhouette(),)}
+    size = pairs[0]["image_size"]
+    canvas = np.empty((3, size, size), np.uint8)
+
+    def compose(seed):
+        for q in pairs:
+            composite(q["image"], cfg.background, canvas, at=q["image_at"])
+
+    def pair_path(transforms):
+        def run(seed):
+            collate_pairs(pairs, cfg, "uint8", realism=PairRealism(
+                transforms, torch.Generator().manual_seed(seed)) if transforms else None)
+        return run
+
+    def float_path(transforms):
+        def run(seed):
+            batch, g = collate_pairs(pairs, cfg), torch.Generator().manual_seed(seed)
+            for t in transforms:
+                batch = t(batch, g)
+        return run
+
+    runs = {"compose": compose, "uint8": pair_path(()), "float32": float_path(())}
+    for name, ts in sets.items():
+        runs[("pair", name)], runs[("float", name)] = pair_path(ts), float_path(ts)
+    for fn in runs.values():  # warm-up: banks, pools, caches
+        fn(0)
+    times = {k: [] for k in runs}
+    for seed in range(1, args.repeats + 1):  # interleaved: other load hits all alike
+        for k, fn in runs.items():
+            start = time.perf_counter()
+            fn(seed)
+            times[k].append(time.perf_counter() - start)
+    ms = {k: statistics.median(v) * 1e3 / B for k, v in times.items()}
+    print(f"\n{B} pairs of 224 px renders, median of {args.repeats} interleaved rounds, ms per "
+          f"pair: composition on black {ms['compose']:.3f}, uint8 collation (with it) "
+          f"{ms['uint8']:.3f}, float32 collation {ms['float32']:.3f}\n")
+    print("| transforms | float32 batch transforms: added ms per sample | pair path (uint8): "
+          "added ms per pair | float / pair | pair added / composition on black |")
+    print("|---|---|---|---|---|")
+    for name in sets:
+        fl = ms[("float", name)] - ms["float32"]
+        pa = ms[("pair", name)] - ms["uint8"]
+        ratio = f"{fl / pa:.1f}" if pa > 0.005 else "-"
+        print(f"| `{name}` | {fl:.3f} | {pa:.3f} | {ratio} | {pa / ms['compose']:.2f} |")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (a loader worker: 1)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--points", type=int, default=2048)
+    ap.add_argument("--work", default="/tmp/vipc_bench_augment",
+                    help="where the renders for the realism rows are made, once")
+    ap.add_argument("--backgrounds-dir", help="photographs for Backgrounds('images')")
+    ap.add_argument("--sensors", action="store_true",
+                    help="Time PairConfig.sensor per pair instead (see above).")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.sensors:
+        return bench_sensors(args.repeats)
+    cv2.setNumThreads(1)  # as in a loader worker
+    print(f"B={args.batch_size}, N={args.points}, torch {torch.__version__}, {args.threads} "
+          f"thread(s), median of {args.repeats}")
+    point_augmentations(args)
+    image_realism(args)
 
 
 if __name__ == "__main__":
