@@ -342,9 +342,10 @@ class Occluders:
         if not drawn["on"][b]:
             return 0.0
         rows, cols, mask, covered = self._shape(sil, box, drawn, b)
+        plane = np.empty(mask.shape, np.uint8)
         for c, level in enumerate(_levels(drawn["colour"][b])):  # cv2: ~2x numpy's mask fill
-            region = image[c, rows, cols]
-            cv2.copyTo(np.full_like(region, level), mask.view(np.uint8), region)
+            plane.fill(level)
+            cv2.copyTo(plane, mask.view(np.uint8), image[c, rows, cols])
         return covered
 
 
