@@ -48,8 +48,15 @@ from vipcdata.pairs import PairConfig, collate_pairs, expand
 from vipcdata.storage.codec import decode_sample
 from vipcdata.storage.shards import ShardConfig, shard_tree
 from vipcdata.streaming.loaders import read_segment, shards_from_manifest
-from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting, Occluders,
-                                        PairRealism, ThresholdSilhouette, realism_transforms)
+from vipcdata.streaming.realism import (
+    Backgrounds,
+    CalibrationError,
+    Lighting,
+    Occluders,
+    PairRealism,
+    ThresholdSilhouette,
+    realism_transforms,
+)
 
 
 def half_spheres(batch: int, n: int, generator: torch.Generator) -> torch.Tensor:

@@ -21,9 +21,15 @@ from vipcdata.loaders import ShardStream, StreamConfig, make_loader  # noqa: E40
 from vipcdata.pairs import PairConfig, collate_pairs, expand, to_float  # noqa: E402
 from vipcdata.storage.codec import decode_sample  # noqa: E402
 from vipcdata.streaming.loaders import read_segment, shards_from_manifest  # noqa: E402
-from vipcdata.streaming.realism import (Backgrounds, CalibrationError, Lighting,  # noqa: E402
-                                        Occluders, PairRealism, ThresholdSilhouette,
-                                        realism_transforms)
+from vipcdata.streaming.realism import (  # noqa: E402
+    Backgrounds,
+    CalibrationError,
+    Lighting,
+    Occluders,
+    PairRealism,
+    ThresholdSilhouette,
+    realism_transforms,
+)
 
 S = 48
 
