@@ -40,7 +40,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .images import decode_depth
+from .images import DEPTH_LEVELS
 
 
 @dataclass(frozen=True)
@@ -131,7 +131,8 @@ class SensorModel:
     def measure(self, here: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                 K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The measurements of some pixels of a view, each independent of the others given the
-        depth map, so any subset of pixels can be measured alone.
+        depth map, so any subset of pixels can be measured alone: :meth:`kept`, then
+        :meth:`points` of the pixels kept.
 
         Args:
             here: (M,) float exact camera z of the pixels (object units, > 0).
@@ -144,45 +145,96 @@ class SensorModel:
         """
         here, near = here.astype(np.float64), near.astype(np.float64)
         silhouette = (near <= 0).any(axis=0)
-        keep = np.ones(len(here), bool)
-        if self.grazing_deg[0] < 90:
-            # A pixel with a missing neighbour has no normal: its fate is the edge terms'
-            # (dropout, flying pixels), or flying pixels could never survive a grazing test.
-            angle = np.where(silhouette, 0.0, incidence_deg(here, near, rows, cols, K))
-            lo, hi = self.grazing_deg
-            keep &= rng.random(len(here)) * max(hi - lo, 1e-9) >= angle - lo  # p = ramp(angle)
+        near = np.where(near > 0, near, here)  # stand-ins: a silhouette pixel has no normal
+        a, b = (cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]
+        keep = np.flatnonzero(self.kept(here, near, silhouette, a, b, K, 1.0, rng))
+        return self.points(here[keep], silhouette[keep], a[keep], b[keep], K, rng)
+
+    def kept(self, z: np.ndarray, near: np.ndarray, silhouette: np.ndarray, a: np.ndarray,
+             b: np.ndarray, K: np.ndarray, unit: float, rng: np.random.Generator) -> np.ndarray:
+        """Which pixels survive grazing and edge dropout: (M,) bool.
+
+        Args:
+            z: (M,) float camera z of the pixels, near: (4, M) float of their 4-neighbours (up,
+                down, left, right; where one is missing, any positive value), both in steps
+                of ``unit`` object units (the incidence is scale-free).
+            silhouette: (M,) bool: a neighbour is missing.
+            a, b: (M,) float the pixels' rays, x / z and y / z.
+            K: (3, 3) intrinsics. rng: where the random decisions come from.
+        """
+        keep = np.ones(len(z), bool)
+        lo, hi = self.grazing_deg
+        graze = edge = np.empty(0, np.intp)
+        if lo < 90:
+            # Pixels facing the camera closer than the ramp's start always stay: only the
+            # others need their angle, and a random number.
+            inv = inv_cos2_incidence(near, a, b, K)
+            graze = np.flatnonzero((inv > 1.0 / math.cos(math.radians(lo)) ** 2) & ~silhouette)
         if self.edge_dropout > 0:
-            jump = self.edge_jump_m / self.metres_per_unit
-            edge = silhouette | (np.abs(near - here) > jump).any(axis=0)
-            keep &= ~(edge & (rng.random(len(here)) < self.edge_dropout))
-        # Dropout decided: the rest of the model only for the pixels kept.
-        z, silhouette = here[keep] * self.metres_per_unit, silhouette[keep]  # metres from here
-        u, v = cols[keep].astype(np.float64), rows[keep].astype(np.float64)
-        n = len(z)
-        if self.flying_fraction > 0:
-            fly = silhouette & (rng.random(n) < self.flying_fraction)
-            z = z + fly * rng.uniform(0.0, self.flying_extent_m, n)
-        sigma = self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + \
-            z * z * self.stereo_subpixel_px / (self.stereo_focal_px * self.stereo_baseline_m)
-        if np.any(sigma > 0):
-            z = z + rng.standard_normal(n) * sigma
-        if self.disparity_step_px > 0:
-            fb = self.stereo_focal_px * self.stereo_baseline_m
-            step = self.disparity_step_px
-            z = fb / np.maximum(np.round(fb / np.maximum(z, 1e-9) / step), 1.0) / step
-        if self.lateral_sigma_px > 0:
-            jitter = rng.standard_normal((2, n)) * self.lateral_sigma_px
-            u, v = u + jitter[0], v + jitter[1]
-        ok = z > 0
-        z = z[ok] / self.metres_per_unit
-        x = (u[ok] - K[0, 2]) / K[0, 0] * z
-        y = (v[ok] - K[1, 2]) / K[1, 1] * z
-        return np.stack([x, y, z], axis=1)
+            jump = self.edge_jump_m / self.metres_per_unit / unit
+            edge = np.flatnonzero(silhouette | (np.abs(near - z) > jump).any(axis=0))
+        u = uniforms(rng, len(graze) + len(edge))  # one draw for every decision
+        if len(graze):
+            angle = np.degrees(np.arccos(np.sqrt(1.0 / inv[graze])))
+            keep[graze[u[:len(graze)] * max(hi - lo, 1e-9) < angle - lo]] = False  # ramp(angle)
+        if len(edge):
+            keep[edge[u[len(graze):] < self.edge_dropout]] = False
+        return keep
+
+    def points(self, z: np.ndarray, silhouette: np.ndarray, a: np.ndarray, b: np.ndarray,
+               K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """What the sensor measures of pixels it keeps: flying pixels, axial noise, disparity
+        quantisation, lateral jitter, back-projection.
+
+        Args:
+            z: (M,) float exact camera z (object units), silhouette: (M,) bool, a, b: (M,) float
+                the rays (x / z, y / z) of the pixels. K: (3, 3) intrinsics. rng: the noise's.
+        Returns:
+            (M', 3) camera-frame points in the dtype of ``z``, M' <= M (noise may push z <= 0).
+        """
+        n, mpu = len(z), self.metres_per_unit
+        fly = np.flatnonzero(silhouette) if self.flying_fraction > 0 else np.empty(0, np.intp)
+        fb = self.stereo_focal_px * self.stereo_baseline_m
+        # sigma(z) = a + b (z - z0)^2 + z^2 subpixel / fb (metres) as a polynomial in z in
+        # object units, times 1 / mpu: Horner's rule, 4 operations.
+        c2 = (self.axial_b_per_m + self.stereo_subpixel_px / fb) * mpu
+        c1 = -2.0 * self.axial_b_per_m * self.axial_z0_m
+        c0 = (self.axial_a_m + self.axial_b_per_m * self.axial_z0_m ** 2) / mpu
+        axial = bool(c2 or c1 or c0)
+        lateral = self.lateral_sigma_px > 0
+        normals = n * (axial + 2 * lateral)
+        f = len(fly)
+        u = uniforms(rng, 2 * f + 2 * (-(-normals // 2)))  # one draw for all the noise
+        if f:
+            z = z.copy()
+            z[fly] += np.where(u[:f] < self.flying_fraction,
+                               u[f:2 * f] * (self.flying_extent_m / mpu), 0.0)
+        g = gaussians(u[2 * f:])
+        if axial:
+            z = z + g[:n] * ((c2 * z + c1) * z + c0)
+        quantised = self.disparity_step_px > 0
+        if quantised:
+            levels = fb / self.disparity_step_px / mpu  # disparity steps x z, object units
+            z = levels / np.maximum(np.round(levels / np.maximum(z, 1e-9)), 1.0)
+        if lateral:
+            jitter = g[n * axial:normals].reshape(2, n)
+            a = a + jitter[0] * (self.lateral_sigma_px / K[0, 0])
+            b = b + jitter[1] * (self.lateral_sigma_px / K[1, 1])
+        if axial and not quantised:  # noise may have pushed z through 0 (quantised z is > 0)
+            ok = z > 0
+            z, a, b = z[ok], a[ok], b[ok]
+        out = np.empty((len(z), 3), z.dtype)
+        np.multiply(a, z, out=out[:, 0])
+        np.multiply(b, z, out=out[:, 1])
+        out[:, 2] = z
+        return out
 
 
 # Pixels measured first: this many times the points asked for (the presets keep 70-95% of a
 # view's pixels, thin parts being mostly edges); then more at the yield seen, if short.
 DRAW_MARGIN = 1.35
+# A pixel's 4-neighbours in the padded map (up, down, left, right), as offsets per row stride.
+_AROUND = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
 
 
 def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float,
@@ -197,7 +249,8 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     the first ``count`` kept are the partial; as each pixel's fate is independent of the order,
     they are a uniform subset of what the whole map would give. The order is drawn over the
     covered pixels in pixel order, so the whole map or any crop of it holding its surface
-    (``at`` saying where) gives the same partial.
+    (``at`` saying where) gives the same partial. Computed in float32 (its rounding, ~1e-7
+    relative, is far below the codes' depth step).
 
     Args:
         code: (h, w) uint16 depth codes (:func:`vipcdata.images.encode_depth`; 0 = background)
@@ -207,38 +260,75 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
         count: points in the partial.
         at: (y0, x0) where ``code`` sits in the view's image.
     Returns:
-        (count, 3) float64 world points in random order, and how many distinct measurements
+        (count, 3) float32 world points in random order, and how many distinct measurements
         they hold (``count`` unless the map ran out).
     Raises:
         ValueError: the map is empty or the sensor measured none of its pixels.
     """
     h, w = code.shape
-    covered = np.flatnonzero(code.ravel() > 0)  # pixel order, whatever box holds them
+    stride = w + 2
+    padded = np.zeros((h + 2, stride), np.uint16)  # the neighbours beyond it are background
+    padded[1:-1, 1:-1] = code
+    padded = padded.ravel()
+    covered = np.flatnonzero(padded > 0)  # pixel order, whatever box holds them
     if len(covered) == 0:
         raise ValueError("the depth map is empty")
     order = covered[rng.permutation(len(covered))]
-    padded = np.zeros((h + 2, w + 2), code.dtype)  # the neighbours beyond it are background
-    padded[1:-1, 1:-1] = code
-    padded, stride = padded.ravel(), w + 2
+    # z = near + (code - 1) step: dropout works on code + off = z / step (it is scale-free).
+    step = (far - near) / DEPTH_LEVELS
+    off = np.float32(near / step - 1.0)
+    # The rays x / z, y / z of the padded map's columns and rows.
+    ray_x = ((np.arange(stride) + (at[1] - 1 - K[0, 2])) / K[0, 0]).astype(np.float32)
+    ray_y = ((np.arange(h + 2) + (at[0] - 1 - K[1, 2])) / K[1, 1]).astype(np.float32)
+    around = _AROUND @ [stride, 1]
     parts, have, drawn = [], 0, 0
     k = int(count * DRAW_MARGIN) + 16
     while have < count and drawn < len(order):
         idx = order[drawn:drawn + k]
         drawn += len(idx)
-        r, c = np.divmod(idx, w)
-        p = (r + 1) * stride + c + 1
-        z = decode_depth(padded[np.stack([p, p - stride, p + stride, p - 1, p + 1])], near, far)
-        parts.append(model.measure(z[0], z[1:], r + at[0], c + at[1], K, rng))
+        here, nb = padded[idx], padded[idx + around[:, None]]  # (k,), (4, k) codes
+        missing = nb == 0
+        silhouette = missing.any(axis=0)
+        z = here.astype(np.float32) + off
+        nz = np.where(missing, here, nb).astype(np.float32) + off  # a missing one: its own z
+        r, c = np.divmod(idx, stride)
+        a, b = ray_x[c], ray_y[r]
+        keep = np.flatnonzero(model.kept(z, nz, silhouette, a, b, K, step, rng))[:count - have]
+        parts.append(model.points(z[keep] * np.float32(step), silhouette[keep], a[keep],
+                                  b[keep], K, rng))
         have += len(parts[-1])
         k = int((count - have) * DRAW_MARGIN * drawn / max(have, 1)) + 16  # at the yield seen
     if have == 0:
         raise ValueError("the sensor measured nothing in this view")
-    cam = np.concatenate(parts)[:count]
+    cam = np.concatenate(parts) if len(parts) > 1 else parts[0]
     distinct = len(cam)
     if distinct < count:
         cam = np.concatenate([cam, cam[rng.integers(0, distinct, count - distinct)]])
     world = cv2.transform(cam.reshape(-1, 1, 3), np.concatenate([R.T, -R.T @ t[:, None]], 1))
     return world.reshape(-1, 3), distinct  # R^T (x - t) by cv2: SIMD, numpy's matmul is not
+
+
+def uniforms(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n,) float32 uniform on [0, 1) in steps of 2^-24, two from each of the generator's raw
+    64-bit draws (~1.5x faster than ``Generator.random``, the same on any byte order)."""
+    raw = rng.bit_generator.random_raw(-(-n // 2))
+    u = np.empty((2, len(raw)), np.float32)
+    u[0], u[1] = raw >> 40, raw & 0xFFFFFF
+    u *= np.float32(2.0 ** -24)
+    return u.ravel()[:n]
+
+
+def gaussians(u: np.ndarray) -> np.ndarray:
+    """(2 (n // 2),) standard normals from (n,) float32 uniforms on [0, 1), by Box-Muller in
+    float32 (~4x faster than ``Generator.standard_normal``; |x| < 5.8 from 24-bit uniforms)."""
+    m = len(u) // 2
+    r = np.sqrt(np.log(1.0 - u[:m]) * np.float32(-2.0))  # 1 - u in (0, 1]
+    theta = u[m:2 * m] * np.float32(2.0 * math.pi)
+    out = np.empty((2, m), np.float32)
+    np.cos(theta, out=out[0])
+    np.sin(theta, out=out[1])
+    out *= r
+    return out.ravel()
 
 
 def sensor_rng(seed: int, synset: str, model: str, view: int) -> np.random.Generator:
@@ -249,24 +339,30 @@ def sensor_rng(seed: int, synset: str, model: str, view: int) -> np.random.Gener
     return np.random.default_rng(int.from_bytes(digest[:16], "little"))
 
 
+def inv_cos2_incidence(near: np.ndarray, a: np.ndarray, b: np.ndarray,
+                       K: np.ndarray) -> np.ndarray:
+    """1 / cos^2 of the angle between the surface normal and the viewing ray (M,), the normal
+    from central differences of the back-projected 4-neighbours ``near`` (4, M) (up, down,
+    left, right; all present, any common scale) at pixels whose rays are (a, b, 1)."""
+    # The cross product of the central differences in closed form (~10x faster than points
+    # stacked into (M, 3) and np.cross / norm): scaled so that its dot product with the ray
+    # is 1, the normal is (-P, -Q, 1 + a P + b Q), P = fx (right - left) / (right + left) and
+    # Q = fy (down - up) / (down + up).
+    g = (near[1::2] - near[0::2]) / (near[1::2] + near[0::2])  # (down - up, right - left) / sums
+    g *= np.array([[K[1, 1]], [K[0, 0]]], g.dtype)
+    q, p = g
+    t = 1.0 + a * p + b * q
+    return (p * p + q * q + t * t) * (1.0 + a * a + b * b)
+
+
 def incidence_deg(z: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                   K: np.ndarray) -> np.ndarray:
     """Angle (degrees) between the surface normal and the viewing ray at pixels (rows, cols)
     of depth ``z`` (M,), the normal from central differences of the back-projected 4-neighbours
-    ``near`` (4, M) (up, down, left, right; all present)."""
-    # The cross product of the central differences in closed form (~10x faster than points
-    # stacked into (M, 3) and np.cross / norm): with p, q the horizontal and vertical depth
-    # differences and sx, sy the neighbours' depth sums over the focal lengths, the normal is
-    # (-p sy, -q sx, a p sy + b q sx + sx sy) for the ray (a, b, 1), and its dot product with
-    # the ray is sx sy.
+    ``near`` (4, M) (up, down, left, right; all present): see :func:`inv_cos2_incidence`."""
     a, b = (cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]
-    up, down, left, right = near
-    p, q = right - left, down - up
-    sx, sy = (right + left) / K[0, 0], (down + up) / K[1, 1]
-    nz = a * p * sy + b * q * sx + sx * sy
-    norms = np.sqrt(((p * sy) ** 2 + (q * sx) ** 2 + nz * nz) * (a * a + b * b + 1.0))
-    cos = np.abs(sx * sy) / np.maximum(norms, 1e-30)
-    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+    inv = inv_cos2_incidence(np.asarray(near, np.float64), a, b, K)
+    return np.degrees(np.arccos(np.minimum(np.sqrt(1.0 / inv), 1.0)))
 
 
 PRESETS = {
