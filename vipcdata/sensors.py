@@ -145,7 +145,6 @@ class SensorModel:
         """
         here, near = here.astype(np.float64), near.astype(np.float64)
         silhouette = (near <= 0).any(axis=0)
-        near = np.where(near > 0, near, here)  # stand-ins: a silhouette pixel has no normal
         a, b = (cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1]
         keep = np.flatnonzero(self.kept(here, near, silhouette, a, b, K, 1.0, rng))
         return self.points(here[keep], silhouette[keep], a[keep], b[keep], K, rng)
@@ -156,8 +155,8 @@ class SensorModel:
 
         Args:
             z: (M,) float camera z of the pixels, near: (4, M) float of their 4-neighbours (up,
-                down, left, right; where one is missing, any positive value), both in steps
-                of ``unit`` object units (the incidence is scale-free).
+                down, left, right; any value where one is missing), both in steps of ``unit``
+                object units (the incidence is scale-free).
             silhouette: (M,) bool: a neighbour is missing.
             a, b: (M,) float the pixels' rays, x / z and y / z.
             K: (3, 3) intrinsics. rng: where the random decisions come from.
@@ -168,12 +167,13 @@ class SensorModel:
         if lo < 90:
             # Pixels facing the camera closer than the ramp's start always stay: only the
             # others need their angle, and a random number.
-            inv = inv_cos2_incidence(near, a, b, K)
+            with np.errstate(divide="ignore", invalid="ignore"):  # silhouettes: not used
+                inv = inv_cos2_incidence(near, a, b, K)
             graze = np.flatnonzero((inv > 1.0 / math.cos(math.radians(lo)) ** 2) & ~silhouette)
         if self.edge_dropout > 0:
             jump = self.edge_jump_m / self.metres_per_unit / unit
             edge = np.flatnonzero(silhouette | (np.abs(near - z) > jump).any(axis=0))
-        u = uniforms(rng, len(graze) + len(edge))  # one draw for every decision
+        u = rng.random(len(graze) + len(edge), np.float32)  # one draw for every decision
         if len(graze):
             angle = np.degrees(np.arccos(np.sqrt(1.0 / inv[graze])))
             keep[graze[u[:len(graze)] * max(hi - lo, 1e-9) < angle - lo]] = False  # ramp(angle)
@@ -204,7 +204,7 @@ class SensorModel:
         lateral = self.lateral_sigma_px > 0
         normals = n * (axial + 2 * lateral)
         f = len(fly)
-        u = uniforms(rng, 2 * f + 2 * (-(-normals // 2)))  # one draw for all the noise
+        u = rng.random(2 * f + 2 * (-(-normals // 2)), np.float32)  # one draw for all noise
         if f:
             z = z.copy()
             z[fly] += np.where(u[:f] < self.flying_fraction,
@@ -233,8 +233,8 @@ class SensorModel:
 # Pixels measured first: this many times the points asked for (the presets keep 70-95% of a
 # view's pixels, thin parts being mostly edges); then more at the yield seen, if short.
 DRAW_MARGIN = 1.35
-# A pixel's 4-neighbours in the padded map (up, down, left, right), as offsets per row stride.
-_AROUND = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
+# A pixel and its 4-neighbours (up, down, left, right) in the padded map, as (rows, columns).
+_AROUND = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
 
 
 def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float,
@@ -270,10 +270,10 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     padded = np.zeros((h + 2, stride), np.uint16)  # the neighbours beyond it are background
     padded[1:-1, 1:-1] = code
     padded = padded.ravel()
-    covered = np.flatnonzero(padded > 0)  # pixel order, whatever box holds them
-    if len(covered) == 0:
+    order = np.flatnonzero(padded > 0)  # pixel order, whatever box holds them
+    if len(order) == 0:
         raise ValueError("the depth map is empty")
-    order = covered[rng.permutation(len(covered))]
+    rng.shuffle(order)  # = order[rng.permutation(len(order))], without the gather
     # z = near + (code - 1) step: dropout works on code + off = z / step (it is scale-free).
     step = (far - near) / DEPTH_LEVELS
     off = np.float32(near / step - 1.0)
@@ -286,15 +286,15 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     while have < count and drawn < len(order):
         idx = order[drawn:drawn + k]
         drawn += len(idx)
-        here, nb = padded[idx], padded[idx + around[:, None]]  # (k,), (4, k) codes
-        missing = nb == 0
-        silhouette = missing.any(axis=0)
-        z = here.astype(np.float32) + off
-        nz = np.where(missing, here, nb).astype(np.float32) + off  # a missing one: its own z
+        codes = padded[idx + around[:, None]]  # (5, k): the pixels, then their neighbours
+        silhouette = (codes[1:] == 0).any(axis=0)
+        z = codes.astype(np.float32)
+        z += off  # a missing neighbour's is off: never used
         r, c = np.divmod(idx, stride)
         a, b = ray_x[c], ray_y[r]
-        keep = np.flatnonzero(model.kept(z, nz, silhouette, a, b, K, step, rng))[:count - have]
-        parts.append(model.points(z[keep] * np.float32(step), silhouette[keep], a[keep],
+        keep = np.flatnonzero(model.kept(z[0], z[1:], silhouette, a, b, K, step, rng))
+        keep = keep[:count - have]
+        parts.append(model.points(z[0, keep] * np.float32(step), silhouette[keep], a[keep],
                                   b[keep], K, rng))
         have += len(parts[-1])
         k = int((count - have) * DRAW_MARGIN * drawn / max(have, 1)) + 16  # at the yield seen
@@ -306,16 +306,6 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
         cam = np.concatenate([cam, cam[rng.integers(0, distinct, count - distinct)]])
     world = cv2.transform(cam.reshape(-1, 1, 3), np.concatenate([R.T, -R.T @ t[:, None]], 1))
     return world.reshape(-1, 3), distinct  # R^T (x - t) by cv2: SIMD, numpy's matmul is not
-
-
-def uniforms(rng: np.random.Generator, n: int) -> np.ndarray:
-    """(n,) float32 uniform on [0, 1) in steps of 2^-24, two from each of the generator's raw
-    64-bit draws (~1.5x faster than ``Generator.random``, the same on any byte order)."""
-    raw = rng.bit_generator.random_raw(-(-n // 2))
-    u = np.empty((2, len(raw)), np.float32)
-    u[0], u[1] = raw >> 40, raw & 0xFFFFFF
-    u *= np.float32(2.0 ** -24)
-    return u.ravel()[:n]
 
 
 def gaussians(u: np.ndarray) -> np.ndarray:
