@@ -308,6 +308,13 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     return world.reshape(-1, 3), distinct  # R^T (x - t) by cv2: SIMD, numpy's matmul is not
 
 
+def rotate_points(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 ``points`` (N, 3) float32 turned by ``rotation`` (3, 3): how generation and
+    the loader alike move sensor partials into the view frame (cv2: SIMD, ~5x faster than
+    numpy's matmul promoting them to float64)."""
+    return cv2.transform(points.reshape(-1, 1, 3), rotation).reshape(-1, 3)
+
+
 def gaussians(u: np.ndarray) -> np.ndarray:
     """(2 (n // 2),) standard normals from (n,) float32 uniforms on [0, 1), by Box-Muller in
     float32 (~4x faster than ``Generator.standard_normal``; |x| < 5.8 from 24-bit uniforms)."""

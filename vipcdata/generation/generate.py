@@ -24,12 +24,12 @@ import cv2
 import numpy as np
 
 from .. import layout
-from ..cameras import CameraSampling, sample_views, to_view_frame
+from ..cameras import CameraSampling, reference_rotation, sample_views, to_view_frame
 from ..executors import Executor, map_objects
 from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
 from ..images import DEPTH_LEVELS, composite, encode_depth
 from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
-from ..sensors import SensorModel, sensor_rng
+from ..sensors import SensorModel, rotate_points, sensor_rng
 from . import procedural
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
 from .partial import (
@@ -249,8 +249,11 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
         files[f"{rel[VIEW_DIR]}/silhouette/{name}.png"] = _png(
             np.where(depth > 0, 255, 0).astype(np.uint8))
         files[f"{rel[VIEW_DIR]}/depth/{name}.png"] = _png(code)
-        files[f"{rel[PARTIAL_DIR]}/{name}.dat"] = layout.dat_bytes(
-            to_view_frame(part.points, view.azimuth, view.elevation))
+        if cfg.sensor is None:  # as the reference moves them
+            view_part = to_view_frame(part.points, view.azimuth, view.elevation)
+        else:  # as the loader's sensor does
+            view_part = rotate_points(part.points, reference_rotation(view.azimuth, view.elevation))
+        files[f"{rel[PARTIAL_DIR]}/{name}.dat"] = layout.dat_bytes(view_part)
         files[f"{rel[GT_DIR]}/{name}.dat"] = layout.dat_bytes(
             to_view_frame(complete, view.azimuth, view.elevation))
         view_records.append({**view.to_json(), "depth_near": near, "depth_far": far,

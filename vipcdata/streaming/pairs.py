@@ -41,7 +41,7 @@ from ..cameras import (
 )
 from ..geometry import farthest_point_indices
 from ..images import composite, resize_image
-from ..sensors import SensorModel, sensor_partial, sensor_rng
+from ..sensors import SensorModel, rotate_points, sensor_partial, sensor_rng
 from ..storage.codec import ObjectSample, SampleError, to_planes
 from ..storage.tree import ReleaseCameras
 
@@ -272,7 +272,7 @@ def sensor_view(obj: PreparedObject, p: int, seed: int) -> np.ndarray:
                                   int(s.meta["partial_counts"][p]), rng, at)
     except ValueError as e:
         raise SampleError(f"{s.source}: sample {s.key} view {p:02d}: {e}") from None
-    return (world @ obj.rotation(p).T).astype(np.float32)  # generate.py's to_view_frame
+    return rotate_points(world, obj.rotation(p))  # as generate.py moves them
 
 
 def normalise(pairs: list[dict]):
