@@ -3,7 +3,7 @@ batches, and image realism (vipcdata.streaming.realism) on real 224 px pairs, bo
 
     python tools/bench_augment.py [--repeats 7] [--threads 1] [--batch-size 32] [--points 2048]
                                   [--work /tmp/vipc_bench_augment] [--backgrounds-dir DIR]
-    python tools/bench_augment.py --sensors [--repeats 7]
+    python tools/bench_augment.py --sensors [--repeats 7] [--points 2048]
 
 Point augmentations run on a (B, N, 3) batch of partial-like clouds (a noisy half sphere: a
 partial seen from one side) and, for mixup, 224 px images and silhouettes; one warm-up call,
@@ -25,9 +25,10 @@ Backgrounds ``images`` crop from ``--backgrounds-dir`` (default: 4 generated 400
 photographs). Target (the issue): 0.2 ms per pair.
 
 ``--sensors`` times the loader's sensor partials instead (``PairConfig.sensor``): a procedural
-tree (224 px, 2048 points, depth-map partials) sharded with ``--depth``, every pair of it made
-by ``make_pair`` without a sensor and with each preset, alternating; per pair the median over
-``--repeats`` passes, and what the sensor adds to it. Target (the issue): 0.2 ms per pair.
+tree (224 px, ``--points`` per partial, depth-map partials) sharded with ``--depth``, every pair
+of it made by ``make_pair`` without a sensor and with each preset, alternating; per pair the
+median over ``--repeats`` passes, and what the sensor adds to it. Target (the issue): 0.2 ms
+per pair.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_sensors(repeats: int) -> None:
+def bench_sensors(repeats: int, points: int) -> None:
     import tempfile
 
     from vipcdata.sensors import PRESETS
@@ -88,8 +89,8 @@ def bench_sensors(repeats: int) -> None:
     quiet = lambda m: None  # noqa: E731
     with tempfile.TemporaryDirectory() as tmp:
         tree, out = Path(tmp) / "tree", Path(tmp) / "shards"
-        generate(tasks, tree, GenerateConfig(views=8, partial_method="depth"), progress=False,
-                 log=quiet)
+        generate(tasks, tree, GenerateConfig(views=8, points=points, partial_method="depth"),
+                 progress=False, log=quiet)
         shard_tree(tree, out, ShardConfig(formats=("hdf5",), depth=True,
                                           split=SplitSpec(by_object=1.0)),
                    progress=False, log=quiet)
@@ -117,8 +118,8 @@ def bench_sensors(repeats: int) -> None:
         covered = [np.count_nonzero(s.depth_codes(v)[0]) for s in samples
                    for v in range(s.views)]
     base = statistics.median(per_pair["none"])
-    print(f"{pairs} pairs (224 px, 2048 points; {int(np.median(covered))} covered pixels per "
-          f"view, median), median of {repeats} passes")
+    print(f"{pairs} pairs (224 px, {points} points; {int(np.median(covered))} covered pixels "
+          f"per view, median), median of {repeats} passes")
     print("| sensor | ms per pair | added ms per pair | ratio |\n|---|---|---|---|")
     for name, times in per_pair.items():
         t = statistics.median(times)
@@ -247,7 +248,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.sensors:
-        return bench_sensors(args.repeats)
+        return bench_sensors(args.repeats, args.points)
     cv2.setNumThreads(1)  # as in a loader worker
     print(f"B={args.batch_size}, N={args.points}, torch {torch.__version__}, {args.threads} "
           f"thread(s), median of {args.repeats}")
