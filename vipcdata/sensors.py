@@ -233,8 +233,6 @@ class SensorModel:
 # Pixels measured first: this many times the points asked for (the presets keep 70-95% of a
 # view's pixels, thin parts being mostly edges); then more at the yield seen, if short.
 DRAW_MARGIN = 1.35
-# A pixel and its 4-neighbours (up, down, left, right) in the padded map, as (rows, columns).
-_AROUND = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
 
 
 def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float,
@@ -278,15 +276,19 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     step = (far - near) / DEPTH_LEVELS
     off = np.float32(near / step - 1.0)
     # The rays x / z, y / z of the padded map's columns and rows.
-    ray_x = ((np.arange(stride) + (at[1] - 1 - K[0, 2])) / K[0, 0]).astype(np.float32)
-    ray_y = ((np.arange(h + 2) + (at[0] - 1 - K[1, 2])) / K[1, 1]).astype(np.float32)
-    around = _AROUND @ [stride, 1]
+    ray_x = np.arange(at[1] - 1, at[1] + w + 1, dtype=np.float32)
+    ray_x -= K[0, 2]
+    ray_x /= K[0, 0]
+    ray_y = np.arange(at[0] - 1, at[0] + h + 1, dtype=np.float32)
+    ray_y -= K[1, 2]
+    ray_y /= K[1, 1]
+    around = np.array([[0], [-stride], [stride], [-1], [1]])  # a pixel, up, down, left, right
     parts, have, drawn = [], 0, 0
     k = int(count * DRAW_MARGIN) + 16
     while have < count and drawn < len(order):
         idx = order[drawn:drawn + k]
         drawn += len(idx)
-        codes = padded[idx + around[:, None]]  # (5, k): the pixels, then their neighbours
+        codes = padded[idx + around]  # (5, k): the pixels, then their neighbours
         silhouette = (codes[1:] == 0).any(axis=0)
         z = codes.astype(np.float32)
         z += off  # a missing neighbour's is off: never used
