@@ -242,8 +242,8 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     depth map, every random number (noise, dropout, which pixels, repeats) from ``rng``.
 
     Statistically the same as measuring every pixel and keeping a random ``count``-subset of
-    the measurements (all of them plus random repeats when fewer), for O(count) work: pixels
-    are measured in a random order (only as many as it takes, each with its 4-neighbours) and
+    the measurements (all of them plus random repeats when fewer), measuring O(count) pixels:
+    pixels are measured in a random order (only as many as it takes, each with its 4-neighbours) and
     the first ``count`` kept are the partial; as each pixel's fate is independent of the order,
     they are a uniform subset of what the whole map would give. The order is drawn over the
     covered pixels in pixel order, so the whole map or any crop of it holding its surface
@@ -291,7 +291,7 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
         codes = padded[idx + around]  # (5, k): the pixels, then their neighbours
         silhouette = (codes[1:] == 0).any(axis=0)
         z = codes.astype(np.float32)
-        z += off  # a missing neighbour's is off: never used
+        z += off  # a missing neighbour's is off: its value is not used
         r, c = np.divmod(idx, stride)
         a, b = ray_x[c], ray_y[r]
         keep = np.flatnonzero(model.kept(z[0], z[1:], silhouette, a, b, K, step, rng))
@@ -311,8 +311,8 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
 
 
 def rotate_points(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 ``points`` (N, 3) float32 turned by ``rotation`` (3, 3): how generation and
-    the loader alike move sensor partials into the view frame (cv2: SIMD, ~5x faster than
+    """(N, 3) float32: ``points`` (N, 3) float32 turned by ``rotation`` (3, 3), how generation
+    and the loader alike move sensor partials into the view frame (cv2: SIMD, ~5x faster than
     numpy's matmul promoting them to float64)."""
     return cv2.transform(points.reshape(-1, 1, 3), rotation).reshape(-1, 3)
 
