@@ -30,9 +30,9 @@ TRAININGS = {
     "realism": ("supervised", ["--realism", "lighting,backgrounds,occluders"]),
     "kinect-like partials": ("supervised", ["--sensor", "kinect-like", "--sensor-noise", "per-epoch"]),
     "weak": ("weakly", []),
-    "weak, calibration error": ("weakly", ["--realism", "calibration"]),
-    "weak, backgrounds": ("weakly", ["--realism", "backgrounds"]),
-    "weak, backgrounds, thresholded silhouettes": (
+    "weak calibration-error": ("weakly", ["--realism", "calibration"]),
+    "weak backgrounds": ("weakly", ["--realism", "backgrounds"]),
+    "weak backgrounds threshold-silhouettes": (
         "weakly", ["--realism", "backgrounds", "--silhouette-source", "threshold"]),
 }
 EXACT_DEPTH = {"name": "exact-depth"}  # every error off: back-projection of the depth map
@@ -62,11 +62,14 @@ def main(argv=None) -> None:
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--objects", type=int, default=8, help="Objects per category.")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--only", help="Comma-separated training names (default: all).")
+    ap.add_argument("--only", help="Train only these (comma-separated names of TRAININGS); the "
+                    "tables still report every finished run.")
     args = ap.parse_args(argv)
     work, py = args.work, sys.executable
     seeds = [int(s) for s in args.seeds.split(",")]
-    trainings = [t for t in TRAININGS if not args.only or t in args.only.split(",")]
+    only = set(args.only.split(",")) if args.only else set(TRAININGS)
+    if only - set(TRAININGS):
+        ap.error(f"unknown trainings {sorted(only - set(TRAININGS))}; choose from {list(TRAININGS)}")
     t0 = time.time()
     tree, shards = work / "data" / "clean", work / "shards" / "clean"
     run([py, "-m", "vipcdata.cli", "generate", "--procedural", f"all:{args.objects}",
@@ -76,11 +79,12 @@ def main(argv=None) -> None:
     exact = work / "exact-depth.json"
     exact.write_text(json.dumps(EXACT_DEPTH))
     results = []
-    for train_name in trainings:
-        mode, extra = TRAININGS[train_name]
-        for seed in seeds:
-            tag = f"{train_name.replace(', ', '-').replace(' ', '_')}-{seed}"
+    for seed in seeds:  # seed-major: a stopped run leaves whole seeds, not whole trainings, missing
+        for train_name, (mode, extra) in TRAININGS.items():
+            tag = f"{train_name.replace(' ', '_')}-{seed}"
             out = work / "runs" / tag
+            if train_name not in only and not (out / "done").exists():
+                continue
             run([py, "-m", "xmfnet.cli", "train", "--shards", str(shards), "--out", str(out),
                  "--mode", mode, "--preset", "small", "--epochs", str(args.epochs),
                  "--batch-size", "16", "--milestones", str(max(1, args.epochs - 2)),
@@ -102,8 +106,9 @@ def main(argv=None) -> None:
     head = (f"Small preset, {args.epochs} epochs, seeds {args.seeds}, {args.objects} objects per "
             f"category; CD x10^3 / F-score@0.001 on the test split, mean +- std over seeds; "
             f"{(time.time() - t0) / 60:.0f} min for this call.")
-    sup = [t for t in trainings if TRAININGS[t][0] == "supervised"]
-    weak = [t for t in trainings if TRAININGS[t][0] == "weakly"]
+    done = {r["train"] for r in results}
+    sup = [t for t in TRAININGS if t in done and TRAININGS[t][0] == "supervised"]
+    weak = [t for t in TRAININGS if t in done and TRAININGS[t][0] == "weakly"]
     lines = [head, ""] + table(results, sup, list(EVALS)) + [""] + table(results, weak, list(WEAK_EVALS))
     (work / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
