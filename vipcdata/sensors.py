@@ -6,7 +6,7 @@ camera: axial noise growing with z^2, lateral jitter, disparity quantisation, dr
 incidence and at depth discontinuities, and flying pixels at silhouette edges.
 :func:`sensor_partial` makes a view's partial from its depth map as stored, measuring only the
 pixels it needs; `vipc generate --sensor NAME --partial-method depth` uses it for every view
-(seeded per object and view, :func:`sensor_rng`), and so does the loader
+(seeded per object and view, :func:`sensor_key`), and so does the loader
 (``PairConfig.sensor``, on shards of ``vipc shard --depth``), getting the same partials; without
 ``--sensor`` partials are the clean ones, byte for byte.
 
@@ -230,25 +230,49 @@ class SensorModel:
         return out
 
 
-# Pixels measured first: this many times the points asked for (the presets keep 70-95% of a
-# view's pixels, thin parts being mostly edges); then more at the yield seen, if short.
-DRAW_MARGIN = 1.35
+def kernel_params(model: SensorModel, near: float, far: float) -> np.ndarray:
+    """(N_PARAMS,) float64: ``model``'s parameters for a view whose codes span [near, far], in
+    the units :func:`vipcdata.sensor_kernel.measure_view` works in (depth steps for dropout,
+    object units for the noise)."""
+    from . import sensor_kernel as sk
+
+    p = np.zeros(sk.N_PARAMS)
+    step = (far - near) / DEPTH_LEVELS
+    mpu = model.metres_per_unit
+    fb = model.stereo_focal_px * model.stereo_baseline_m
+    lo, hi = model.grazing_deg
+    p[sk.STEP], p[sk.OFFSET] = step, near / step - 1.0  # z = near + (code - 1) step
+    p[sk.GRAZE_LO], p[sk.GRAZE_HI] = lo, hi
+    p[sk.GRAZE_INV_COS2] = 1.0 / math.cos(math.radians(lo)) ** 2 if lo < 90 else math.inf
+    p[sk.JUMP] = model.edge_jump_m / mpu / step
+    p[sk.EDGE_DROPOUT] = model.edge_dropout
+    p[sk.FLY_FRACTION], p[sk.FLY_EXTENT] = model.flying_fraction, model.flying_extent_m / mpu
+    # sigma(z) = a + b (z - z0)^2 + z^2 subpixel / fb (metres) as a polynomial in z in object
+    # units, times 1 / mpu (evaluated by Horner's rule).
+    p[sk.AXIAL_C2] = (model.axial_b_per_m + model.stereo_subpixel_px / fb) * mpu
+    p[sk.AXIAL_C1] = -2.0 * model.axial_b_per_m * model.axial_z0_m
+    p[sk.AXIAL_C0] = (model.axial_a_m + model.axial_b_per_m * model.axial_z0_m ** 2) / mpu
+    if model.disparity_step_px > 0:  # disparity steps x z, object units
+        p[sk.DISPARITY_LEVELS] = fb / model.disparity_step_px / mpu
+    p[sk.LATERAL_PX] = model.lateral_sigma_px
+    return p
 
 
 def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float,
-                   K: np.ndarray, R: np.ndarray, t: np.ndarray, count: int,
-                   rng: np.random.Generator, at: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, int]:
+                   K: np.ndarray, R: np.ndarray, t: np.ndarray, count: int, key: int,
+                   at: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, int]:
     """The partial of exactly ``count`` points that ``model`` measures of one view's stored
-    depth map, every random number (noise, dropout, which pixels, repeats) from ``rng``.
+    depth map, every random number (noise, dropout, which pixels, repeats) from the stream
+    ``key``.
 
     Statistically the same as measuring every pixel and keeping a random ``count``-subset of
     the measurements (all of them plus random repeats when fewer), measuring O(count) pixels:
-    pixels are measured in a random order (only as many as it takes, each with its 4-neighbours) and
-    the first ``count`` kept are the partial; as each pixel's fate is independent of the order,
-    they are a uniform subset of what the whole map would give. The order is drawn over the
-    covered pixels in pixel order, so the whole map or any crop of it holding its surface
-    (``at`` saying where) gives the same partial. Computed in float32 (its rounding, ~1e-7
-    relative, is far below the codes' depth step).
+    pixels are measured in a random order, only as many as it takes, and the first ``count``
+    kept are the partial; as each pixel's fate is independent of the order, they are a
+    uniform subset of what the whole map would give. The order is drawn over the covered
+    pixels in pixel order, so the whole map or any crop of it holding its surface (``at``
+    saying where) gives the same partial. One compiled pass
+    (:func:`vipcdata.sensor_kernel.measure_view`).
 
     Args:
         code: (h, w) uint16 depth codes (:func:`vipcdata.images.encode_depth`; 0 = background)
@@ -256,58 +280,26 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
         near, far: the view's ``depth_near`` / ``depth_far``.
         K, R, t: (3, 3), (3, 3), (3,) the view's world -> camera transform, K at the map's size.
         count: points in the partial.
+        key: the view's stream (:func:`sensor_key`), any integer (taken modulo 2**64).
         at: (y0, x0) where ``code`` sits in the view's image.
     Returns:
-        (count, 3) float32 world points in random order, and how many distinct measurements
-        they hold (``count`` unless the map ran out).
+        (count, 3) float32 world points in random order, and
+        how many distinct measurements they hold (``count`` unless the map ran out).
     Raises:
         ValueError: the map is empty or the sensor measured none of its pixels.
     """
-    h, w = code.shape
-    stride = w + 2
-    padded = np.zeros((h + 2, stride), np.uint16)  # the neighbours beyond it are background
-    padded[1:-1, 1:-1] = code
-    padded = padded.ravel()
-    order = np.flatnonzero(padded > 0)  # pixel order, whatever box holds them
-    if len(order) == 0:
+    from .sensor_kernel import measure_view
+
+    move = np.concatenate([R.T, -R.T @ np.asarray(t, np.float64)[:, None]], 1)  # R^T (x - t)
+    out = np.empty((count, 3), np.float32)
+    distinct = measure_view(np.ascontiguousarray(code, np.uint16), int(at[0]), int(at[1]),
+                            int(count), np.uint64(key % 2 ** 64), kernel_params(model, near, far),
+                            np.asarray(K, np.float64), move, out)
+    if distinct < 0:
         raise ValueError("the depth map is empty")
-    rng.shuffle(order)  # = order[rng.permutation(len(order))], without the gather
-    # z = near + (code - 1) step: dropout works on code + off = z / step (it is scale-free).
-    step = (far - near) / DEPTH_LEVELS
-    off = np.float32(near / step - 1.0)
-    # The rays x / z, y / z of the padded map's columns and rows.
-    ray_x = np.arange(at[1] - 1, at[1] + w + 1, dtype=np.float32)
-    ray_x -= K[0, 2]
-    ray_x /= K[0, 0]
-    ray_y = np.arange(at[0] - 1, at[0] + h + 1, dtype=np.float32)
-    ray_y -= K[1, 2]
-    ray_y /= K[1, 1]
-    around = np.array([[0], [-stride], [stride], [-1], [1]])  # a pixel, up, down, left, right
-    parts, have, drawn = [], 0, 0
-    k = int(count * DRAW_MARGIN) + 16
-    while have < count and drawn < len(order):
-        idx = order[drawn:drawn + k]
-        drawn += len(idx)
-        codes = padded[idx + around]  # (5, k): the pixels, then their neighbours
-        silhouette = (codes[1:] == 0).any(axis=0)
-        z = codes.astype(np.float32)
-        z += off  # a missing neighbour's is off: its value is not used
-        r, c = np.divmod(idx, stride)
-        a, b = ray_x[c], ray_y[r]
-        keep = np.flatnonzero(model.kept(z[0], z[1:], silhouette, a, b, K, step, rng))
-        keep = keep[:count - have]
-        parts.append(model.points(z[0, keep] * np.float32(step), silhouette[keep], a[keep],
-                                  b[keep], K, rng))
-        have += len(parts[-1])
-        k = int((count - have) * DRAW_MARGIN * drawn / max(have, 1)) + 16  # at the yield seen
-    if have == 0:
+    if distinct == 0:
         raise ValueError("the sensor measured nothing in this view")
-    cam = np.concatenate(parts) if len(parts) > 1 else parts[0]
-    distinct = len(cam)
-    if distinct < count:
-        cam = np.concatenate([cam, cam[rng.integers(0, distinct, count - distinct)]])
-    world = cv2.transform(cam.reshape(-1, 1, 3), np.concatenate([R.T, -R.T @ t[:, None]], 1))
-    return world.reshape(-1, 3), distinct  # R^T (x - t) by cv2: SIMD, numpy's matmul is not
+    return out, int(distinct)
 
 
 def rotate_points(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -330,12 +322,12 @@ def gaussians(u: np.ndarray) -> np.ndarray:
     return out.ravel()
 
 
-def sensor_rng(seed: int, synset: str, model: str, view: int) -> np.random.Generator:
+def sensor_key(seed: int, synset: str, model: str, view: int) -> int:
     """The sensor stream of one (object, view) of a tree generated with ``seed``: what
-    ``vipc generate --sensor`` draws from, so a loader applying the sensor to the tree's depth
-    maps with it gets the generated partial."""
+    ``vipc generate --sensor`` measures with, so a loader applying the sensor to the tree's
+    depth maps with it gets the generated partial (a 64-bit key from SHA-256)."""
     digest = hashlib.sha256(f"{seed}/{synset}/{model}/sensor/{view}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:16], "little"))
+    return int.from_bytes(digest[:8], "little")
 
 
 def inv_cos2_incidence(near: np.ndarray, a: np.ndarray, b: np.ndarray,

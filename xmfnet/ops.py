@@ -18,9 +18,10 @@ from typing import NamedTuple
 import torch
 
 # Upper bound on the entries of one distance block. On CPU small, cache-friendly blocks
-# are fastest (2**22 floats = 16 MB: 64 query rows at B=32, M=2048); on GPU larger
-# blocks (256 MB) mean fewer kernel launches.
-DEFAULT_CHUNK_ELEMENTS = {"cpu": 1 << 22, "cuda": 1 << 26}
+# are fastest (2**20 floats = 4 MB: 32 query rows at B=16, M=2048; a nearest-neighbour sweep
+# of 2048 x 2048 clouds is 2.5x faster than with 16 MB blocks here, kNN the same); on GPU
+# larger blocks (256 MB) mean fewer kernel launches.
+DEFAULT_CHUNK_ELEMENTS = {"cpu": 1 << 20, "cuda": 1 << 26}
 
 
 def _as_float(x: torch.Tensor) -> torch.Tensor:
@@ -100,10 +101,17 @@ def knn_indices(
         x_aug, y_aug = _augment(x, y)
         rows = _rows_per_block(B, M, chunk_elements, x.device)
         out = torch.empty((B, N, K), dtype=torch.long, device=x.device)
+        compiled = x.device.type == "cpu" and x.dtype == torch.float32 and K > 1
+        if compiled:
+            from .cpu_kernels import smallest_k_indices
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
             if K == 1:
                 out[:, s : s + rows, 0] = d.min(2).indices
+            elif compiled:  # ~10x torch.topk on CPU; ties by index
+                block = torch.empty(d.shape[:2] + (K,), dtype=torch.long)
+                smallest_k_indices(d.view(-1, M).numpy(), K, block.view(-1, K).numpy())
+                out[:, s : s + rows] = block
             else:
                 out[:, s : s + rows] = d.topk(K, dim=2, largest=False, sorted=True).indices
     return out
@@ -149,12 +157,12 @@ class NearestNeighbours(NamedTuple):
 def nearest_neighbours(
     x: torch.Tensor, y: torch.Tensor, chunk_elements: int | None = None
 ) -> NearestNeighbours:
-    """Nearest neighbours x -> y and y -> x from a single blocked pass.
+    """Nearest neighbours x -> y and y -> x, each from a blocked sweep of row minima.
 
-    Each block of queries yields its row minima (x -> y) and updates running column
-    minima (y -> x), so both directions cost one sweep over the distance matrix and
-    memory stays at one block. Ties resolve to the lowest index, like ``argmin`` on the
-    full matrix. Distances are recomputed from gathered points and are differentiable.
+    Memory stays at one block. Ties resolve to the lowest index, like ``argmin`` on the full
+    matrix. Distances are recomputed from gathered points and are differentiable. (One sweep
+    with running column minima would read the matrix once, but a min over the strided
+    dimension costs ~2.4x a row min on CPU: two row sweeps are faster.)
 
     Args:
         x: (B, N, D) float.
@@ -165,28 +173,28 @@ def nearest_neighbours(
         :class:`NearestNeighbours` with (B, N) and (B, M) fields.
     """
     _check_clouds(x, y)
-    B, N, _ = x.shape
-    M = y.shape[1]
     with torch.no_grad(), torch.autocast(x.device.type, enabled=False):
         xd, yd = _as_float(x.detach()), _as_float(y.detach())
-        x_aug, y_aug = _augment(xd, yd)
-        rows = _rows_per_block(B, M, chunk_elements, x.device)
-        idx_xy = torch.empty((B, N), dtype=torch.long, device=x.device)
-        best_yx = torch.full((B, M), float("inf"), dtype=xd.dtype, device=x.device)
-        idx_yx = torch.zeros((B, M), dtype=torch.long, device=x.device)
-        for s in range(0, N, rows):
-            d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M), may dip below 0 by rounding
-            # min() gives the first index of the minimum like argmin, ~3x faster on CPU.
-            idx_xy[:, s : s + rows] = d.min(2).indices
-            col_min, col_arg = d.min(1)
-            better = col_min < best_yx
-            best_yx = torch.where(better, col_min, best_yx)
-            idx_yx = torch.where(better, col_arg + s, idx_yx)
+        idx_xy = _nearest_indices(xd, yd, chunk_elements)
+        idx_yx = _nearest_indices(yd, xd, chunk_elements)
     with torch.autocast(x.device.type, enabled=False):
         x, y = _as_float(x), _as_float(y)
         dxy = x - gather_points(y, idx_xy)
         dyx = y - gather_points(x, idx_yx)
         return NearestNeighbours((dxy * dxy).sum(-1), idx_xy, (dyx * dyx).sum(-1), idx_yx)
+
+
+def _nearest_indices(x: torch.Tensor, y: torch.Tensor, chunk_elements: int | None) -> torch.Tensor:
+    """(B, N) int64 index of each x's nearest y (first on ties), for float (B, N, D) x and
+    (B, M, D) y without autograd."""
+    B, N, _ = x.shape
+    x_aug, y_aug = _augment(x, y)
+    rows = _rows_per_block(B, y.shape[1], chunk_elements, x.device)
+    idx = torch.empty((B, N), dtype=torch.long, device=x.device)
+    for s in range(0, N, rows):
+        # min() gives the first index of the minimum like argmin, ~3x faster on CPU.
+        idx[:, s : s + rows] = torch.bmm(x_aug[:, s : s + rows], y_aug).min(2).indices
+    return idx
 
 
 def safe_sqrt(d: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
@@ -277,11 +285,22 @@ def sample_farthest_points(
         else:
             cur = torch.zeros(B, dtype=torch.long, device=device)
         idx = torch.empty((B, K), dtype=torch.long, device=device)
-        min_d = torch.full((B, N), float("inf"), dtype=p.dtype, device=device)
-        rows = torch.arange(B, device=device)
-        for i in range(K):
-            idx[:, i] = cur
-            diff = p - p[rows, cur].unsqueeze(1)
-            min_d = torch.minimum(min_d, (diff * diff).sum(-1))
-            cur = min_d.argmax(1)
+        if device.type == "cpu" and p.dtype == torch.float32:  # one call, not K kernel steps
+            from .cpu_kernels import farthest_point_indices
+
+            farthest_point_indices(p.contiguous().numpy(), K, cur.numpy(), idx.numpy())
+        else:
+            _farthest_point_loop(p, cur, idx)
     return gather_points(points, idx), idx
+
+
+def _farthest_point_loop(p: torch.Tensor, cur: torch.Tensor, idx: torch.Tensor) -> None:
+    """FPS as K steps of batched tensor ops (any device): ``idx`` (B, K) filled from the start
+    indices ``cur`` (B,) over points ``p`` (B, N, D)."""
+    min_d = torch.full(p.shape[:2], float("inf"), dtype=p.dtype, device=p.device)
+    rows = torch.arange(p.shape[0], device=p.device)
+    for i in range(idx.shape[1]):
+        idx[:, i] = cur
+        diff = p - p[rows, cur].unsqueeze(1)
+        min_d = torch.minimum(min_d, (diff * diff).sum(-1))
+        cur = min_d.argmax(1)

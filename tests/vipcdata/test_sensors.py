@@ -249,12 +249,11 @@ def test_measuring_only_the_needed_pixels_has_the_statistics_of_measuring_all():
         stats = {"subset-first": [], "all pixels": []}
         for seed in range(10):
             for name in stats:
-                rng = np.random.default_rng(seed)
                 if name == "subset-first":
-                    pts, distinct = sensor_partial(model, code, near_, far_, K, R, t, 3000, rng)
+                    pts, distinct = sensor_partial(model, code, near_, far_, K, R, t, 3000, seed)
                     assert distinct == 3000 and pts.shape == (3000, 3)
                 else:
-                    pts = reference_partial(model, stored, 3000, rng)
+                    pts = reference_partial(model, stored, 3000, np.random.default_rng(seed))
                 cls, err = _classes(pts, stored, labels)
                 flat = err[cls == 0]
                 flying = (err[cls == 3] > 0.02).mean() if model is edges else 0.0
@@ -275,8 +274,7 @@ def test_measuring_only_the_needed_pixels_has_the_statistics_of_measuring_all():
     few = depth.copy()
     few[:, 60:] = 0.0
     code = encode_depth(few, near_, far_)
-    kept = [sensor_partial(edges, code, near_, far_, K, R, t, 10 ** 4,
-                           np.random.default_rng(s))[1] for s in range(8)]
+    kept = [sensor_partial(edges, code, near_, far_, K, R, t, 10 ** 4, s)[1] for s in range(8)]
     ref = [len(np.unique(reference_partial(edges, decode_depth(code, near_, far_).astype(
         np.float64), 10 ** 4, np.random.default_rng(s)), axis=0)) for s in range(8)]
     assert abs(np.mean(kept) - np.mean(ref)) < 4 * np.sqrt((np.var(kept) + np.var(ref)) / 8) + 2
@@ -291,24 +289,23 @@ def test_sensor_partial_is_seeded_exact_in_count_and_the_same_from_a_crop():
     R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
     t = np.array([0.1, -0.2, 2.0])
     args = (model, code, 1.0, 3.0, K, R, t, 2048)
-    pts, distinct = sensor_partial(*args, np.random.default_rng(7))
-    again, _ = sensor_partial(*args, np.random.default_rng(7))
-    crop, _ = sensor_partial(model, code[45:125, 35:155], 1.0, 3.0, K, R, t, 2048,
-                             np.random.default_rng(7), at=(45, 35))
+    pts, distinct = sensor_partial(*args, 7)
+    again, _ = sensor_partial(*args, 7)
+    crop, _ = sensor_partial(model, code[45:125, 35:155], 1.0, 3.0, K, R, t, 2048, 7,
+                             at=(45, 35))
     assert pts.shape == (2048, 3) and distinct == 2048
     assert np.array_equal(pts, again) and np.array_equal(pts, crop)
-    assert not np.array_equal(pts, sensor_partial(*args, np.random.default_rng(8))[0])
+    assert not np.array_equal(pts, sensor_partial(*args, 8)[0])
     cam = pts @ R.T + t  # world -> camera: the points lie on the plane, up to the noise
     assert np.abs(cam[:, 2] - 2.0 / (1 - math.tan(math.radians(40)) * cam[:, 0] / cam[:, 2])
                   ).max() < 0.1
     small = np.zeros_like(code)
     small[100:103, 100:103] = code[100, 100]
-    many, distinct = sensor_partial(model, small, 1.0, 3.0, K, R, t, 50, np.random.default_rng(0))
+    many, distinct = sensor_partial(model, small, 1.0, 3.0, K, R, t, 50, 0)
     assert many.shape == (50, 3) and distinct <= 9
     assert len(np.unique(many, axis=0)) == distinct  # the rest are repeats
     with pytest.raises(ValueError, match="empty"):
-        sensor_partial(model, np.zeros_like(code), 1.0, 3.0, K, R, t, 50,
-                       np.random.default_rng(0))
+        sensor_partial(model, np.zeros_like(code), 1.0, 3.0, K, R, t, 50, 0)
 
 
 @pytest.fixture(scope="module")

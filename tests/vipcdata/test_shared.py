@@ -93,7 +93,7 @@ def test_depth_codes_round_trip_within_one_step():
 # Shared modules import only each other; a stage imports the shared modules, itself, and the
 # stages it builds on (streaming reads the sample format of storage). The CLI and the stable
 # public names sit on top.
-SHARED = {"layout", "cameras", "geometry", "images", "drawing", "executors", "sensors"}
+SHARED = {"layout", "cameras", "geometry", "images", "drawing", "executors", "sensors", "sensor_kernel"}
 ALLOWED = {"shared": {"shared"}, "generation": {"shared", "generation"},
            "storage": {"shared", "storage"}, "streaming": {"shared", "storage", "streaming"}}
 TOP = {"cli", "loaders", "pairs", "augment", "__init__"}

@@ -43,6 +43,20 @@ def test_knn_on_features_and_self():
     assert torch.equal(idx, brute_sqdist(f, f).topk(4, dim=2, largest=False).indices)
 
 
+def test_compiled_k_smallest_equals_a_stable_sort():
+    """The CPU selection behind knn_indices: the K smallest of each row by value, equal values
+    by index (a stable sort's order), for K from 2 to M and rows full of ties."""
+    from xmfnet.cpu_kernels import smallest_k_indices
+
+    g = torch.Generator().manual_seed(4)
+    d = torch.randint(0, 6, (40, 25), generator=g).float()  # ties everywhere
+    d[:20] = torch.rand(20, 25, generator=g)
+    for K in (2, 7, 25):
+        got = torch.empty((40, K), dtype=torch.long)
+        smallest_k_indices(d.numpy(), K, got.numpy())
+        assert torch.equal(got, torch.sort(d, dim=1, stable=True).indices[:, :K])
+
+
 @pytest.mark.parametrize("chunk", [None, 1, 100])
 def test_nearest_neighbours_both_directions(chunk):
     g = torch.Generator().manual_seed(2)
@@ -118,6 +132,25 @@ def test_fps_matches_reference_and_is_prefix_stable():
     torch.testing.assert_close(sampled, ops.gather_points(pts, idx))
     _, idx8 = ops.sample_farthest_points(pts, 8)
     assert torch.equal(idx8, idx[:, :8])
+
+
+def test_fps_compiled_cpu_path_equals_the_tensor_loop():
+    """On CPU float32 FPS runs as one compiled call; it must pick exactly what the batched
+    tensor loop (the path of other devices) picks, ties included (duplicated points)."""
+    g = torch.Generator().manual_seed(9)
+    pts = torch.rand(4, 300, 3, generator=g)
+    pts[:, 150:] = pts[:, :150]  # every point twice: distances tie everywhere
+    start = torch.randint(300, (4,), generator=g)
+    for K in (1, 37, 300):
+        loop = torch.empty((4, K), dtype=torch.long)
+        ops._farthest_point_loop(pts, start.clone(), loop)
+        compiled = torch.empty((4, K), dtype=torch.long)
+        from xmfnet.cpu_kernels import farthest_point_indices
+        farthest_point_indices(pts.numpy(), K, start.numpy(), compiled.numpy())
+        assert torch.equal(compiled, loop)
+    _, idx = ops.sample_farthest_points(pts, 37)
+    _, idx64 = ops.sample_farthest_points(pts.double(), 37)  # float64: the tensor loop
+    assert torch.equal(idx, idx64)
 
 
 def test_fps_random_start_uses_generator():

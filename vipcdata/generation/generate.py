@@ -29,7 +29,7 @@ from ..executors import Executor, map_objects
 from ..geometry import RayCaster, farthest_point_indices, sample_surface, triangle_areas
 from ..images import DEPTH_LEVELS, composite, encode_depth
 from ..layout import GT_DIR, PARTIAL_DIR, VIEW_DIR, ObjectKey
-from ..sensors import SensorModel, rotate_points, sensor_rng
+from ..sensors import SensorModel, rotate_points, sensor_key
 from . import procedural
 from .meshes import MeshError, MeshSource, Object3D, load_object, prepare_object
 from .partial import (
@@ -236,7 +236,7 @@ def build_object(task: Task, cfg: GenerateConfig, timings: dict | None = None) -
             # From the depth as stored and its own stream: a loader applying the sensor to the
             # tree's depth maps gets this partial (clean partials stay as they are).
             part = partial_from_sensor(view, code, near, far, cfg.sensor, cfg.points,
-                                       sensor_rng(cfg.seed, key.synset, key.model, v))
+                                       sensor_key(cfg.seed, key.synset, key.model, v))
         else:
             part = partial_from_depth(view, depth, cfg.points, rng)
         t = tick("visibility", t)

@@ -92,11 +92,11 @@ def partial_from_depth(view: View, depth: np.ndarray, count: int,
 
 
 def partial_from_sensor(view: View, code: np.ndarray, near: float, far: float, sensor,
-                        count: int, rng: np.random.Generator) -> Partial:
+                        count: int, key: int) -> Partial:
     """What ``sensor`` (a :class:`vipcdata.sensors.SensorModel`) measures of the view's depth
     map as stored, (H, W) uint16 codes with range [near, far], as ``count`` world points, every
-    random number from ``rng``: :func:`vipcdata.sensors.sensor_partial`, which a loader applies
+    random number from the stream ``key``: :func:`vipcdata.sensors.sensor_partial`, which a loader applies
     to the same codes."""
     points, distinct = sensor_partial(sensor, code, near, far, view.K, view.R, view.t, count,
-                                      rng)
+                                      key)
     return Partial(points, distinct, float(np.count_nonzero(code) / code.size))

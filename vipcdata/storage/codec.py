@@ -44,6 +44,11 @@ RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of
 PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 6, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
             cv2.IMWRITE_PNG_BILEVEL, 1]
+# Depth codes are stored deflated at level 0 (stored blocks: a copy to read). zlib shrinks them
+# ~4x, but their low bytes are noise, so inflating is Huffman decoding of every byte: ~56 us
+# per 224 px view here, more than a quarter of the loader's 0.2 ms per pair for the sensor;
+# no zlib level or PNG filter changes that (docs/BENCHMARKS.md).
+PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ARRAY_FIELDS = ("partial.npy", "gt.npy", "metadata.npy")
 CAMERA_FIELDS = ("K.npy", "R.npy", "t.npy")
@@ -175,12 +180,15 @@ def nonzero_box(planes: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(cols[0]), int(rows[-1] - rows[0] + 1), int(cols[-1] - cols[0] + 1)
 
 
-def plane_png(planes: np.ndarray) -> tuple[bytes, list[int]]:
+def plane_png(planes: np.ndarray, params=PNG_IMAGE) -> tuple[bytes, list[int]]:
     """(C, S, S) uint8 planes -> (PNG of the nonzero box's planes stacked, (C h, w); the box
     [y0, x0, h, w])."""
     y0, x0, h, w = nonzero_box(planes)
     crop = planes[:, y0:y0 + h, x0:x0 + w].reshape(-1, w)
-    return png_bytes(np.ascontiguousarray(crop)), [y0, x0, h, w]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), params)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes(), [y0, x0, h, w]
 
 
 def to_planes(image: np.ndarray) -> np.ndarray:
@@ -218,7 +226,7 @@ def encode_object(obj, image_format: str = "png",
             ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the bytes, no
             decoding at load time).
         generation_seed: the tree's ``vipc generate --seed``, recorded with depth maps (the
-            seed of its sensor streams, :func:`vipcdata.sensors.sensor_rng`).
+            seed of its sensor streams, :func:`vipcdata.sensors.sensor_key`).
     Returns:
         [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes,
         depth maps.
@@ -246,7 +254,7 @@ def encode_object(obj, image_format: str = "png",
     if obj.depth is not None:
         if generation_seed is None:
             raise ValueError("depth maps are stored with the tree's generation seed")
-        depths = [plane_png(code[None]) for code in obj.depth]
+        depths = [plane_png(code[None], PNG_DEPTH) for code in obj.depth]
         meta.update(depth_boxes=[box for _, box in depths], depth_range=[
             [float(near), float(far)] for near, far in obj.depth_range],
             depth_size=int(obj.depth[0].shape[0]), generation_seed=int(generation_seed))

@@ -41,7 +41,7 @@ from ..cameras import (
 )
 from ..geometry import farthest_point_indices
 from ..images import composite, resize_image
-from ..sensors import SensorModel, rotate_points, sensor_partial, sensor_rng
+from ..sensors import SensorModel, rotate_points, sensor_key, sensor_partial
 from ..storage.codec import ObjectSample, SampleError, to_planes
 from ..storage.tree import ReleaseCameras
 
@@ -262,14 +262,14 @@ def sensor_view(obj: PreparedObject, p: int, seed: int) -> np.ndarray:
         raise SampleError(f"{s.source}: sample {s.key} has no depth maps, which "
                           f"PairConfig.sensor needs: re-shard the tree with `vipc shard --depth`")
     if cfg.sensor_noise == "fixed":
-        rng = sensor_rng(s.meta["generation_seed"], s.synset, s.model, p)
+        key = sensor_key(s.meta["generation_seed"], s.synset, s.model, p)
     else:
-        rng = np.random.default_rng(derive_seed(seed, "sensor"))
+        key = derive_seed(seed, "sensor")
     code, at = s.depth_codes(p)
     near, far = s.depth_range(p)
     try:
         world, _ = sensor_partial(cfg.sensor, code, near, far, s.depth_camera(p), s.R[p], s.t[p],
-                                  int(s.meta["partial_counts"][p]), rng, at)
+                                  int(s.meta["partial_counts"][p]), key, at)
     except ValueError as e:
         raise SampleError(f"{s.source}: sample {s.key} view {p:02d}: {e}") from None
     return rotate_points(world, obj.rotation(p))  # as generate.py moves them
