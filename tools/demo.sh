@@ -5,8 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-demo}
-EPOCHS=${EPOCHS:-10}
-MILESTONES=${MILESTONES:-8}
+EPOCHS=${EPOCHS:-12}
+MILESTONES=${MILESTONES:-10}
 export PATH="$PWD/.venv/bin:$PATH"
 # Idle OpenMP threads sleep instead of spinning: next to other busy processes a spinning
 # 2-thread torch ran 6 s per training step here instead of 0.8 s (docs/RESULTS.md).

@@ -63,7 +63,7 @@ def _normal_pair(state):
 
 
 @numba.njit(cache=True)
-def measure_view(code, y0, x0, count, key, p, K, M, out):
+def measure_view(code, y0, x0, count, key, p, K, R, t, out):
     """Fill ``out`` with ``count`` measured points of one view; returns how many are distinct
     (the rest repeat random ones), 0 when nothing was measured, -1 when ``code`` is empty.
 
@@ -73,7 +73,8 @@ def measure_view(code, y0, x0, count, key, p, K, M, out):
         count: points wanted. key: uint64 seed of the view's random stream.
         p: (N_PARAMS,) float64 sensor parameters for this view (``kernel_params``).
         K: (3, 3) float64 intrinsics at the map's size.
-        M: (3, 4) float64 camera -> output frame transform applied to each point.
+        R, t: (3, 3), (3,) float64 world -> camera; points are written in the world frame,
+            R^T (x - t).
         out: (count, 3) float32, written.
     """
     h, w = code.shape
@@ -153,9 +154,9 @@ def measure_view(code, y0, x0, count, key, p, K, M, out):
             ga, gb = _normal_pair(state)
             a += ga * (lateral / fx)
             b += gb * (lateral / fy)
-        x, y = a * z, b * z
+        x, y, z = a * z - t[0], b * z - t[1], z - t[2]
         for k in range(3):
-            out[have, k] = M[k, 0] * x + M[k, 1] * y + M[k, 2] * z + M[k, 3]
+            out[have, k] = R[0, k] * x + R[1, k] * y + R[2, k] * z
         have += 1
     for i in range(have, count):
         if have == 0:

@@ -290,11 +290,11 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
     """
     from .sensor_kernel import measure_view
 
-    move = np.concatenate([R.T, -R.T @ np.asarray(t, np.float64)[:, None]], 1)  # R^T (x - t)
     out = np.empty((count, 3), np.float32)
     distinct = measure_view(np.ascontiguousarray(code, np.uint16), int(at[0]), int(at[1]),
                             int(count), np.uint64(key % 2 ** 64), kernel_params(model, near, far),
-                            np.asarray(K, np.float64), move, out)
+                            np.asarray(K, np.float64), np.asarray(R, np.float64),
+                            np.asarray(t, np.float64), out)
     if distinct < 0:
         raise ValueError("the depth map is empty")
     if distinct == 0:

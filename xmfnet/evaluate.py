@@ -144,6 +144,7 @@ def evaluate_model(
     device: str | torch.device | None = None,
     threshold: float = FSCORE_THRESHOLD,
     progress: bool = False,
+    baseline: bool = True,
 ) -> EvalReport:
     """Run ``model`` over batches (the training batch contract) and score against "gt".
 
@@ -154,6 +155,7 @@ def evaluate_model(
             "view_partial", "view_image".
         device: where to run (default: the model's device).
         threshold: F-score threshold on squared distance.
+        baseline: also score the partial as the completion (``baseline_*`` per sample).
 
     Returns:
         :class:`EvalReport`.
@@ -169,15 +171,17 @@ def evaluate_model(
             partial, gt = batch["partial"].to(device), batch["gt"].to(device)
             pred = model(partial, image)
             m = completion_metrics(pred, gt, threshold)
-            base = completion_metrics(partial_baseline(partial, pred.shape[1]), gt, threshold)
             cd, fs = m["cd"].cpu().tolist(), m["fscore"].cpu().tolist()
-            bcd, bfs = base["cd"].cpu().tolist(), base["fscore"].cpu().tolist()
+            if baseline:
+                base = completion_metrics(partial_baseline(partial, pred.shape[1]), gt, threshold)
+                bcd, bfs = base["cd"].cpu().tolist(), base["fscore"].cpu().tolist()
             for i in range(len(cd)):
-                report.samples.append({
-                    "category": str(batch["category"][i]), "model": str(batch["model"][i]),
-                    "view_partial": int(batch["view_partial"][i]), "view_image": int(batch["view_image"][i]),
-                    "cd": cd[i], "fscore": fs[i], "baseline_cd": bcd[i], "baseline_fscore": bfs[i],
-                })
+                row = {"category": str(batch["category"][i]), "model": str(batch["model"][i]),
+                       "view_partial": int(batch["view_partial"][i]),
+                       "view_image": int(batch["view_image"][i]), "cd": cd[i], "fscore": fs[i]}
+                if baseline:
+                    row.update(baseline_cd=bcd[i], baseline_fscore=bfs[i])
+                report.samples.append(row)
     finally:
         model.train(was_training)
     return report

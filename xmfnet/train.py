@@ -389,7 +389,8 @@ class Trainer:
         from .evaluate import EvalReport, evaluate_model
 
         data = val_data(self.epoch) if callable(val_data) else val_data
-        report = evaluate_model(self.model, data, device=self.device)
+        # The baseline is the same every epoch, and the curves do not show it.
+        report = evaluate_model(self.model, data, device=self.device, baseline=False)
         samples = gather_lists(report.samples, self.ctx)
         mean = EvalReport(samples, report.threshold).summary()["mean"]
         return {"val_cd": mean["cd"], "val_fscore": mean["fscore"], "val_pairs": len(samples)}

@@ -101,6 +101,50 @@ def test_occluders_cover_the_drawn_fraction_and_keep_the_silhouette():
         assert (changed & inside).sum() / inside.sum() <= out["occluded"][b] + 1e-6
 
 
+def numpy_occluder(sil, box, fraction, centre, aspect, rect):
+    """The occluder's shape by whole-array numpy (the compiled kernel's reference): the
+    silhouette pixels' reach in the shape's metric, its exact quantile, the mask."""
+    x0, y0, w, h = box
+    ys, xs = np.nonzero(sil[y0:y0 + h, x0:x0 + w])
+    cx, cy = int(xs[centre]), int(ys[centre])
+    metric = np.array([aspect, 1 / aspect], np.float32)
+
+    def reach(dx, dy):
+        return np.maximum(np.abs(dx), np.abs(dy)) if rect else dx * dx + dy * dy
+
+    d = np.stack([xs - cx, ys - cy]).astype(np.float32) * metric[:, None]
+    need = max(1, math.ceil(fraction * len(xs)))
+    r = np.sort(reach(d[0], d[1]))[need - 1]
+    half = (math.sqrt(r) if not rect else float(r)) / metric + 1
+    size = sil.shape[0]
+    cols = slice(max(0, x0 + cx - int(half[0])), min(size, x0 + cx + int(half[0]) + 1))
+    rows = slice(max(0, y0 + cy - int(half[1])), min(size, y0 + cy + int(half[1]) + 1))
+    dx = (np.arange(cols.start, cols.stop) - (x0 + cx)).astype(np.float32) * metric[0]
+    dy = (np.arange(rows.start, rows.stop) - (y0 + cy)).astype(np.float32) * metric[1]
+    mask = reach(dx, dy[:, None]) <= r
+    return rows, cols, mask, np.count_nonzero(mask & (sil[rows, cols] > 0)) / len(xs)
+
+
+def test_occluder_shape_equals_the_numpy_reference():
+    from vipcdata.streaming.realism import _occluder
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        sil = np.zeros((64, 64), np.uint8)
+        for _ in range(3):  # blobs, some touching the border
+            cy, cx, ry, rx = rng.integers(0, 64, 2).tolist() + rng.integers(3, 20, 2).tolist()
+            yy, xx = np.ogrid[:64, :64]
+            sil[((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1] = 1
+        box = cv2.boundingRect(sil)
+        args = (float(rng.uniform(0.01, 0.9)), int(rng.integers(np.count_nonzero(sil))),
+                float(rng.uniform(0.5, 2.0)), bool(trial % 2))
+        rows, cols, mask, covered = _occluder(sil, box, *args)
+        ref = numpy_occluder(sil, box, *args)
+        assert (rows, cols, covered) == ref[:2] + (ref[3],)
+        assert mask.dtype == bool and np.array_equal(mask, ref[2])
+        assert covered >= args[0]  # the quantile: at least the drawn share
+
+
 def test_calibration_error_perturbs_cameras_by_the_stated_sigmas():
     batch = toy_batch(2000)
     same = CalibrationError(0, 0, 0, 0)(batch, gen())
@@ -229,6 +273,9 @@ def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
         for ts in (realism_transforms("all", {pool!r}) + (ThresholdSilhouette(),),
                    realism_transforms("lighting,solid,occluders")):
             collate_pairs(pairs, cfg, "uint8", realism=PairRealism(ts, torch.Generator()))
+        photos = realism_transforms("backgrounds", {pool!r})[0]
+        for side in (130, 256):  # 224 px crops, bilinear (the test pairs' images are smaller)
+            photos._crop((0, 0, 0, side, True), 224)
         print(len(os.listdir("/proc/self/task")) - before)
     """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -409,6 +409,9 @@ def test_depth_maps_are_stored_cropped_and_decode_to_the_tree(ours_tree, ours_sh
                     edge.any() for edge in (crop[0], crop[-1], crop[:, 0], crop[:, -1]))
                 assert np.array_equal(sample.depth(v), decode_depth(code, near, far))
                 assert np.array_equal(h5[k].depth(v), sample.depth(v))
+                png = sample.depths[v]  # a PNG any reader opens, read here by libpng
+                assert np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8),
+                                                   cv2.IMREAD_UNCHANGED), crop)
                 assert np.array_equal(sample.depth_camera(v), np.array(view["K"]))
                 assert np.array_equal(h5[k].depth_camera(v), np.array(view["K"]))
     plain = all_shard_samples(ours_shards, "train")[0]

@@ -52,6 +52,11 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
     assert set(per_cat) == set(summary["per_category"])
     assert summary["baseline"]["mean"]["cd"] == pytest.approx(np.mean([c["cd"] for c in per_cat.values()]))
     assert "baseline: the partial as completion" in report.to_markdown()
+    # Without it (training's validation): the same model rows, no baseline anywhere.
+    bare = evaluate_model(model, data, baseline=False)
+    assert [s["cd"] for s in bare.samples] == [s["cd"] for s in report.samples]
+    assert not bare.summary()["baseline"]["per_category"]
+    assert "baseline" not in bare.to_markdown()
 
 
 def test_partial_baseline_sizes():

@@ -44,11 +44,6 @@ RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of
 PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 6, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
             cv2.IMWRITE_PNG_BILEVEL, 1]
-# Depth codes are stored deflated at level 0 (stored blocks: a copy to read). zlib shrinks them
-# ~4x, but their low bytes are noise, so inflating is Huffman decoding of every byte: ~56 us
-# per 224 px view here, more than a quarter of the loader's 0.2 ms per pair for the sensor;
-# no zlib level or PNG filter changes that (docs/BENCHMARKS.md).
-PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ARRAY_FIELDS = ("partial.npy", "gt.npy", "metadata.npy")
 CAMERA_FIELDS = ("K.npy", "R.npy", "t.npy")
@@ -180,15 +175,35 @@ def nonzero_box(planes: np.ndarray) -> tuple[int, int, int, int]:
     return int(rows[0]), int(cols[0]), int(rows[-1] - rows[0] + 1), int(cols[-1] - cols[0] + 1)
 
 
-def plane_png(planes: np.ndarray, params=PNG_IMAGE) -> tuple[bytes, list[int]]:
+def plane_png(planes: np.ndarray) -> tuple[bytes, list[int]]:
     """(C, S, S) uint8 planes -> (PNG of the nonzero box's planes stacked, (C h, w); the box
     [y0, x0, h, w])."""
     y0, x0, h, w = nonzero_box(planes)
     crop = planes[:, y0:y0 + h, x0:x0 + w].reshape(-1, w)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop), params)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes(), [y0, x0, h, w]
+    return png_bytes(np.ascontiguousarray(crop)), [y0, x0, h, w]
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return len(data).to_bytes(4, "big") + kind + data + \
+        zlib.crc32(kind + data).to_bytes(4, "big")
+
+
+def depth_png(code: np.ndarray) -> tuple[bytes, list[int]]:
+    """(D, D) uint16 depth codes -> (16-bit greyscale PNG of their nonzero box, the box [y0, x0,
+    h, w]): unfiltered rows in one IDAT chunk, deflated at level 0 (stored blocks).
+
+    zlib would shrink the codes ~4x, but their low bytes are noise, so inflating them is Huffman
+    decoding of every byte, ~56 us per 224 px view here: more than a quarter of the loader's
+    0.2 ms per pair for the sensor, whatever the level or PNG filter (docs/BENCHMARKS.md).
+    Stored blocks in one chunk read as one copy (cv2 writes 8 KB chunks)."""
+    y0, x0, h, w = nonzero_box(code[None])
+    crop = code[y0:y0 + h, x0:x0 + w].astype(">u2")
+    rows = np.zeros((h, 1 + 2 * w), np.uint8)  # filter byte 0 (none), then the row
+    rows[:, 1:] = crop.view(np.uint8).reshape(h, 2 * w)
+    header = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([16, 0, 0, 0, 0])
+    data = (PNG_SIGNATURE + _png_chunk(b"IHDR", header)
+            + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), 0)) + _png_chunk(b"IEND", b""))
+    return data, [y0, x0, h, w]
 
 
 def to_planes(image: np.ndarray) -> np.ndarray:
@@ -254,7 +269,7 @@ def encode_object(obj, image_format: str = "png",
     if obj.depth is not None:
         if generation_seed is None:
             raise ValueError("depth maps are stored with the tree's generation seed")
-        depths = [plane_png(code[None], PNG_DEPTH) for code in obj.depth]
+        depths = [depth_png(code) for code in obj.depth]
         meta.update(depth_boxes=[box for _, box in depths], depth_range=[
             [float(near), float(far)] for near, far in obj.depth_range],
             depth_size=int(obj.depth[0].shape[0]), generation_seed=int(generation_seed))

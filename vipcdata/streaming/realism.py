@@ -112,13 +112,16 @@ class Backgrounds:
         return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255
 
     def _crop(self, crop: tuple, size: int) -> np.ndarray:
-        """(size, size, 3) uint8 RGB: one drawn crop of a pool image, resized (cv2's area
-        filter on uint8: ~0.1 ms, against 1.5 ms for torch's on float)."""
+        """(size, size, 3) uint8 RGB: one drawn crop of a pool image, resized: bilinearly unless
+        it shrinks by more than 1.5x (then cv2's area filter, against aliasing; for 224 px
+        images it never does, as the pool's short side is 256 px: the area filter costs
+        ~5x bilinear when shrinking, 0.41 against 0.08 ms here)."""
         i, y, x, side, flip = crop
         patch = self._pool[i][y:y + side, x:x + side]
         if flip:
             patch = cv2.flip(patch, 1)
-        return cv2.resize(patch, (size, size), interpolation=cv2.INTER_AREA)
+        filt = cv2.INTER_AREA if side > 1.5 * size else cv2.INTER_LINEAR
+        return cv2.resize(patch, (size, size), interpolation=filt)
 
     def _bank(self, size: int) -> torch.Tensor:
         """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
@@ -259,32 +262,12 @@ class Lighting:
 def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float, rect: bool):
     """The occluder of :meth:`Occluders.draw`'s numbers over ``sil`` (S, S) uint8 {0, 1} with
     bounding box ``box`` (x, y, w, h): (row slice, column slice, mask (h', w') bool over those,
-    covered share of the silhouette)."""
-    x0, y0, w, h = box
-    # x, y of the pixels in row-major order (as torch.nonzero), ~4x faster than np.nonzero
-    pts = cv2.findNonZero(np.ascontiguousarray(sil[y0:y0 + h, x0:x0 + w])).reshape(-1, 2)
-    cx, cy = pts[centre].tolist()
-    metric = np.array([aspect, 1 / aspect], np.float32)  # x, y scales of the shape's metric
-    d = np.array(pts.T, np.float32, order="C")  # (2, area): numpy is slow on rows of 2
-    d -= d[:, centre:centre + 1]
-    d *= metric[:, None]
+    covered share of the silhouette), compiled
+    (:func:`vipcdata.streaming.occluder_kernel.occluder_shape`)."""
+    from .occluder_kernel import occluder_shape
 
-    def reach(dx, dy):  # the shape's size (squared for the ellipse) at which it reaches there
-        return np.maximum(np.abs(dx), np.abs(dy)) if rect else dx * dx + dy * dy
-
-    # Coverage at size r = share of silhouette pixels with reach <= r: a quantile.
-    need = max(1, math.ceil(fraction * len(pts)))
-    r = np.partition(reach(d[0], d[1]), need - 1)[need - 1]
-    # The shape lies within r / scale pixels of its centre on each axis (+1: rounding).
-    half = (math.sqrt(r) if not rect else float(r)) / metric + 1
-    size = sil.shape[0]
-    cols = slice(max(0, x0 + cx - int(half[0])), min(size, x0 + cx + int(half[0]) + 1))
-    rows = slice(max(0, y0 + cy - int(half[1])), min(size, y0 + cy + int(half[1]) + 1))
-    dx = (np.arange(cols.start, cols.stop) - (x0 + cx)).astype(np.float32) * metric[0]
-    dy = (np.arange(rows.start, rows.stop) - (y0 + cy)).astype(np.float32) * metric[1]
-    mask = reach(dx, dy[:, None]) <= r
-    covered = np.count_nonzero(mask & (sil[rows, cols] > 0)) / len(pts)
-    return rows, cols, mask, covered
+    r0, r1, c0, c1, mask, covered = occluder_shape(sil, *box, fraction, centre, aspect, rect)
+    return slice(r0, r1), slice(c0, c1), mask.view(bool), covered
 
 
 @dataclass
