@@ -72,7 +72,7 @@ class Backgrounds:
     def __post_init__(self):
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
-        self._pool, self._patterns, self._levels = None, None, None
+        self._pool, self._patterns, self._levels, self._planes = None, None, None, None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -170,7 +170,12 @@ class Backgrounds:
                 cv2.add(image[c], np.full_like(sil, level), dst=image[c], mask=outside)
             return
         if self.kind == "images":
-            for c, plane in enumerate(cv2.split(self._crop(drawn["crops"][b], image.shape[-1]))):
+            size = image.shape[-1]
+            if self._planes is None or self._planes[0].shape != (size, size):
+                self._planes = [np.empty((size, size), np.uint8) for _ in range(3)]
+            # Into kept planes: three new 50 KB outputs per pair cost more than the split itself
+            # (36 against 7.5 us at 224 px, the allocator's fresh pages).
+            for c, plane in enumerate(cv2.split(self._crop(drawn["crops"][b], size), self._planes)):
                 cv2.add(image[c], plane, dst=image[c], mask=outside)
             return
         pattern = self._bank_levels(image.shape[-1])[int(drawn["flip"][b]),
