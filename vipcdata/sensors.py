@@ -128,6 +128,15 @@ class SensorModel:
                          padded[rows + 1, cols], padded[rows + 1, cols + 2]])
         return self.measure(depth[rows, cols], near, rows, cols, K, rng)
 
+    def axial_polynomial(self) -> tuple[float, float, float]:
+        """(c2, c1, c0): the axial sigma a + b (z - z0)^2 + z^2 subpixel / fb (metres) as
+        (c2 z + c1) z + c0 in object units for z in object units (Horner's rule)."""
+        mpu = self.metres_per_unit
+        fb = self.stereo_focal_px * self.stereo_baseline_m
+        return ((self.axial_b_per_m + self.stereo_subpixel_px / fb) * mpu,
+                -2.0 * self.axial_b_per_m * self.axial_z0_m,
+                (self.axial_a_m + self.axial_b_per_m * self.axial_z0_m ** 2) / mpu)
+
     def measure(self, here: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                 K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The measurements of some pixels of a view, each independent of the others given the
@@ -195,11 +204,7 @@ class SensorModel:
         n, mpu = len(z), self.metres_per_unit
         fly = np.flatnonzero(silhouette) if self.flying_fraction > 0 else np.empty(0, np.intp)
         fb = self.stereo_focal_px * self.stereo_baseline_m
-        # sigma(z) = a + b (z - z0)^2 + z^2 subpixel / fb (metres) as a polynomial in z in
-        # object units, times 1 / mpu: Horner's rule, 4 operations.
-        c2 = (self.axial_b_per_m + self.stereo_subpixel_px / fb) * mpu
-        c1 = -2.0 * self.axial_b_per_m * self.axial_z0_m
-        c0 = (self.axial_a_m + self.axial_b_per_m * self.axial_z0_m ** 2) / mpu
+        c2, c1, c0 = self.axial_polynomial()
         axial = bool(c2 or c1 or c0)
         lateral = self.lateral_sigma_px > 0
         normals = n * (axial + 2 * lateral)
@@ -247,11 +252,7 @@ def kernel_params(model: SensorModel, near: float, far: float) -> np.ndarray:
     p[sk.JUMP] = model.edge_jump_m / mpu / step
     p[sk.EDGE_DROPOUT] = model.edge_dropout
     p[sk.FLY_FRACTION], p[sk.FLY_EXTENT] = model.flying_fraction, model.flying_extent_m / mpu
-    # sigma(z) = a + b (z - z0)^2 + z^2 subpixel / fb (metres) as a polynomial in z in object
-    # units, times 1 / mpu (evaluated by Horner's rule).
-    p[sk.AXIAL_C2] = (model.axial_b_per_m + model.stereo_subpixel_px / fb) * mpu
-    p[sk.AXIAL_C1] = -2.0 * model.axial_b_per_m * model.axial_z0_m
-    p[sk.AXIAL_C0] = (model.axial_a_m + model.axial_b_per_m * model.axial_z0_m ** 2) / mpu
+    p[sk.AXIAL_C2], p[sk.AXIAL_C1], p[sk.AXIAL_C0] = model.axial_polynomial()
     if model.disparity_step_px > 0:  # disparity steps x z, object units
         p[sk.DISPARITY_LEVELS] = fb / model.disparity_step_px / mpu
     p[sk.LATERAL_PX] = model.lateral_sigma_px

@@ -95,8 +95,8 @@ def partial_from_sensor(view: View, code: np.ndarray, near: float, far: float, s
                         count: int, key: int) -> Partial:
     """What ``sensor`` (a :class:`vipcdata.sensors.SensorModel`) measures of the view's depth
     map as stored, (H, W) uint16 codes with range [near, far], as ``count`` world points, every
-    random number from the stream ``key``: :func:`vipcdata.sensors.sensor_partial`, which a loader applies
-    to the same codes."""
+    random number from the stream ``key``: :func:`vipcdata.sensors.sensor_partial`, which a
+    loader applies to the same codes."""
     points, distinct = sensor_partial(sensor, code, near, far, view.K, view.R, view.t, count,
                                       key)
     return Partial(points, distinct, float(np.count_nonzero(code) / code.size))
