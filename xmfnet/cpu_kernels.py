@@ -3,7 +3,8 @@
 Farthest point sampling is sequential in the samples: in PyTorch each of its K steps is ~5
 kernel launches over (B, N), ~0.1 ms of dispatch per step on CPU whatever the size, 58 ms per
 forward pass of the small network (512 samples). Here it is one call. :mod:`xmfnet.ops` uses
-these on CPU tensors and its PyTorch loops elsewhere; the tests hold the two equal.
+these on CPU float32 tensors and PyTorch elsewhere: FPS gives the loop's indices exactly, the
+selection orders exact ties by index where ``torch.topk`` follows no set order (tested).
 """
 
 from __future__ import annotations
