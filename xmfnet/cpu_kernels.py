@@ -50,8 +50,8 @@ def farthest_point_indices(points, K, start, out):
 @numba.njit(cache=True)
 def smallest_k_indices(d, K, out):
     """The K smallest entries of each row of ``d``, by insertion into a sorted buffer: most
-    entries lose one comparison to the current K-th, so a row costs ~M comparisons
-    (``torch.topk`` on CPU sorts candidates at ~10x that here).
+    entries lose one comparison to the current K-th, so a row costs ~M comparisons (8192 rows
+    of 512 at K=16: 15.6 ms, against 22.5 ms for ``torch.topk`` on 2 threads).
 
     Args:
         d: (R, M) float32 C-contiguous, M >= K.

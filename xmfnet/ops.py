@@ -106,9 +106,9 @@ def knn_indices(
             from .cpu_kernels import smallest_k_indices
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
-            if K == 1:
+            if K == 1:  # min() gives argmin's first index of the minimum, ~3x faster on CPU
                 out[:, s : s + rows, 0] = d.min(2).indices
-            elif compiled:  # ~10x torch.topk on CPU; ties by index
+            elif compiled:  # 1.4x torch.topk on 2 threads, ~3x on one; ties by index
                 block = torch.empty(d.shape[:2] + (K,), dtype=torch.long)
                 smallest_k_indices(d.view(-1, M).numpy(), K, block.view(-1, K).numpy())
                 out[:, s : s + rows] = block
@@ -172,29 +172,13 @@ def nearest_neighbours(
     Returns:
         :class:`NearestNeighbours` with (B, N) and (B, M) fields.
     """
-    _check_clouds(x, y)
-    with torch.no_grad(), torch.autocast(x.device.type, enabled=False):
-        xd, yd = _as_float(x.detach()), _as_float(y.detach())
-        idx_xy = _nearest_indices(xd, yd, chunk_elements)
-        idx_yx = _nearest_indices(yd, xd, chunk_elements)
+    idx_xy = knn_indices(x, y, 1, chunk_elements)[..., 0]
+    idx_yx = knn_indices(y, x, 1, chunk_elements)[..., 0]
     with torch.autocast(x.device.type, enabled=False):
         x, y = _as_float(x), _as_float(y)
         dxy = x - gather_points(y, idx_xy)
         dyx = y - gather_points(x, idx_yx)
         return NearestNeighbours((dxy * dxy).sum(-1), idx_xy, (dyx * dyx).sum(-1), idx_yx)
-
-
-def _nearest_indices(x: torch.Tensor, y: torch.Tensor, chunk_elements: int | None) -> torch.Tensor:
-    """(B, N) int64 index of each x's nearest y (first on ties), for float (B, N, D) x and
-    (B, M, D) y without autograd."""
-    B, N, _ = x.shape
-    x_aug, y_aug = _augment(x, y)
-    rows = _rows_per_block(B, y.shape[1], chunk_elements, x.device)
-    idx = torch.empty((B, N), dtype=torch.long, device=x.device)
-    for s in range(0, N, rows):
-        # min() gives the first index of the minimum like argmin, ~3x faster on CPU.
-        idx[:, s : s + rows] = torch.bmm(x_aug[:, s : s + rows], y_aug).min(2).indices
-    return idx
 
 
 def safe_sqrt(d: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
