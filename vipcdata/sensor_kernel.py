@@ -79,9 +79,9 @@ def measure_view(code, y0, x0, count, key, p, K, R, t, out):
     """
     h, w = code.shape
     flat = code.ravel()
-    order = np.empty(h * w, np.int32)  # covered pixels in pixel order, shuffled as drawn
+    order = np.empty(h * w, np.int32)  # the n covered pixels in pixel order, shuffled as drawn
     n = 0
-    for i in range(h * w):  # branch-free: the object's outline makes branches unpredictable
+    for i in range(h * w):
         order[n] = i
         n += flat[i] > 0
     if n == 0:
