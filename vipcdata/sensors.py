@@ -137,6 +137,14 @@ class SensorModel:
                 -2.0 * self.axial_b_per_m * self.axial_z0_m,
                 (self.axial_a_m + self.axial_b_per_m * self.axial_z0_m ** 2) / mpu)
 
+    def disparity_levels(self) -> float:
+        """Disparity steps times z (object units): z is quantised to levels / k for whole k;
+        0 without quantisation."""
+        if self.disparity_step_px <= 0:
+            return 0.0
+        fb = self.stereo_focal_px * self.stereo_baseline_m
+        return fb / self.disparity_step_px / self.metres_per_unit
+
     def measure(self, here: np.ndarray, near: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                 K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The measurements of some pixels of a view, each independent of the others given the
@@ -203,7 +211,6 @@ class SensorModel:
         """
         n, mpu = len(z), self.metres_per_unit
         fly = np.flatnonzero(silhouette) if self.flying_fraction > 0 else np.empty(0, np.intp)
-        fb = self.stereo_focal_px * self.stereo_baseline_m
         c2, c1, c0 = self.axial_polynomial()
         axial = bool(c2 or c1 or c0)
         lateral = self.lateral_sigma_px > 0
@@ -217,9 +224,9 @@ class SensorModel:
         g = gaussians(u[2 * f:])
         if axial:
             z = z + g[:n] * ((c2 * z + c1) * z + c0)
-        quantised = self.disparity_step_px > 0
+        levels = self.disparity_levels()
+        quantised = levels > 0
         if quantised:
-            levels = fb / self.disparity_step_px / mpu  # disparity steps x z, object units
             z = levels / np.maximum(np.round(levels / np.maximum(z, 1e-9)), 1.0)
         if lateral:
             jitter = g[n * axial:normals].reshape(2, n)
@@ -244,7 +251,6 @@ def kernel_params(model: SensorModel, near: float, far: float) -> np.ndarray:
     p = np.zeros(sk.N_PARAMS)
     step = (far - near) / DEPTH_LEVELS
     mpu = model.metres_per_unit
-    fb = model.stereo_focal_px * model.stereo_baseline_m
     lo, hi = model.grazing_deg
     p[sk.STEP], p[sk.OFFSET] = step, near / step - 1.0  # z = near + (code - 1) step
     p[sk.GRAZE_LO], p[sk.GRAZE_HI] = lo, hi
@@ -253,8 +259,7 @@ def kernel_params(model: SensorModel, near: float, far: float) -> np.ndarray:
     p[sk.EDGE_DROPOUT] = model.edge_dropout
     p[sk.FLY_FRACTION], p[sk.FLY_EXTENT] = model.flying_fraction, model.flying_extent_m / mpu
     p[sk.AXIAL_C2], p[sk.AXIAL_C1], p[sk.AXIAL_C0] = model.axial_polynomial()
-    if model.disparity_step_px > 0:  # disparity steps x z, object units
-        p[sk.DISPARITY_LEVELS] = fb / model.disparity_step_px / mpu
+    p[sk.DISPARITY_LEVELS] = model.disparity_levels()
     p[sk.LATERAL_PX] = model.lateral_sigma_px
     return p
 
