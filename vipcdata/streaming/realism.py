@@ -296,7 +296,8 @@ class Occluders:
         int64 (which silhouette pixel, in row-major order), ``aspect`` (B,), ``rect`` (B,)
         bool, ``colour`` (B, 3)."""
         n = len(silhouettes)
-        area = torch.tensor([np.count_nonzero(sil) for sil in silhouettes], dtype=torch.int64)
+        # cv2: ~3x np.count_nonzero on uint8 masks
+        area = torch.tensor([cv2.countNonZero(sil) for sil in silhouettes], dtype=torch.int64)
         on = (torch.rand(n, generator=generator) < self.p) & (area > 0)
         fraction = _uniform(self.fraction, (n,), generator)
         centre = (torch.rand(n, generator=generator) * area).long()
@@ -361,30 +362,32 @@ class CalibrationError:
                  ("shift", (n, 3)))
         return {k: torch.randn(shape, generator=generator) for k, shape in names}
 
-    def perturb(self, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor, drawn: dict):
-        """(B, 3, 3), (B, 3, 3), (B, 3) cameras -> new ones with :meth:`draw`'s errors."""
-        K = K.clone()
-        f = 1 + self.focal_sigma * drawn["focal"]
+    def perturb(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, drawn: dict):
+        """(B, 3, 3), (B, 3, 3), (B, 3) float32 cameras -> new ones with :meth:`draw`'s errors
+        (``drawn`` as numpy). Numpy: on 3 x 3 matrices torch's per-call overhead made this
+        ~0.5 ms per batch, numpy's takes ~0.05."""
+        K = K.copy()
+        f = 1 + np.float32(self.focal_sigma) * drawn["focal"]
         K[:, 0, 0] *= f
         K[:, 1, 1] *= f
-        K[:, :2, 2] += self.principal_sigma_px * drawn["principal"]
-        axis = drawn["axis"] / drawn["axis"].norm(dim=1, keepdim=True)
-        dR = _axis_angle(axis, drawn["angle"] * math.radians(self.rotation_sigma_deg))
-        return K, dR.to(R.dtype) @ R, t + self.translation_sigma * drawn["shift"].to(t.dtype)
+        K[:, :2, 2] += np.float32(self.principal_sigma_px) * drawn["principal"]
+        axis = drawn["axis"] / np.linalg.norm(drawn["axis"], axis=1, keepdims=True)
+        dR = _axis_angle(axis, drawn["angle"] * np.float32(math.radians(self.rotation_sigma_deg)))
+        return K, dR.astype(R.dtype) @ R, t + np.float32(self.translation_sigma) * drawn["shift"]
 
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
-        drawn = self.draw(len(batch["K"]), generator)
-        K, R, t = self.perturb(batch["K"], batch["R"], batch["t"], drawn)
-        return {**batch, "K": K, "R": R, "t": t}
+        drawn = {k: v.numpy() for k, v in self.draw(len(batch["K"]), generator).items()}
+        cams = self.perturb(*(batch[k].cpu().numpy() for k in "KRt"), drawn)
+        return {**batch, **{k: torch.from_numpy(c).to(batch[k].device) for k, c in zip("KRt", cams)}}
 
 
-def _axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """(n, 3) unit axes, (n,) angles -> (n, 3, 3) rotations (Rodrigues)."""
-    x, y, z = axis.unbind(1)
-    zero = torch.zeros_like(x)
-    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], 1).view(-1, 3, 3)
-    s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
-    return torch.eye(3) + s * cross + (1 - c) * cross @ cross
+    x, y, z = axis.T
+    zero = np.zeros_like(x)
+    cross = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], 1).reshape(-1, 3, 3)
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3, dtype=axis.dtype) + s * cross + (1 - c) * cross @ cross
 
 
 @dataclass
@@ -427,7 +430,9 @@ class PairRealism:
     def __init__(self, transforms, generator: torch.Generator):
         self.transforms, self.generator = tuple(transforms), generator
         self.drawn, self.occluded = [], None
-        self.boxes = any(isinstance(t, (Lighting, Occluders)) for t in self.transforms)
+        in_box = [isinstance(t, (Lighting, Occluders)) for t in self.transforms]
+        self._boxes = any(in_box)
+        self._boxes_after = [any(in_box[k + 1:]) for k in range(len(in_box))]
 
     @staticmethod
     def handles(transforms) -> bool:
@@ -441,8 +446,6 @@ class PairRealism:
         for t in self.transforms:
             if isinstance(t, ThresholdSilhouette):
                 self.drawn.append(None)
-            elif isinstance(t, CalibrationError):  # perturbs torch cameras
-                self.drawn.append(t.draw(n, self.generator))
             else:  # numpy: a pair's numbers are then read without torch's per-call overhead
                 drawn = t.draw(silhouettes if isinstance(t, Occluders) else n, self.generator)
                 self.drawn.append({k: v.numpy() if isinstance(v, torch.Tensor) else v
@@ -461,11 +464,11 @@ class PairRealism:
         ``silhouettes[b]``."""
         sil = silhouettes[b]
         # The object's box, where lighting and occluders work (~10 us: only when they are on).
-        box = cv2.boundingRect(sil) if self.boxes else None
-        for t, drawn in zip(self.transforms, self.drawn):
+        box = cv2.boundingRect(sil) if self._boxes else None
+        for k, (t, drawn) in enumerate(zip(self.transforms, self.drawn)):
             if isinstance(t, ThresholdSilhouette):
                 sil = silhouettes[b] = t.of_uint8(image)
-                box = cv2.boundingRect(sil) if self.boxes else None
+                box = cv2.boundingRect(sil) if self._boxes_after[k] else None
             elif isinstance(t, Occluders):
                 self.occluded[b] = t.paint(image, sil, box, drawn, b)
             elif not isinstance(t, CalibrationError):
@@ -476,8 +479,7 @@ class PairRealism:
         add ``occluded`` (B,) float32 when there are occluders."""
         for t, drawn in zip(self.transforms, self.drawn):
             if isinstance(t, CalibrationError):
-                cams = t.perturb(*(torch.from_numpy(small[k]) for k in "KRt"), drawn)
-                small.update({k: c.numpy() for k, c in zip("KRt", cams)})
+                small.update(zip("KRt", t.perturb(*(small[k] for k in "KRt"), drawn)))
         if self.occluded is not None:
             small["occluded"] = self.occluded
 
