@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _shards_data import ours_shards, ours_tree  # noqa: E402,F401
@@ -74,14 +75,17 @@ def test_backgrounds_fill_only_outside_the_silhouette(tmp_path):
         Backgrounds("images", str(tmp_path / "nope"))
 
 
-def test_lighting_changes_the_object_only_by_a_gain_and_a_linear_ramp():
+def test_lighting_scales_the_object_and_its_rim_by_a_gain_and_a_linear_ramp():
     batch = toy_batch()
     sil = batch["silhouette"][:, 0] > 0
+    rim = ~sil & (F.max_pool2d(sil[:, None].float(), 3, 1, 1)[:, 0] > 0)  # just outside
+    batch["image"][:, :, rim[0]] = 0.2  # an antialiased edge: some of the object's colour
+    lit = sil | rim
     assert torch.equal(Lighting((1, 1), (1, 1), 0.0)(batch, gen())["image"], batch["image"])
     out = Lighting(gain=(0.8, 1.2), colour=(1, 1), ramp=0.3)(batch, gen())
-    assert torch.equal(out["image"][:, :, ~sil[0]][0], batch["image"][:, :, ~sil[0]][0])
-    ratio = out["image"][0, 0][sil[0]] / batch["image"][0, 0][sil[0]]
-    ys, xs = torch.nonzero(sil[0], as_tuple=True)
+    assert torch.equal(out["image"][:, :, ~lit[0]][0], batch["image"][:, :, ~lit[0]][0])  # black
+    ratio = out["image"][0, 0][lit[0]] / batch["image"][0, 0][lit[0]]
+    ys, xs = torch.nonzero(lit[0], as_tuple=True)
     A = torch.stack([torch.ones_like(xs), xs, ys], 1).double()
     coef, *_ = np.linalg.lstsq(A.numpy(), ratio.double().numpy(), rcond=None)
     resid = ratio.double().numpy() - A.numpy() @ coef
@@ -217,16 +221,19 @@ def pool(tmp_path_factory):
 
 
 @pytest.mark.parametrize("name", ["lighting", "solid", "texture", "images", "occluders",
-                                  "calibration", "threshold", "all"])
+                                  "calibration", "threshold", "all", "on white"])
 def test_the_pair_path_is_the_float_transforms_in_uint8(ours_shards, pool, name):  # noqa: F811
-    cfg = PairConfig(points=64)
+    # "on white": composited on white, the image is not 0 around the object's crop
+    cfg = PairConfig(points=64, image_size=64,  # the stored size: its crops, as a stream
+                     background="white" if name == "on white" else "black")
     pairs = shard_pairs(ours_shards / "train.json", cfg)
     transforms = {
         "lighting": (Lighting(),), "solid": (Backgrounds("solid", p=0.7),),
         "texture": (Backgrounds("texture"),), "images": (Backgrounds("images", pool),),
         "occluders": (Occluders(),), "calibration": (CalibrationError(),),
         "threshold": (Lighting(), ThresholdSilhouette(0.1)),
-        "all": realism_transforms("all", pool) + (ThresholdSilhouette(),)}[name]
+        "all": realism_transforms("all", pool) + (ThresholdSilhouette(),),
+        "on white": (Lighting(), Backgrounds("texture"))}[name]
     clean = collate_pairs(pairs, cfg)
     ref, g = clean, gen(5)
     for t in transforms:

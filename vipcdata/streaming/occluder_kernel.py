@@ -2,15 +2,16 @@
 rectangle centred on a silhouette pixel covers a drawn share of the silhouette, and its mask.
 
 The size is an exact quantile of the silhouette pixels' distances to the centre in the shape's
-metric (numpy's ``np.partition``, between the passes); as whole-array numpy the passes took ~15
-array calls, the largest cost of the realism transforms (docs/BENCHMARKS.md). Float32
-throughout, as the numpy form (the tests hold the two equal).
+metric (the pixels listed by ``cv2.findNonZero``, the quantile by numpy's ``np.partition``); as
+whole-array numpy this took ~15 array calls, the largest cost of the realism transforms
+(docs/BENCHMARKS.md). Float32 throughout, as the numpy form (the tests hold the two equal).
 """
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import numba
 import numpy as np
 
@@ -36,7 +37,11 @@ def occluder_shape(sil: np.ndarray, x0: int, y0: int, w: int, h: int, fraction: 
         of the silhouette).
     """
     mx, my = np.float32(aspect), np.float32(1.0 / aspect)
-    reach, cx, cy = _reaches(sil, x0, y0, w, h, centre, mx, my, rect)
+    # The pixels in row-major order by cv2 (one pass over the box: half the time of two
+    # compiled scans), (area, 2) int32 (x, y); OpenCV 4 shapes it (area, 1, 2).
+    pixels = cv2.findNonZero(sil[y0:y0 + h, x0:x0 + w]).reshape(-1, 2)
+    cx, cy = int(pixels[centre, 0]), int(pixels[centre, 1])
+    reach = _reaches(pixels, cx, cy, mx, my, rect)
     need = max(1, math.ceil(fraction * len(reach)))
     r = np.partition(reach, need - 1)[need - 1]  # numpy's introselect: ~8x numba's here
     r0, r1, c0, c1, mask, covered = _mask(sil, x0 + cx, y0 + cy, r, mx, my, rect)
@@ -44,25 +49,13 @@ def occluder_shape(sil: np.ndarray, x0: int, y0: int, w: int, h: int, fraction: 
 
 
 @numba.njit(cache=True)
-def _reaches(sil, x0, y0, w, h, centre, mx, my, rect):
-    """(area,) float32 reach of every silhouette pixel of the box (row-major) from the
-    ``centre``-th, and that pixel's (x, y) in the box."""
-    area, cx, cy = 0, 0, 0
-    for y in range(h):
-        for x in range(w):
-            if sil[y0 + y, x0 + x]:
-                if area == centre:
-                    cx, cy = x, y
-                area += 1
-    reach = np.empty(area, np.float32)
-    n = 0
-    for y in range(h):
-        dy = np.float32(y - cy) * my
-        for x in range(w):
-            if sil[y0 + y, x0 + x]:
-                reach[n] = _reach(np.float32(x - cx) * mx, dy, rect)
-                n += 1
-    return reach, cx, cy
+def _reaches(pixels, cx, cy, mx, my, rect):
+    """(area,) float32 reach of each of ``pixels`` (area, 2) int32 (x, y) from (cx, cy)."""
+    reach = np.empty(len(pixels), np.float32)
+    for n in range(len(pixels)):
+        reach[n] = _reach(np.float32(pixels[n, 0] - cx) * mx, np.float32(pixels[n, 1] - cy) * my,
+                          rect)
+    return reach
 
 
 @numba.njit(cache=True)

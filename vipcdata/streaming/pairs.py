@@ -458,7 +458,9 @@ def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict, r
     for b, q in enumerate(pairs):
         composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
         if realism is not None:  # on the image just written, still in cache
-            realism.paint(b, out["image"][b], sils)
+            (y0, x0), (c, h, w) = q["image_at"], q["image"].shape
+            zero_outside = cfg.background != "white" or c == 3  # composite's blank level
+            realism.paint(b, out["image"][b], sils, (x0, y0, w, h) if zero_outside else None)
     bits = out.get("silhouette_bits")
     if bits is not None:
         new = realism is not None and realism.replaces_silhouettes

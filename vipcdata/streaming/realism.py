@@ -73,6 +73,7 @@ class Backgrounds:
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
         self._pool, self._patterns, self._levels, self._planes = None, None, None, None
+        self._plane = None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -181,9 +182,12 @@ class Backgrounds:
         pattern = self._bank_levels(image.shape[-1])[int(drawn["flip"][b]),
                                                      int(drawn["pattern"][b])]
         lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
+        if self._plane is None or self._plane.shape != pattern.shape:
+            self._plane = np.empty_like(pattern)
         for c in range(3):  # 255 lo + (hi - lo) pattern, rounded: the colours' blend in levels
-            bg = cv2.addWeighted(pattern, hi[c] - lo[c], pattern, 0.0, 255.0 * lo[c])
-            cv2.add(image[c], bg, dst=image[c], mask=outside)
+            # (never negative, so the absolute value changes nothing; ~2/3 of addWeighted's time)
+            cv2.convertScaleAbs(pattern, self._plane, hi[c] - lo[c], 255.0 * lo[c])
+            cv2.add(image[c], self._plane, dst=image[c], mask=outside)
 
 
 def _read_folder(folder) -> list[np.ndarray]:
@@ -212,9 +216,12 @@ def _read_folder(folder) -> list[np.ndarray]:
 
 @dataclass
 class Lighting:
-    """Light that differs from the renderer's: on the object only, an intensity gain, a colour
-    gain per channel, and a linear ramp across the image along a random direction (light from
-    one side), ``image * gain * colour * (1 + ramp)``, clipped to [0, 1].
+    """Light that differs from the renderer's: an intensity gain, a colour gain per channel,
+    and a linear ramp across the image along a random direction (light from one side),
+    ``image * gain * colour * (1 + ramp)``, clipped to [0, 1]. It lights the image as it is
+    when it runs: first in :func:`realism_transforms`, that is the object on black, its
+    antialiased rim included (a rim pixel is the object's colour times its coverage, so it
+    takes the same light).
 
     Attributes:
         gain: intensity range. colour: per-channel gain range. ramp: the ramp's amplitude
@@ -232,7 +239,7 @@ class Lighting:
                 "angle": _uniform((0, 2 * math.pi), (n,), generator)}
 
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
-        img, sil = batch["image"], batch["silhouette"]
+        img = batch["image"]
         n, _, size, _ = img.shape
         drawn = self.draw(n, generator)
         gain, colour = drawn["gain"].view(n, 1, 1, 1), drawn["colour"].view(n, 3, 1, 1)
@@ -240,28 +247,26 @@ class Lighting:
         coords = torch.linspace(-1, 1, size)
         yy, xx = torch.meshgrid(coords, coords, indexing="ij")
         ramp = self.ramp * (xx * torch.cos(angle) + yy * torch.sin(angle)) / math.sqrt(2)
-        # image x (1 + sil (factor - 1)): the factor on the object, 1 around it
-        field = (gain * colour * (1 + ramp)).to(img.device).sub_(1).mul_(sil).add_(1)
+        field = (gain * colour * (1 + ramp)).to(img.device)
         return {**batch, "image": field.mul_(img).clamp_(0, 1)}
 
     def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
-        """Sample b's light on ``image`` (3, S, S) uint8 in place, inside ``sil`` (S, S) uint8
-        {0, 1}; only its bounding box ``box`` (x, y, w, h) is computed (``drawn``: :meth:`draw`'s,
-        as numpy)."""
-        x0, y0, w, h = box
-        if not w:
+        """Sample b's light on ``image`` (3, S, S) uint8 in place; ``box`` (x, y, w, h): where
+        the image is not 0 (None: anywhere), the only part computed (``sil`` unused;
+        ``drawn``: :meth:`draw`'s, as numpy)."""
+        size = image.shape[-1]
+        x0, y0, w, h = box if box is not None else (0, 0, size, size)
+        if not w or not h:
             return
-        coords = _coords(image.shape[-1])
+        coords = _coords(size)
         slope = self.ramp / math.sqrt(2)
         angle = float(drawn["angle"][b])
         # 1 + ramp is a plane: a column of row terms plus a row of column terms
         field = (1 + slope * math.sin(angle) * coords[y0:y0 + h])[:, None] + \
             slope * math.cos(angle) * coords[x0:x0 + w]
-        inside = sil[y0:y0 + h, x0:x0 + w]
         for c, gain in enumerate((drawn["gain"][b] * drawn["colour"][b]).tolist()):
             plane = image[c, y0:y0 + h, x0:x0 + w]
-            lit = cv2.multiply(plane, field, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
-            cv2.copyTo(lit, inside, plane)
+            cv2.multiply(plane, field, dst=plane, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
 
 
 def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float, rect: bool):
@@ -406,12 +411,20 @@ class ThresholdSilhouette:
     def of_uint8(self, image: np.ndarray) -> np.ndarray:
         """(3, S, S) uint8 image -> (S, S) uint8 {0, 1}: the levels whose float value
         (level / 255) is above the threshold."""
-        above = np.arange(256, dtype=np.float32) / np.float32(255) > self.threshold
+        level = _first_level_above(self.threshold)
         brightest = cv2.max(cv2.max(image[0], image[1]), image[2])
-        if not above.any():
+        if level is None:
             return np.zeros_like(brightest)
-        # 1 where brightest > first level above - 1, i.e. >= it (cv2: ~3x numpy's compare)
-        return cv2.threshold(brightest, int(np.argmax(above)) - 1, 1, cv2.THRESH_BINARY)[1]
+        # 1 where brightest > level - 1, i.e. >= it (cv2: ~3x numpy's compare)
+        return cv2.threshold(brightest, level - 1, 1, cv2.THRESH_BINARY)[1]
+
+
+@functools.lru_cache(maxsize=16)
+def _first_level_above(threshold: float) -> int | None:
+    """The lowest uint8 level whose float value (level / 255, float32) is above ``threshold``,
+    or None."""
+    above = np.arange(256, dtype=np.float32) / np.float32(255) > threshold
+    return int(np.argmax(above)) if above.any() else None
 
 
 PAIR_TRANSFORMS = (Lighting, Backgrounds, Occluders, CalibrationError, ThresholdSilhouette)
@@ -430,7 +443,7 @@ class PairRealism:
     def __init__(self, transforms, generator: torch.Generator):
         self.transforms, self.generator = tuple(transforms), generator
         self.drawn, self.occluded = [], None
-        in_box = [isinstance(t, (Lighting, Occluders)) for t in self.transforms]
+        in_box = [isinstance(t, Occluders) for t in self.transforms]
         self._boxes = any(in_box)
         self._boxes_after = [any(in_box[k + 1:]) for k in range(len(in_box))]
 
@@ -458,12 +471,13 @@ class PairRealism:
         """Whether the loss's silhouettes are not the stored ones (they are packed anew)."""
         return any(isinstance(t, ThresholdSilhouette) for t in self.transforms)
 
-    def paint(self, b: int, image: np.ndarray, silhouettes: list) -> None:
+    def paint(self, b: int, image: np.ndarray, silhouettes: list, content=None) -> None:
         """Pair b's composited ``image`` (3, S, S) uint8 changed in place; ``silhouettes`` (B of
         (S, S) uint8 {0, 1}) are the masks, and the loss's: ThresholdSilhouette replaces
-        ``silhouettes[b]``."""
+        ``silhouettes[b]``. ``content``: a box (x, y, w, h) outside which ``image`` is 0, or
+        None."""
         sil = silhouettes[b]
-        # The object's box, where lighting and occluders work (~10 us: only when they are on).
+        # The object's box, where occluders work (~5 us: only when they are on).
         box = cv2.boundingRect(sil) if self._boxes else None
         for k, (t, drawn) in enumerate(zip(self.transforms, self.drawn)):
             if isinstance(t, ThresholdSilhouette):
@@ -471,8 +485,12 @@ class PairRealism:
                 box = cv2.boundingRect(sil) if self._boxes_after[k] else None
             elif isinstance(t, Occluders):
                 self.occluded[b] = t.paint(image, sil, box, drawn, b)
-            elif not isinstance(t, CalibrationError):
+                content = None  # painted around the object's box too
+            elif isinstance(t, Lighting):
+                t.paint(image, sil, content, drawn, b)
+            elif isinstance(t, Backgrounds):
                 t.paint(image, sil, box, drawn, b)
+                content = None
 
     def finish(self, small: dict) -> None:
         """Perturb ``small``'s cameras ``K``, ``R`` (B, 3, 3), ``t`` (B, 3) float32 (replaced);
