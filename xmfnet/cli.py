@@ -152,6 +152,9 @@ def main():
 @click.option("--milestones",
               help="Epochs at which the learning rate is divided by 10, e.g. 25,125 ('' for none). "
                    "Default: the recipe's.")
+@click.option("--dcd-weight", type=float, default=0.0, show_default=True,
+              help="Supervised mode: add this weight x the density-aware Chamfer to the L1 "
+                   "Chamfer (0: the paper's loss; the CPU demo uses 2).")
 @click.option("--init", "init", type=click.Choice(["default", "reference"]),
               help="Weight initialisation: PyTorch's defaults, or the authors' script's "
                    "(convolutions N(0, 0.02), BatchNorm N(1, 0.02)). Default: the recipe's "
@@ -189,7 +192,8 @@ def main():
                    "partials as a --sensor tree, every epoch), per-epoch = fresh noise each "
                    "time a pair is drawn (an augmentation). Validation always uses fixed.")
 def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, init_from,
-          categories, recipe, epochs, batch_size, lr, milestones, init, pairing, workers, steps_per_epoch,
+          categories, recipe, epochs, batch_size, lr, milestones, dcd_weight, init, pairing, workers,
+          steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
           no_progress, realism, backgrounds_dir, silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
@@ -213,7 +217,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         train_cfg = chosen.train_config(
             "weak" if mode == "weakly" else "supervised", epochs=epochs, batch_size=batch_size, lr=lr,
             milestones=None if milestones is None else _ints(milestones, "--milestones"), amp=amp,
-            seed=seed, save_every=save_every, init=init)
+            seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None)
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     batch_size = train_cfg.batch_size

@@ -135,6 +135,10 @@ class TrainConfig(_DictMixin):
 
     mode: "supervised" (L1 Chamfer to the GT) or "weak" (alternating L_PC / L_I steps,
         paper section 3.2).
+    supervised_dcd: weight of a density-aware Chamfer term (the ``dcd_*`` fields' form) added
+        to the supervised L1 Chamfer; 0 is the paper's loss. The CPU demo uses 2: the DCD's
+        terms saturate beyond ~1 / alpha, so it rewards points within the F-score's reach of
+        the surface (docs/RESULTS.md).
     epochs, lr, milestones, gamma: Adam at ``lr``, divided by ``1/gamma`` at each
         milestone epoch (MultiStepLR stepped once per epoch).
     batch_size: per-process batch the loaders are asked for (informational for the trainer).
@@ -184,6 +188,7 @@ class TrainConfig(_DictMixin):
     """
 
     mode: str = "supervised"
+    supervised_dcd: float = 0.0
     epochs: int = 200
     batch_size: int = 128
     lr: float = 1e-3
@@ -229,6 +234,9 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.init not in INIT_MODES:
             raise ValueError(f"init must be one of {INIT_MODES}, got {self.init!r}")
+        if self.supervised_dcd < 0 or (self.supervised_dcd and self.mode != "supervised"):
+            raise ValueError(f"supervised_dcd must be >= 0, and 0 outside the supervised mode; got "
+                             f"{self.supervised_dcd} ({self.mode})")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
         if self.render_error not in ("l1", "mse"):

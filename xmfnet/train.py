@@ -192,8 +192,15 @@ class Trainer:
 
     def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         pred = self._predict(batch["partial"], batch.get("image"))
-        loss = chamfer_l1(pred, self._to(batch["gt"]))
-        return loss, {"cd_l1": loss.item()}
+        gt = self._to(batch["gt"])
+        cd = chamfer_l1(pred, gt)
+        cfg = self.config
+        if not cfg.supervised_dcd:
+            return cd, {"cd_l1": cd.item()}
+        dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
+                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
+        loss = cd + cfg.supervised_dcd * dcd
+        return loss, {"cd_l1": cd.item(), "dcd": dcd.item()}
 
     def _weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
         """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original

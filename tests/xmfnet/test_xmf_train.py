@@ -330,3 +330,23 @@ def test_weak_ablation_switches_change_the_losses(monkeypatch):
         TrainConfig(weak_steps="image")
     with pytest.raises(ValueError, match="image_distance"):
         TrainConfig(image_distance="emd")
+
+
+def test_supervised_dcd_term_is_added_to_the_chamfer(monkeypatch):
+    from xmfnet.losses import chamfer_l1, density_aware_chamfer
+
+    batch = make_batch(4, seed=5)
+    seen = []
+    real_predict = Trainer._predict
+    monkeypatch.setattr(Trainer, "_predict", lambda self, *a: seen.append(real_predict(self, *a)) or seen[-1])
+    plain = Trainer(SMALL, TrainConfig(epochs=1), progress=False).train_step(batch)
+    assert set(plain) == {"cd_l1", "loss"} and plain["loss"] == pytest.approx(plain["cd_l1"])
+    log = Trainer(SMALL, TrainConfig(epochs=1, supervised_dcd=2.0, dcd_alpha=40.0), progress=False).train_step(batch)
+    pred, gt = seen[-1].detach(), batch["gt"]
+    assert log["cd_l1"] == pytest.approx(chamfer_l1(pred, gt).item(), rel=1e-5)
+    assert log["dcd"] == pytest.approx(density_aware_chamfer(pred, gt, alpha=40.0).item(), rel=1e-5)
+    assert log["loss"] == pytest.approx(log["cd_l1"] + 2.0 * log["dcd"], rel=1e-5)
+    assert log["dcd"] > 0.1  # not a vanishing term on an untrained network
+    for bad in (dict(supervised_dcd=-1.0), dict(mode="weak", supervised_dcd=1.0)):
+        with pytest.raises(ValueError, match="supervised_dcd"):
+            TrainConfig(**bad)
