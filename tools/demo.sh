@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the bundled procedural shapes, under ten minutes on 2 CPU cores:
 # generate a dataset -> shard it -> train XMFnet (small-2048: 512 points in, the protocol's
-# 2048 out) -> evaluate -> pictures. Sizes, epochs and schedule: docs/RESULTS.md.
+# 2048 out; L1 Chamfer + 2 x DCD) -> evaluate -> pictures. Sizes, epochs, schedule and loss:
+# docs/RESULTS.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-demo}
@@ -22,7 +23,7 @@ step generate vipc generate --procedural all:8 --out "$OUT/data" --workers 2 --p
 step shard vipc shard --src "$OUT/data" --out "$OUT/shards" --workers 2
 step inspect vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.png"
 step train xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small-2048 \
-  --epochs "$EPOCHS" --batch-size 16 --milestones "$MILESTONES" --workers 2
+  --epochs "$EPOCHS" --batch-size 16 --milestones "$MILESTONES" --dcd-weight 2 --workers 2
 step eval xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
 step figures python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" \
   --out "$OUT/completions.png"

@@ -12,24 +12,26 @@ import math
 import torch
 import torch.nn.functional as F
 
-from .ops import nearest_neighbours, safe_sqrt
+from .ops import NearestNeighbours, nearest_neighbours, safe_sqrt
 
 
-def chamfer_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def chamfer_l1(pred: torch.Tensor, target: torch.Tensor, nn: NearestNeighbours | None = None) -> torch.Tensor:
     """L1 Chamfer distance, paper eq. 5 (the supervised loss).
 
         CD_L1 = 1/2 ( 1/|P| sum_{p in P} d(p, T) + 1/|T| sum_{t in T} d(t, P) )
 
     Args:
         pred: (B, N, 3) float, target: (B, M, 3) float.
+        nn: ``nearest_neighbours(pred, target)`` when already computed (losses of one step
+            share it: the sweep is most of their cost).
     Returns:
         () float.
     """
-    return weighted_chamfer(pred, target, beta=0.5)
+    return weighted_chamfer(pred, target, beta=0.5, nn=nn)
 
 
 def weighted_chamfer(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.25,
-                     squared: bool = False) -> torch.Tensor:
+                     squared: bool = False, nn: NearestNeighbours | None = None) -> torch.Tensor:
     """Weighted Chamfer, paper eq. 7 (the weakly supervised L_PC).
 
         WCD = beta / |P| sum_{p in P} d(p, T) + (1 - beta) / |T| sum_{t in T} d(t, P)
@@ -42,10 +44,11 @@ def weighted_chamfer(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.2
     Args:
         pred: (B, N, 3) float, target: (B, M, 3) float, beta in [0, 1].
         squared: squared instead of Euclidean distances.
+        nn: ``nearest_neighbours(pred, target)`` when already computed.
     Returns:
         () float.
     """
-    nn = nearest_neighbours(pred, target)
+    nn = nearest_neighbours(pred, target) if nn is None else nn
     d_pt, d_tp = (nn.dist_xy, nn.dist_yx) if squared else (safe_sqrt(nn.dist_xy), safe_sqrt(nn.dist_yx))
     per_cloud = beta * d_pt.mean(1) + (1.0 - beta) * d_tp.mean(1)
     return per_cloud.mean()
@@ -54,6 +57,7 @@ def weighted_chamfer(pred: torch.Tensor, target: torch.Tensor, beta: float = 0.2
 def density_aware_chamfer(
     pred: torch.Tensor, target: torch.Tensor, alpha: float = 40.0, squared: bool = False,
     count_power: float = 1.0, target_weight: float = 0.5, size_factor: bool = False, count_eps: float = 0.0,
+    nn: NearestNeighbours | None = None,
 ) -> torch.Tensor:
     """Density-aware Chamfer distance (DCD, Wu et al. 2021), the weakly supervised L_I term.
 
@@ -76,10 +80,11 @@ def density_aware_chamfer(
         target_weight: w, the weight of the target -> pred term.
         size_factor: scale each term by the size ratio of the clouds.
         count_eps: e, added to the powered counts.
+        nn: ``nearest_neighbours(pred, target)`` when already computed.
     Returns:
         () float.
     """
-    nn = nearest_neighbours(pred, target)
+    nn = nearest_neighbours(pred, target) if nn is None else nn
     d_pt = nn.dist_xy if squared else safe_sqrt(nn.dist_xy)
     d_tp = nn.dist_yx if squared else safe_sqrt(nn.dist_yx)
     n_t = _query_counts(nn.idx_xy, target.shape[1]).gather(1, nn.idx_xy)  # (B, N)

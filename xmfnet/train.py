@@ -58,6 +58,7 @@ from .losses import (
     weighted_chamfer,
 )
 from .nn import XMFnet, reference_init_
+from .ops import nearest_neighbours
 from .plot import plot_training_curves
 from .render import render_silhouette
 
@@ -193,12 +194,14 @@ class Trainer:
     def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         pred = self._predict(batch["partial"], batch.get("image"))
         gt = self._to(batch["gt"])
-        cd = chamfer_l1(pred, gt)
         cfg = self.config
         if not cfg.supervised_dcd:
+            cd = chamfer_l1(pred, gt)
             return cd, {"cd_l1": cd.item()}
+        nn = nearest_neighbours(pred, gt)  # one sweep for both terms
+        cd = chamfer_l1(pred, gt, nn=nn)
         dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
-                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
+                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
         loss = cd + cfg.supervised_dcd * dcd
         return loss, {"cd_l1": cd.item(), "dcd": dcd.item()}
 
