@@ -9,9 +9,10 @@ OUT=${OUT:-demo}
 EPOCHS=${EPOCHS:-12}
 MILESTONES=${MILESTONES:-10}
 export PATH="$PWD/.venv/bin:$PATH"
-# Idle OpenMP threads sleep instead of spinning: next to other busy processes a spinning
-# 2-thread torch ran 6 s per training step here instead of 0.8 s (docs/RESULTS.md).
-export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
+# Idle OpenMP threads spin briefly, then sleep. Spinning long (the default) made training 7x
+# slower next to one busy process; sleeping at once (OMP_WAIT_POLICY=PASSIVE) costs 1.35x on a
+# quiet machine; 10,000 spins cost 1.1x quiet and 2x next to a busy process (docs/RESULTS.md).
+export GOMP_SPINCOUNT=${GOMP_SPINCOUNT:-10000}
 TIMES=()
 step() {  # run a stage and keep its wall time for the summary
   local name=$1 t0=$SECONDS

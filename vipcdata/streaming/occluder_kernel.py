@@ -1,4 +1,4 @@
-"""The occluder's shape in two compiled passes (numba): the size at which an ellipse or
+"""The occluder's shape, compiled (numba): the size at which an ellipse or
 rectangle centred on a silhouette pixel covers a drawn share of the silhouette, and its mask.
 
 The size is an exact quantile of the silhouette pixels' distances to the centre in the shape's
