@@ -195,11 +195,10 @@ class Trainer:
         pred = self._predict(batch["partial"], batch.get("image"))
         gt = self._to(batch["gt"])
         cfg = self.config
-        if not cfg.supervised_dcd:
-            cd = chamfer_l1(pred, gt)
-            return cd, {"cd_l1": cd.item()}
-        nn = nearest_neighbours(pred, gt)  # one sweep for both terms
+        nn = nearest_neighbours(pred, gt)  # one sweep for every term
         cd = chamfer_l1(pred, gt, nn=nn)
+        if not cfg.supervised_dcd:
+            return cd, {"cd_l1": cd.item()}
         dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
                                     cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
         loss = cd + cfg.supervised_dcd * dcd
