@@ -41,6 +41,12 @@ def resize_image(img: np.ndarray, size: int) -> np.ndarray:
 BACKGROUNDS = {"black": 0, "white": 255}
 
 
+def blank_level(channels: int, background) -> int:
+    """The level :func:`composite` gives a pixel whose ``channels`` (3 or 4) planes are all 0:
+    the background's grey for RGBA (alpha 0), 0 for RGB or ``drop``."""
+    return 0 if channels == 3 or background == "drop" else BACKGROUNDS.get(background, background)
+
+
 def composite(planes: np.ndarray, background, out: np.ndarray | None = None,
               at: tuple[int, int] | None = None) -> np.ndarray:
     """RGB(A) planes on a background: ``(c a + g (255 - a)) / 255`` rounded to the nearest
@@ -58,10 +64,8 @@ def composite(planes: np.ndarray, background, out: np.ndarray | None = None,
     """
     if at is not None:
         (y0, x0), (h, w) = at, planes.shape[1:]
-        blank = 0 if planes.shape[0] == 3 or background == "drop" else \
-            BACKGROUNDS.get(background, background)
         if (h, w) != out.shape[1:]:
-            out[...] = blank
+            out[...] = blank_level(planes.shape[0], background)
         composite(planes, background, out[:, y0:y0 + h, x0:x0 + w])
         return out
     if out is None:

@@ -40,7 +40,7 @@ from ..cameras import (
     scale_intrinsics,
 )
 from ..geometry import farthest_point_indices
-from ..images import composite, resize_image
+from ..images import blank_level, composite, resize_image
 from ..sensors import SensorModel, rotate_points, sensor_key, sensor_partial
 from ..storage.codec import ObjectSample, SampleError, to_planes
 from ..storage.tree import ReleaseCameras
@@ -459,8 +459,8 @@ def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict, r
         composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
         if realism is not None:  # on the image just written, still in cache
             (y0, x0), (c, h, w) = q["image_at"], q["image"].shape
-            zero_outside = cfg.background != "white" or c == 3  # composite's blank level
-            realism.paint(b, out["image"][b], sils, (x0, y0, w, h) if zero_outside else None)
+            black_outside = blank_level(c, cfg.background) == 0
+            realism.paint(b, out["image"][b], sils, (x0, y0, w, h) if black_outside else None)
     bits = out.get("silhouette_bits")
     if bits is not None:
         new = realism is not None and realism.replaces_silhouettes
