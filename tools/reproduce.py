@@ -4,6 +4,8 @@
     python tools/reproduce.py --out /tmp/quick --quick                   # the same in about a minute
     python tools/reproduce.py --out results/paper --scale paper --device cuda \\
         --shards /data/vipc-shards                                       # the public release, a GPU
+    python tools/reproduce.py --out /tmp/dry --scale paper --shards /data/vipc-shards \\
+        --max-steps 2 --batch-size 2 --seeds 0                           # the same path, 2 steps a run
 
 Without ``--shards`` the bundled procedural shapes are generated and sharded into OUT/data and
 OUT/shards (``vipc generate`` / ``vipc shard``); with it, any folder holding ``train.json`` and
@@ -502,6 +504,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seeds", help="comma-separated seeds (default: the scale's, 0,1,2)")
     ap.add_argument("--epochs", type=int, help="override the scale's epochs")
+    ap.add_argument("--batch-size", type=int, help="override every run's batch size (default: the recipe's)")
+    ap.add_argument("--max-steps", type=int,
+                    help="stop every run after this many steps (a dry run of a scale, e.g. --scale paper "
+                         "--max-steps 2 checks its whole path on a CPU)")
     ap.add_argument("--only", help="comma-separated ablation names: " + ", ".join(a.name for a in ABLATIONS))
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
@@ -514,6 +520,12 @@ def main(argv: list[str] | None = None) -> int:
         changes["seeds"] = tuple(int(s) for s in args.seeds.split(","))
     if args.epochs:
         changes["epochs"] = args.epochs
+    for name in ("batch_size", "max_steps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            ap.error(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+        if value is not None:
+            changes[name] = value
     scale = dataclasses.replace(scale, **changes)
     only = tuple(x for x in (args.only or "").split(",") if x)
     unknown = set(only) - {a.name for a in ABLATIONS}

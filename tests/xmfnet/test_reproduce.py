@@ -91,6 +91,33 @@ def test_rerun_skips_finished_runs_and_resumes_an_unfinished_one(study, monkeypa
     assert new["summary"]["mean"]["cd"] == pytest.approx(old["summary"]["mean"]["cd"], rel=1e-5)
 
 
+def test_paper_scale_dry_run_trains_the_authors_networks_per_category(study, tmp_path):
+    """--scale paper on any shards with --max-steps: the GPU study's whole path on a CPU (the
+    authors' networks at 2048 points and 224 px, one model per category, both loss steps)."""
+    from xmfnet.config import XMFnetConfig, get_config
+
+    tool, out = study
+    dry = tmp_path / "dry"
+    assert tool.main(["--out", str(dry), "--scale", "paper", "--shards", str(out / "shards"), "--threads", "1",
+                      "--only", "sup-multimodal,weak-render", "--seeds", "0", "--max-steps", "2",
+                      "--batch-size", "2"]) == 0
+    data = json.loads((dry / "results.json").read_text())
+    assert data["runs_done"] == data["runs_planned"] == 4  # 2 ablations x 2 categories
+    for name, preset in (("sup-multimodal", "paper"), ("weak-render", "paper-weak")):
+        for cat in ("airplane", "chair"):
+            run = dry / "runs" / name / "seed0" / cat
+            res = json.loads((run / "result.json").read_text())
+            assert XMFnetConfig.from_dict(res["network"]) == get_config(preset), (name, cat)
+            assert res["steps"] == 2 and res["training"]["batch_size"] == 2
+            assert [c["name"] for c in res["summary"]["per_category"].values()] == [cat]  # its own model
+            steps = [json.loads(line) for line in (run / "train" / "metrics.jsonl").read_text().splitlines()
+                     if json.loads(line)["kind"] == "step"]
+            phases = [s.get("phase", "supervised") for s in steps]
+            assert phases == (["pc", "image"] if name == "weak-render" else ["supervised"] * 2), phases
+            if name == "weak-render":  # the L_I step rendered at the image's 224 px
+                assert steps[1]["render"] > 0
+
+
 def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
     tool = load_tool()
     with pytest.raises(SystemExit):
@@ -102,3 +129,6 @@ def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tool.main(["--out", str(tmp_path), "--scale", "paper"])
     assert "needs --shards" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tool.main(["--out", str(tmp_path), "--quick", "--max-steps", "0"])
+    assert "--max-steps must be at least 1" in capsys.readouterr().err
