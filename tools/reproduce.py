@@ -37,9 +37,9 @@ import torch
 from tqdm import tqdm
 
 from vipcdata.augment import Mixup, RangeImageResample, Resample
+from vipcdata.drawing import draw_points, labelled_cell
 from vipcdata.loaders import ShardStream, StreamConfig, make_loader
 from vipcdata.pairs import PairConfig
-from vipcdata.drawing import draw_points, labelled_cell
 from xmfnet.config import RECIPES, TrainConfig, XMFnetConfig, get_config, weak_preset
 from xmfnet.evaluate import evaluate_model
 from xmfnet.inference import load_model
