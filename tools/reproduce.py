@@ -522,10 +522,11 @@ def main(argv: list[str] | None = None) -> int:
         changes["epochs"] = args.epochs
     for name in ("batch_size", "max_steps"):
         value = getattr(args, name)
-        if value is not None and value < 1:
+        if value is None:
+            continue
+        if value < 1:
             ap.error(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-        if value is not None:
-            changes[name] = value
+        changes[name] = value
     scale = dataclasses.replace(scale, **changes)
     only = tuple(x for x in (args.only or "").split(",") if x)
     unknown = set(only) - {a.name for a in ABLATIONS}

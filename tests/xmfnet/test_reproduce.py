@@ -110,8 +110,8 @@ def test_paper_scale_dry_run_trains_the_authors_networks_per_category(study, tmp
             assert XMFnetConfig.from_dict(res["network"]) == get_config(preset), (name, cat)
             assert res["steps"] == 2 and res["training"]["batch_size"] == 2
             assert [c["name"] for c in res["summary"]["per_category"].values()] == [cat]  # its own model
-            steps = [json.loads(line) for line in (run / "train" / "metrics.jsonl").read_text().splitlines()
-                     if json.loads(line)["kind"] == "step"]
+            records = [json.loads(line) for line in (run / "train" / "metrics.jsonl").read_text().splitlines()]
+            steps = [r for r in records if r["kind"] == "step"]
             phases = [s.get("phase", "supervised") for s in steps]
             assert phases == (["pc", "image"] if name == "weak-render" else ["supervised"] * 2), phases
             if name == "weak-render":  # the L_I step rendered at the image's 224 px
