@@ -2,16 +2,16 @@
 rectangle centred on a silhouette pixel covers a drawn share of the silhouette, and its mask.
 
 The size is an exact quantile of the silhouette pixels' distances to the centre in the shape's
-metric (the pixels listed by ``cv2.findNonZero``, the quantile by numpy's ``np.partition``); as
-whole-array numpy this took ~15 array calls, the largest cost of the realism transforms
-(docs/BENCHMARKS.md). Float32 throughout, as the numpy form (the tests hold the two equal).
+metric (the reaches by one compiled scan of the silhouette's box, the quantile by numpy's
+``np.partition``); as whole-array numpy this took ~15 array calls, the largest cost of the
+realism transforms (docs/BENCHMARKS.md). Float32 throughout, as the numpy form (the tests hold
+the two equal).
 """
 
 from __future__ import annotations
 
 import math
 
-import cv2
 import numba
 import numpy as np
 
@@ -25,43 +25,64 @@ def _reach(dx, dy, rect):
 
 
 def occluder_shape(sil: np.ndarray, x0: int, y0: int, w: int, h: int, fraction: float,
-                   centre: int, aspect: float, rect: bool):
+                   centre: int, aspect: float, rect: bool, image: np.ndarray | None = None,
+                   levels: np.ndarray | None = None):
     """The occluder over ``sil`` whose silhouette pixels lie in the box (x0, y0, w, h).
 
     Args:
-        sil: (S, S) uint8, nonzero inside the silhouette (at least one pixel).
+        sil: (S, S) uint8, nonzero inside the silhouette (at least one pixel in the box).
         fraction: share of the silhouette to cover. centre: which silhouette pixel, in
             row-major order. aspect: x / y scale of the shape. rect: rectangle, else ellipse.
+        image: optional (3, S, S) uint8, painted in place with ``levels`` (3,) uint8 inside the
+            shape (the pair path: no mask-sized copies per channel).
     Returns:
         (row0, row1, col0, col1, mask (row1 - row0, col1 - col0) uint8 {0, 1}, covered share
         of the silhouette).
     """
     mx, my = np.float32(aspect), np.float32(1.0 / aspect)
-    # The pixels in row-major order by cv2 (one pass over the box: half the time of two
-    # compiled scans), (area, 2) int32 (x, y); OpenCV 4 shapes it (area, 1, 2).
-    pixels = cv2.findNonZero(sil[y0:y0 + h, x0:x0 + w]).reshape(-1, 2)
-    cx, cy = int(pixels[centre, 0]), int(pixels[centre, 1])
-    reach = _reaches(pixels, cx, cy, mx, my, rect)
+    cx, cy, reach = _reaches(sil, x0, y0, w, h, centre, mx, my, rect)
     need = max(1, math.ceil(fraction * len(reach)))
     r = np.partition(reach, need - 1)[need - 1]  # numpy's introselect: ~8x numba's here
-    r0, r1, c0, c1, mask, covered = _mask(sil, x0 + cx, y0 + cy, r, mx, my, rect)
+    r0, r1, c0, c1, mask, covered = _mask(sil, cx, cy, r, mx, my, rect, image, levels)
     return r0, r1, c0, c1, mask, covered / len(reach)
 
 
 @numba.njit(cache=True)
-def _reaches(pixels, cx, cy, mx, my, rect):
-    """(area,) float32 reach of each of ``pixels`` (area, 2) int32 (x, y) from (cx, cy)."""
-    reach = np.empty(len(pixels), np.float32)
-    for n in range(len(pixels)):
-        reach[n] = _reach(np.float32(pixels[n, 0] - cx) * mx, np.float32(pixels[n, 1] - cy) * my,
-                          rect)
-    return reach
+def _reaches(sil, x0, y0, w, h, centre, mx, my, rect):
+    """The ``centre``-th silhouette pixel of the box in row-major order (X, Y), and the reach
+    of every silhouette pixel of the box from it, (area,) float32 in row-major order."""
+    seen, cy = 0, y0 + h - 1
+    for y in range(y0, y0 + h):  # its row, by counts per row
+        row, count = sil[y], 0
+        for x in range(x0, x0 + w):
+            count += row[x] != 0
+        if seen + count > centre:
+            cy = y
+            break
+        seen += count
+    row, cx = sil[cy], x0
+    for x in range(x0, x0 + w):
+        if row[x]:
+            if seen == centre:
+                cx = x
+                break
+            seen += 1
+    reach = np.empty(w * h, np.float32)
+    area = 0
+    for y in range(y0, y0 + h):
+        row = sil[y]
+        dy = np.float32(y - cy) * my
+        for x in range(x0, x0 + w):
+            if row[x]:
+                reach[area] = _reach(np.float32(x - cx) * mx, dy, rect)
+                area += 1
+    return cx, cy, reach[:area]
 
 
 @numba.njit(cache=True)
-def _mask(sil, X, Y, r, mx, my, rect):
+def _mask(sil, X, Y, r, mx, my, rect, image, levels):
     """The shape of size ``r`` centred on pixel (X, Y): its row and column range, mask and the
-    silhouette pixels it covers."""
+    silhouette pixels it covers; ``image`` (or None) painted with ``levels`` inside it."""
     # It lies within r / scale pixels of its centre on each axis (+1: rounding).
     extent = np.float32(r if rect else math.sqrt(r))
     half_x = int(extent / mx + np.float32(1.0))
@@ -77,4 +98,7 @@ def _mask(sil, X, Y, r, mx, my, rect):
             if _reach(np.float32(x - X) * mx, dy, rect) <= r:
                 mask[y - r0, x - c0] = 1
                 covered += sil[y, x] > 0
+                if image is not None:
+                    for c in range(3):
+                        image[c, y, x] = levels[c]
     return r0, r1, c0, c1, mask, covered

@@ -269,14 +269,17 @@ class Lighting:
             cv2.multiply(plane, field, dst=plane, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
 
 
-def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float, rect: bool):
+def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float, rect: bool,
+              image: np.ndarray | None = None, levels: np.ndarray | None = None):
     """The occluder of :meth:`Occluders.draw`'s numbers over ``sil`` (S, S) uint8 {0, 1} with
     bounding box ``box`` (x, y, w, h): (row slice, column slice, mask (h', w') bool over those,
     covered share of the silhouette), compiled
-    (:func:`vipcdata.streaming.occluder_kernel.occluder_shape`)."""
+    (:func:`vipcdata.streaming.occluder_kernel.occluder_shape`); ``image`` (3, S, S) uint8, if
+    given, is painted with ``levels`` (3,) uint8 inside the shape."""
     from .occluder_kernel import occluder_shape
 
-    r0, r1, c0, c1, mask, covered = occluder_shape(sil, *box, fraction, centre, aspect, rect)
+    r0, r1, c0, c1, mask, covered = occluder_shape(sil, *box, fraction, centre, aspect, rect,
+                                                   image, levels)
     return slice(r0, r1), slice(c0, c1), mask.view(bool), covered
 
 
@@ -313,9 +316,9 @@ class Occluders:
                 "colour": torch.rand(n, 3, generator=generator)}
 
     @staticmethod
-    def _shape(sil: np.ndarray, box, drawn: dict, b: int):
+    def _shape(sil: np.ndarray, box, drawn: dict, b: int, image=None, levels=None):
         return _occluder(sil, box, float(drawn["fraction"][b]), int(drawn["centre"][b]),
-                         float(drawn["aspect"][b]), bool(drawn["rect"][b]))
+                         float(drawn["aspect"][b]), bool(drawn["rect"][b]), image, levels)
 
     def __call__(self, batch: dict, generator: torch.Generator) -> dict:
         img = batch["image"].clone()
@@ -335,12 +338,10 @@ class Occluders:
         share of the silhouette covered."""
         if not drawn["on"][b]:
             return 0.0
-        rows, cols, mask, covered = self._shape(sil, box, drawn, b)
-        plane = np.empty(mask.shape, np.uint8)
-        for c, level in enumerate(_levels(drawn["colour"][b])):  # cv2: ~2x numpy's mask fill
-            plane.fill(level)
-            cv2.copyTo(plane, mask.view(np.uint8), image[c, rows, cols])
-        return covered
+        # Painted by the shape's own kernel: a mask-sized plane per channel and its masked copy
+        # cost ~20 us a pair more (docs/BENCHMARKS.md)
+        levels = np.array(_levels(drawn["colour"][b]), np.uint8)
+        return self._shape(sil, box, drawn, b, image, levels)[3]
 
 
 @dataclass
