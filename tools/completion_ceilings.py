@@ -55,18 +55,21 @@ def normalised(cloud: np.ndarray, gt: np.ndarray) -> torch.Tensor:
 def ceilings(tree: Path, points: int, seed: int) -> dict[str, dict[str, list[tuple[float, float]]]]:
     """row -> category -> [(CD, F)] (coverage rows: (share, share))."""
     rng = np.random.default_rng(seed)
-    train: dict[str, list[np.ndarray]] = defaultdict(list)
-    seen: dict[str, list[torch.Tensor]] = defaultdict(list)  # the training GTs as the loader gives them
+    # The training GTs, each normalised by itself as the loader does: in the world frame, and
+    # in each of its views' frames (what the network is trained on)
+    train: dict[str, list[torch.Tensor]] = defaultdict(list)
+    seen: dict[str, list[torch.Tensor]] = defaultdict(list)
     for key in sorted({k for k, _ in layout.read_list(tree / "train_list.txt")}, key=str):
         gt, _, rots = world_clouds(tree, key)
-        train[key.synset].append(gt)
-        seen[key.synset] += [normalised(gt, gt) @ torch.from_numpy(r.T).float() for r in rots]
+        world = normalised(gt, gt)
+        train[key.synset].append(world)
+        seen[key.synset] += [world @ torch.from_numpy(r.T).float() for r in rots]
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for key in sorted({k for k, _ in layout.read_list(tree / "test_list.txt")}, key=str):
         gt, parts, rots = world_clouds(tree, key)
         target = normalised(gt, gt)
-        bank = torch.cat([normalised(g, gt) for g in train[key.synset]])  # (T, M, 3)
-        views_bank = torch.cat(seen[key.synset])  # (T x V, M, 3), each in one of its views' frames
+        bank = torch.cat(train[key.synset])  # (T, M, 3)
+        views_bank = torch.cat(seen[key.synset])  # (T x V, M, 3)
         scores = completion_metrics(bank, target.expand(len(bank), -1, -1))
         best = int(scores["fscore"].argmax())
         rows["oracle: best training shape"][key.synset].append((scores["cd"][best].item(),
