@@ -264,6 +264,31 @@ def test_the_pair_path_is_the_float_transforms_in_uint8(ours_shards, pool, name)
         assert torch.equal(sent[k], v) if isinstance(v, torch.Tensor) else sent[k] == v, k
 
 
+def test_no_background_on_silhouette_pixels_outside_the_crop(ours_shards):  # noqa: F811
+    """A silhouette pixel where the stored crop is black (outside its box) is the object's: no
+    background there (the one-pass composition covers only the crop, so such pairs take the
+    transform-by-transform path)."""
+    cfg = PairConfig(points=64, image_size=64)
+    pairs = shard_pairs(ours_shards / "train.json", cfg, count=4)
+    q = pairs[0]
+    (y0, x0), (h, w) = q["image_at"], q["image"].shape[1:]
+    free = np.ones((64, 64), bool)
+    free[y0:y0 + h, x0:x0 + w] = False
+    y, x = np.argwhere(free)[0]
+    sil = np.unpackbits(q["silhouette_bits"], axis=-1, count=64)
+    sil[y, x] = 1
+    q["silhouette_bits"] = np.packbits(sil, axis=-1)
+    transforms = (Lighting(), Backgrounds("texture"))
+    ref, g = collate_pairs(pairs, cfg), gen(5)
+    for t in transforms:
+        ref = t(ref, g)
+    fast = collate_pairs(pairs, cfg, realism=PairRealism(transforms, gen(5)))
+    assert (fast["image"][0, :, y, x] == 0).all()
+    outside = fast["image"][0, :, ~torch.from_numpy(sil.astype(bool))]
+    assert (outside > 0).any(0).float().mean() > 0.9  # the background is on
+    assert (levels(fast["image"]) - levels(ref["image"])).abs().max() <= 1
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
 def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
     """No OpenCV thread pool in the process that runs it: DataLoader workers forked after one
@@ -308,3 +333,18 @@ def test_realism_streams_send_uint8(ours_shards):  # noqa: F811
     with pytest.raises(ValueError, match="other than image realism"):
         StreamConfig(image_dtype="uint8", transforms=(Mixup(),))
     assert not PairRealism.handles(realism_transforms("lighting") + (Mixup(),))
+
+
+def test_a_stream_runs_its_leading_realism_in_collation_and_the_rest_after(ours_shards,  # noqa: F811
+                                                                          monkeypatch):
+    cfg = StreamConfig(batch_size=4, mode="once", shuffle=False, pairs=PairConfig(points=256),
+                       transforms=realism_transforms("lighting,backgrounds,occluders") +
+                       (Mixup(), CalibrationError()))
+    assert PairRealism.leading(cfg.transforms) == 3
+    fast = next(iter(ShardStream(ours_shards / "train.json", cfg)))
+    monkeypatch.setattr(PairRealism, "leading", staticmethod(lambda transforms: 0))
+    ref = next(iter(ShardStream(ours_shards / "train.json", cfg)))  # all as batch transforms
+    assert (levels(fast["image"]) - levels(ref["image"])).abs().max() <= 1
+    assert not torch.equal(fast["image"], ref["image"])  # the pair path's own rounding
+    for k in ("partial", "gt", "mix_lambda", "mix_partner", "occluded", "K"):
+        assert torch.equal(fast[k], ref[k]), k

@@ -7,8 +7,9 @@ style::
     reader plan (rank x worker) -> read tar samples -> decode objects -> expand into pair specs
     -> shuffle buffer -> materialise pairs -> collate -> batch transforms (augmentations)
 
-Image realism alone (:mod:`vipcdata.streaming.realism`) runs inside collation instead, on each
-pair's uint8 image as it is composited; its batches can then travel as uint8.
+Image realism (:mod:`vipcdata.streaming.realism`) at the head of the transforms runs inside
+collation instead, on each pair's uint8 image as it is composited; when it is all there is, the
+batches can travel as uint8.
 
 Distribution: the manifest's shard list is permuted per epoch (seed, epoch) and laid end to end;
 the S = world_size x num_workers readers each take a contiguous 1/S of its samples (a reader
@@ -85,9 +86,9 @@ class StreamConfig:
         pairs: pairing and preprocessing (:class:`vipcdata.pairs.PairConfig`).
         transforms: batch transforms ``f(batch, generator) -> batch`` run in the worker after
             collation, e.g. :class:`vipcdata.augment.Mixup`; the generator is seeded per batch.
-            When all are realism transforms (:class:`vipcdata.streaming.realism.PairRealism`)
-            they run inside collation on uint8 images instead (the same draws, the same images
-            to within uint8 rounding).
+            Leading realism transforms (:class:`vipcdata.streaming.realism.PairRealism`) run
+            inside collation on uint8 images instead (the same draws, the same images to within
+            uint8 rounding), the others after it.
         categories: keep only these categories (names or synset ids; empty: all). With a
             manifest, counts, the rank/worker split and ``exact`` quotas follow the kept samples.
         image_dtype: ``float32`` (the contract) or ``uint8`` (the transport form of
@@ -454,11 +455,12 @@ class ShardStream(IterableDataset):
             return collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena)
         gen = torch.Generator().manual_seed(
             derive_seed(cfg.seed, epoch, self.rank, logical, k, "transforms"))
-        if PairRealism.handles(cfg.transforms):
-            return collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena,
-                                 PairRealism(cfg.transforms, gen))
-        batch = collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena)
-        for transform in cfg.transforms:
+        # Leading realism transforms inside collation, the rest after it: the same draws from
+        # the same generator in the same order as all of them as batch transforms.
+        lead = PairRealism.leading(cfg.transforms)
+        batch = collate_pairs(pairs, cfg.pairs, cfg.image_dtype, self.arena,
+                              PairRealism(cfg.transforms[:lead], gen) if lead else None)
+        for transform in cfg.transforms[lead:]:
             batch = transform(batch, gen)
         return batch
 

@@ -11,8 +11,8 @@ A pair (partial view p, image view i) of one object becomes, in order (the refer
 4. the image of view i becomes (3, S, S) float RGB in [0, 1] on the chosen background, with its
    silhouette and its camera (K, R, t) expressed in the same normalised frame as the clouds
    (:func:`vipcdata.cameras.camera_in_frame`): projecting the GT with it lands on the silhouette;
-   image realism (:class:`vipcdata.streaming.realism.PairRealism`) changes it right after
-   compositing, in uint8.
+   image realism (:class:`vipcdata.streaming.realism.PairRealism`) composites and changes it,
+   in uint8.
 
 Batches are dicts (THE CONTRACT, docs/FORMAT.md "Loader batches"): ``partial`` (B, N, 3) float32,
 ``gt`` (B, P, 3) float32 (P = 2048 for the release and default trees), ``image`` (B, 3, S, S)
@@ -40,7 +40,7 @@ from ..cameras import (
     scale_intrinsics,
 )
 from ..geometry import farthest_point_indices
-from ..images import blank_level, composite, resize_image
+from ..images import composite, resize_image
 from ..sensors import SensorModel, rotate_points, sensor_key, sensor_partial
 from ..storage.codec import ObjectSample, SampleError, to_planes
 from ..storage.tree import ReleaseCameras
@@ -381,9 +381,9 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
         arena: a :class:`vipcdata.streaming.transport.SlotArena`: inside a worker, ``uint8`` batches go
             into one of its slots when one is free and large enough (``_slot`` entry instead
             of the tensors; :func:`to_float` reads it with ``arena``).
-        realism: a :class:`vipcdata.streaming.realism.PairRealism`: its transforms change each
-            pair's uint8 image right after it is composited, and the cameras; the silhouettes
-            stay the stored ones unless it replaces them.
+        realism: a :class:`vipcdata.streaming.realism.PairRealism`: it composites each pair's
+            uint8 image and its transforms change it, and the cameras; the silhouettes stay
+            the stored ones unless it replaces them.
     """
     cfg = cfg or PairConfig()
     B = len(pairs)
@@ -456,11 +456,11 @@ def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict, r
     _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, out["partial"])
     _stack_points(gts, cfg.gt_points, fps_gt, starts, out["gt"])
     for b, q in enumerate(pairs):
-        composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
-        if realism is not None:  # on the image just written, still in cache
-            (y0, x0), (c, h, w) = q["image_at"], q["image"].shape
-            black_outside = blank_level(c, cfg.background) == 0
-            realism.paint(b, out["image"][b], sils, (x0, y0, w, h) if black_outside else None)
+        if realism is None:
+            composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
+        else:  # composited by it: changed while in cache, mostly in the same pass
+            realism.paint(b, out["image"][b], sils, q["image"], q["image_at"], cfg.background,
+                          q["silhouette_bits"] if q.get("silhouette") is None else None)
     bits = out.get("silhouette_bits")
     if bits is not None:
         new = realism is not None and realism.replaces_silhouettes

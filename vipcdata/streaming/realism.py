@@ -7,10 +7,11 @@ Each transform runs two ways, drawing the same random numbers in the same order 
   ``transforms`` contract, float32 batches): the reference, and what a stream runs when its
   transforms include others (e.g. :class:`vipcdata.augment.Mixup`);
 * inside :func:`vipcdata.streaming.pairs.collate_pairs` through :class:`PairRealism`, on each
-  pair's uint8 image right after it is composited (while it is in cache), which is what a
-  stream of realism transforms alone runs: tens of microseconds per pair instead of float32
-  passes over the batch, and the stream can send uint8 images. The two agree to within uint8
-  rounding (tests/vipcdata/test_realism.py; timings in docs/BENCHMARKS.md).
+  pair's uint8 image as it is composited (lighting and background in the same compiled pass,
+  the rest while the image is in cache), which is what a stream of realism transforms alone
+  runs: tens of microseconds per pair instead of float32 passes over the batch, and the
+  stream can send uint8 images. The two agree to within uint8 rounding
+  (tests/vipcdata/test_realism.py; timings in docs/BENCHMARKS.md).
 
 Seeded by the stream. They change what the network sees and leave the data's truth alone:
 ``silhouette`` stays the stored (rendered) one unless :class:`ThresholdSilhouette` replaces it,
@@ -32,6 +33,9 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from ..images import blank_level, composite
+from .pair_kernels import compose_crop, packed_box
 
 BACKGROUND_KINDS = ("solid", "texture", "images")
 PATTERNS = 64  # procedural textures in the bank
@@ -73,7 +77,6 @@ class Backgrounds:
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
         self._pool, self._patterns, self._levels, self._planes = None, None, None, None
-        self._plane = None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -157,37 +160,41 @@ class Backgrounds:
         on = drawn["on"].view(n, 1, 1, 1).to(img.device)
         return {**batch, "image": torch.where(on, out, img)}
 
+    def fill(self, planes, drawn: dict, b: int) -> None:
+        """Write sample b's background into ``planes``, 3 of (S, S) uint8 (``drawn``:
+        :meth:`draw`'s, as numpy)."""
+        size = planes[0].shape[-1]
+        if self.kind == "solid":
+            for plane, level in zip(planes, _levels(drawn["colour"][b])):
+                plane.fill(level)
+        elif self.kind == "images":
+            # Into the given planes: three new 50 KB outputs per pair cost more than the split
+            # itself (36 against 7.5 us at 224 px, the allocator's fresh pages).
+            cv2.split(self._crop(drawn["crops"][b], size), planes)
+        else:
+            pattern = self._bank_levels(size)[int(drawn["flip"][b]), int(drawn["pattern"][b])]
+            lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
+            for c, plane in enumerate(planes):  # 255 lo + (hi - lo) pattern, rounded: the
+                # colours' blend in levels (never negative, so the absolute value changes
+                # nothing; ~2/3 of addWeighted's time)
+                cv2.convertScaleAbs(pattern, plane, hi[c] - lo[c], 255.0 * lo[c])
+
     def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
         """Sample b's background behind ``image`` (3, S, S) uint8 in place: ``min(image +
         background, 255)`` outside ``sil`` (S, S) uint8 {0, 1} (``box`` unused; ``drawn``:
-        :meth:`draw`'s, as numpy)."""
+        :meth:`draw`'s, as numpy). :class:`PairRealism` lays the usual case (the object on
+        black, lit or not) over :meth:`fill`'s planes in one compiled pass instead."""
         if not drawn["on"][b]:
             return
+        size = image.shape[-1]
+        if self._planes is None or self._planes[0].shape != (size, size):
+            self._planes = [np.empty((size, size), np.uint8) for _ in range(3)]
+        self.fill(self._planes, drawn, b)
+        # Masked adds of planes, never of a scalar: cv2's masked add of a scalar starts its
+        # thread pool, which hangs every later fork of the process (DataLoader workers).
         outside = 1 - sil
-        if self.kind == "solid":
-            # A plane of the level, not a scalar: cv2's masked add of a scalar starts its thread
-            # pool, which hangs every later fork of the process (DataLoader workers).
-            for c, level in enumerate(_levels(drawn["colour"][b])):
-                cv2.add(image[c], np.full_like(sil, level), dst=image[c], mask=outside)
-            return
-        if self.kind == "images":
-            size = image.shape[-1]
-            if self._planes is None or self._planes[0].shape != (size, size):
-                self._planes = [np.empty((size, size), np.uint8) for _ in range(3)]
-            # Into kept planes: three new 50 KB outputs per pair cost more than the split itself
-            # (36 against 7.5 us at 224 px, the allocator's fresh pages).
-            for c, plane in enumerate(cv2.split(self._crop(drawn["crops"][b], size), self._planes)):
-                cv2.add(image[c], plane, dst=image[c], mask=outside)
-            return
-        pattern = self._bank_levels(image.shape[-1])[int(drawn["flip"][b]),
-                                                     int(drawn["pattern"][b])]
-        lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
-        if self._plane is None or self._plane.shape != pattern.shape:
-            self._plane = np.empty_like(pattern)
-        for c in range(3):  # 255 lo + (hi - lo) pattern, rounded: the colours' blend in levels
-            # (never negative, so the absolute value changes nothing; ~2/3 of addWeighted's time)
-            cv2.convertScaleAbs(pattern, self._plane, hi[c] - lo[c], 255.0 * lo[c])
-            cv2.add(image[c], self._plane, dst=image[c], mask=outside)
+        for c, plane in enumerate(self._planes):
+            cv2.add(image[c], plane, dst=image[c], mask=outside)
 
 
 def _read_folder(folder) -> list[np.ndarray]:
@@ -250,21 +257,28 @@ class Lighting:
         field = (gain * colour * (1 + ramp)).to(img.device)
         return {**batch, "image": field.mul_(img).clamp_(0, 1)}
 
+    def terms(self, drawn: dict, b: int, y0: int, x0: int, h: int, w: int, size: int):
+        """Sample b's light over the rows y0..y0+h, columns x0..x0+w of an S = ``size`` image:
+        gains (3,), row terms (h,) and column terms (w,) float32, the field of channel c being
+        ``gains[c] (rows[:, None] + columns)`` (``drawn``: :meth:`draw`'s, as numpy)."""
+        coords, slope = _coords(size), self.ramp / math.sqrt(2)
+        angle = float(drawn["angle"][b])
+        rows = 1 + slope * math.sin(angle) * coords[y0:y0 + h]  # float32: Python floats are weak
+        columns = slope * math.cos(angle) * coords[x0:x0 + w]
+        return (drawn["gain"][b] * drawn["colour"][b]).astype(np.float32), rows, columns
+
     def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
         """Sample b's light on ``image`` (3, S, S) uint8 in place; ``box`` (x, y, w, h): where
         the image is not 0 (None: anywhere), the only part computed (``sil`` unused;
-        ``drawn``: :meth:`draw`'s, as numpy)."""
+        ``drawn``: :meth:`draw`'s, as numpy). :class:`PairRealism` lights the usual case (the
+        object on black, first) in its compiled composition instead."""
         size = image.shape[-1]
         x0, y0, w, h = box if box is not None else (0, 0, size, size)
         if not w or not h:
             return
-        coords = _coords(size)
-        slope = self.ramp / math.sqrt(2)
-        angle = float(drawn["angle"][b])
-        # 1 + ramp is a plane: a column of row terms plus a row of column terms
-        field = (1 + slope * math.sin(angle) * coords[y0:y0 + h])[:, None] + \
-            slope * math.cos(angle) * coords[x0:x0 + w]
-        for c, gain in enumerate((drawn["gain"][b] * drawn["colour"][b]).tolist()):
+        gains, rows, columns = self.terms(drawn, b, y0, x0, h, w, size)
+        field = rows[:, None] + columns  # 1 + ramp, a plane
+        for c, gain in enumerate(gains.tolist()):
             plane = image[c, y0:y0 + h, x0:x0 + w]
             cv2.multiply(plane, field, dst=plane, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
 
@@ -433,9 +447,14 @@ PAIR_TRANSFORMS = (Lighting, Backgrounds, Occluders, CalibrationError, Threshold
 
 class PairRealism:
     """Realism transforms inside :func:`vipcdata.streaming.pairs.collate_pairs`: each pair's
-    uint8 image is changed right after it is composited, the cameras once they are made. The
-    random numbers are the batch transforms' (same ``generator``, same order), so the batch is
-    theirs to within uint8 rounding.
+    uint8 image is composited and changed while it is in cache, the cameras once they are made.
+    The random numbers are the batch transforms' (same ``generator``, same order), so the batch
+    is theirs to within uint8 rounding.
+
+    The usual start, :class:`Lighting` then :class:`Backgrounds` (either alone too) on an
+    object composited on black, is one compiled pass over the stored crop
+    (:func:`vipcdata.streaming.pair_kernels.compose_crop`) after the background's planes are
+    written; anything else runs transform by transform on the composited image.
 
     collate_pairs calls :meth:`begin` with the batch's silhouettes, :meth:`paint` for each pair
     and :meth:`finish` with the batch's cameras.
@@ -447,11 +466,25 @@ class PairRealism:
         in_box = [isinstance(t, Occluders) for t in self.transforms]
         self._boxes = any(in_box)
         self._boxes_after = [any(in_box[k + 1:]) for k in range(len(in_box))]
+        lead = 0  # how many leading transforms the composition does
+        for kind in (Lighting, Backgrounds):
+            if lead < len(self.transforms) and isinstance(self.transforms[lead], kind):
+                lead += 1
+        self._lead = lead
+        self._opaque = None
 
     @staticmethod
     def handles(transforms) -> bool:
         """Whether every one of ``transforms`` (at least one) is a realism transform."""
-        return bool(transforms) and all(isinstance(t, PAIR_TRANSFORMS) for t in transforms)
+        return bool(transforms) and PairRealism.leading(transforms) == len(transforms)
+
+    @staticmethod
+    def leading(transforms) -> int:
+        """How many of ``transforms``, from the first, are realism transforms."""
+        count = 0
+        while count < len(transforms) and isinstance(transforms[count], PAIR_TRANSFORMS):
+            count += 1
+        return count
 
     def begin(self, silhouettes: list) -> None:
         """Draw every transform's numbers, in order; ``silhouettes``: B of (S, S) uint8
@@ -472,15 +505,38 @@ class PairRealism:
         """Whether the loss's silhouettes are not the stored ones (they are packed anew)."""
         return any(isinstance(t, ThresholdSilhouette) for t in self.transforms)
 
-    def paint(self, b: int, image: np.ndarray, silhouettes: list, content=None) -> None:
-        """Pair b's composited ``image`` (3, S, S) uint8 changed in place; ``silhouettes`` (B of
-        (S, S) uint8 {0, 1}) are the masks, and the loss's: ThresholdSilhouette replaces
-        ``silhouettes[b]``. ``content``: a box (x, y, w, h) outside which ``image`` is 0, or
-        None."""
+    def paint(self, b: int, image: np.ndarray, silhouettes: list, planes: np.ndarray, at,
+              background="black", bits: np.ndarray | None = None) -> None:
+        """Composite pair b into ``image`` (3, S, S) uint8 and change it in place.
+
+        Args:
+            planes, at, background: the pair's stored crop (3|4, h, w) uint8 RGB(A), its
+                corner (y0, x0) and the background it goes on, as
+                :func:`vipcdata.images.composite` takes them.
+            silhouettes: B of (S, S) uint8 {0, 1}, the masks and the loss's:
+                ThresholdSilhouette replaces ``silhouettes[b]``.
+            bits: ``np.packbits`` rows of ``silhouettes[b]`` when at hand (its box is then
+                cheaper to find).
+        """
         sil = silhouettes[b]
-        # The object's box, where occluders work (~5 us: only when they are on).
-        box = cv2.boundingRect(sil) if self._boxes else None
-        for k, (t, drawn) in enumerate(zip(self.transforms, self.drawn)):
+        (y0, x0), (channels, h, w) = at, planes.shape
+        black = blank_level(channels, background) == 0
+        laid = self._lead and isinstance(self.transforms[self._lead - 1], Backgrounds) and \
+            self.drawn[self._lead - 1]["on"][b]
+        # The object's box: where occluders work, and a laid background must not show through
+        # (~1.6 us from packed rows, ~7 us by cv2.boundingRect).
+        box = None
+        if self._boxes or laid:
+            box = packed_box(bits, sil.shape[1]) if bits is not None else cv2.boundingRect(sil)
+        done, content = 0, (x0, y0, w, h) if black else None
+        if self._lead and black and (not laid or _inside(box, (x0, y0, w, h))):
+            self._compose(b, image, sil, planes, at, background == "drop", laid)
+            done = self._lead
+            content = None if laid else content
+        else:  # e.g. on white, or silhouette pixels outside the stored crop
+            composite(planes, background, image, at=at)
+        for k in range(done, len(self.transforms)):
+            t, drawn = self.transforms[k], self.drawn[k]
             if isinstance(t, ThresholdSilhouette):
                 sil = silhouettes[b] = t.of_uint8(image)
                 box = cv2.boundingRect(sil) if self._boxes_after[k] else None
@@ -493,6 +549,29 @@ class PairRealism:
                 t.paint(image, sil, box, drawn, b)
                 content = None
 
+    def _compose(self, b: int, image: np.ndarray, sil: np.ndarray, planes: np.ndarray, at,
+                 drop: bool, laid: bool) -> None:
+        """The leading Lighting / Backgrounds of pair b in one pass: the background's planes
+        (or black) into ``image``, then the crop composited, lit and laid over them."""
+        (y0, x0), (h, w), size = at, planes.shape[1:], image.shape[-1]
+        if laid:
+            self.transforms[self._lead - 1].fill(list(image), self.drawn[self._lead - 1], b)
+        else:
+            image.fill(0)
+        if isinstance(self.transforms[0], Lighting):
+            gains, rows, columns = self.transforms[0].terms(self.drawn[0], b, y0, x0, h, w,
+                                                            size)
+        else:
+            gains = np.ones(3, np.float32)
+            rows, columns = np.ones(h, np.float32), np.zeros(w, np.float32)
+        if len(planes) == 4 and not drop:
+            alpha = planes[3]
+        else:  # RGB, or RGBA whose alpha the background ignores
+            if self._opaque is None or self._opaque.shape[0] < size:
+                self._opaque = np.full((size, size), 255, np.uint8)
+            alpha = self._opaque[:h, :w]
+        compose_crop(planes, alpha, image, y0, x0, sil, gains, rows, columns)
+
     def finish(self, small: dict) -> None:
         """Perturb ``small``'s cameras ``K``, ``R`` (B, 3, 3), ``t`` (B, 3) float32 (replaced);
         add ``occluded`` (B,) float32 when there are occluders."""
@@ -501,6 +580,13 @@ class PairRealism:
                 small.update(zip("KRt", t.perturb(*(small[k] for k in "KRt"), drawn)))
         if self.occluded is not None:
             small["occluded"] = self.occluded
+
+
+def _inside(box, outer) -> bool:
+    """Whether box (x, y, w, h) lies within ``outer`` (x, y, w, h); an empty box does."""
+    x, y, w, h = box
+    ox, oy, ow, oh = outer
+    return not w or (ox <= x and oy <= y and x + w <= ox + ow and y + h <= oy + oh)
 
 
 def realism_transforms(spec: str, folder: str | None = None) -> tuple:

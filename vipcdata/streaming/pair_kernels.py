@@ -1,0 +1,74 @@
+"""Compiled per-pair pixel work of the realism pair path (numba): one pass that composites a
+stored crop, lights it and lays it over a background, and the bounding box of packed
+silhouette rows.
+
+As OpenCV calls the same work was 10 passes over the crop and 3 masked passes over the image,
+with a fresh float field per pair (~80 against ~35 us per 224 px pair, docs/BENCHMARKS.md).
+The loops are written so that LLVM vectorises them: no branch inside a row, integers for the
+compositing, float32 for the light.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, fastmath=True, boundscheck=False)
+def compose_crop(planes, alpha, out, y0, x0, sil, gains, rowterm, colterm):
+    """Composite ``planes`` on black, light them and lay them over ``out``, in place.
+
+    For each pixel of the crop and channel c: ``v = round(planes[c] alpha / 255)`` (the
+    compositing of :func:`vipcdata.images.composite`, exact), ``lit = round(v (rowterm[y] +
+    colterm[x]) gains[c])`` clipped to [0, 255] (the light of
+    :class:`vipcdata.streaming.realism.Lighting`; halves round up), then ``out = lit`` inside
+    the silhouette and ``min(lit + out, 255)`` outside it (``out`` holds the background there).
+
+    Args:
+        planes: (C >= 3, h, w) uint8 colour planes (the first three are used).
+        alpha: (h, w) uint8 straight alpha (255 for opaque RGB).
+        out: (3, S, S) uint8, the crop's pixels at rows y0.., columns x0.. (the rest untouched).
+        sil: (S, S) uint8 {0, 1}.
+        gains: (3,) float32. rowterm: (h,) float32. colterm: (w,) float32 (no light: 1, 1, 0).
+    """
+    h, w = alpha.shape
+    for y in range(h):
+        a_row, s_row = alpha[y], sil[y0 + y, x0:x0 + w]
+        r = rowterm[y]
+        for c in range(3):
+            g = gains[c]
+            src, dst = planes[c, y], out[c, y0 + y, x0:x0 + w]
+            for x in range(w):
+                v = np.int32(src[x]) * np.int32(a_row[x]) + 127
+                v = (v + 1 + (v >> 8)) >> 8  # v // 255, exact for v < 65536
+                f = np.float32(v) * (r + colterm[x]) * g + np.float32(0.5)
+                lit = np.int32(min(max(f, np.float32(0.0)), np.float32(255.0)))
+                dst[x] = min(lit + np.int32(dst[x]) * (1 - np.int32(s_row[x])), 255)
+
+
+@numba.njit(cache=True, boundscheck=False)
+def packed_box(bits, width):
+    """Bounding box of a silhouette given as ``np.packbits`` rows: ``bits`` (S, ceil(width /
+    8)) uint8 -> (x, y, w, h) as ``cv2.boundingRect`` of the unpacked mask ((0, 0, 0, 0) when
+    empty); ~5x cheaper than that on the 8x smaller rows."""
+    rows, nb = bits.shape
+    columns = np.zeros(nb, np.uint8)  # OR of every row
+    y_first, y_last = -1, -1
+    for y in range(rows):
+        seen = np.uint8(0)
+        for j in range(nb):
+            columns[j] |= bits[y, j]
+            seen |= bits[y, j]
+        if seen:
+            if y_first < 0:
+                y_first = y
+            y_last = y
+    if y_first < 0:
+        return 0, 0, 0, 0
+    x_first, x_last = -1, -1
+    for x in range(width):  # bit 7 of byte 0 is column 0
+        if columns[x >> 3] & (0x80 >> (x & 7)):
+            if x_first < 0:
+                x_first = x
+            x_last = x
+    return x_first, y_first, x_last - x_first + 1, y_last - y_first + 1
