@@ -188,7 +188,9 @@ def image_realism(args) -> None:
             "ThresholdSilhouette()": (ThresholdSilhouette(),),
             "lighting,backgrounds,occluders": realism_transforms(
                 "lighting,backgrounds,occluders"),
-            "all + ThresholdSilhouette()": realism_transforms("all") + (ThresholdSilhouette(),)}
+            "all + ThresholdSilhouette()": realism_transforms("all") + (ThresholdSilhouette(),),
+            "all (photographs) + ThresholdSilhouette()": realism_transforms("all", folder) +
+            (ThresholdSilhouette(),)}
     size = pairs[0]["image_size"]
     canvas = np.empty((3, size, size), np.uint8)
 

@@ -294,7 +294,7 @@ def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
     """No OpenCV thread pool in the process that runs it: DataLoader workers forked after one
     hang (in cv2.setNumThreads)."""
     code = f"""if True:
-        import os, sys, torch
+        import os, sys, numpy as np, torch
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_realism import shard_pairs
         from vipcdata.pairs import PairConfig, collate_pairs
@@ -307,7 +307,7 @@ def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
             collate_pairs(pairs, cfg, "uint8", realism=PairRealism(ts, torch.Generator()))
         photos = realism_transforms("backgrounds", {pool!r})[0]
         for side in (130, 256):  # 224 px crops, bilinear (the test pairs' images are smaller)
-            photos._crop((0, 0, 0, side, True), 224)
+            photos._crop((0, 0, 0, side, True), 224, np.empty((224, 224, 3), np.uint8))
         print(len(os.listdir("/proc/self/task")) - before)
     """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

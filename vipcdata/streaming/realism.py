@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from ..images import blank_level, composite
-from .pair_kernels import compose_crop, packed_box
+from .pair_kernels import brightest_at_least, compose_crop, packed_box
 
 BACKGROUND_KINDS = ("solid", "texture", "images")
 PATTERNS = 64  # procedural textures in the bank
@@ -77,6 +77,7 @@ class Backgrounds:
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
         self._pool, self._patterns, self._levels, self._planes = None, None, None, None
+        self._rgb = None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -92,13 +93,18 @@ class Backgrounds:
             flip = torch.rand(n, generator=generator) < 0.5
             a, b = torch.rand(2, n, 3, generator=generator)
             return {"on": on, "pattern": pattern, "flip": flip, "a": a, "b": b}
+        # Batched draws: a few calls per batch, not four per sample (~19 against ~1 us a pair)
+        index = torch.randint(len(self._pool), (n,), generator=generator).tolist()
+        share = _uniform((0.5, 1.0), (n,), generator).tolist()
+        where = torch.rand(n, 2, generator=generator).tolist()
+        flip = (torch.rand(n, generator=generator) < 0.5).tolist()
         crops = []
-        for i in torch.randint(len(self._pool), (n,), generator=generator).tolist():
+        for i, f, (v, u), fl in zip(index, share, where, flip):
             height, width = self._pool[i].shape[:2]
-            crop = int(_uniform((0.5, 1.0), (), generator) * min(height, width))
-            y = int(torch.randint(height - crop + 1, (), generator=generator))
-            x = int(torch.randint(width - crop + 1, (), generator=generator))
-            crops.append((i, y, x, crop, bool(torch.rand((), generator=generator) < 0.5)))
+            side = int(f * min(height, width))
+            y = min(int(v * (height - side + 1)), height - side)
+            x = min(int(u * (width - side + 1)), width - side)
+            crops.append((i, y, x, side, fl))
         return {"on": on, "crops": crops}
 
     def make(self, drawn: dict, size: int) -> torch.Tensor:
@@ -112,20 +118,23 @@ class Backgrounds:
                                   pattern)
             a, b = drawn["a"].view(n, 3, 1, 1), drawn["b"].view(n, 3, 1, 1)
             return b + (a - b) * pattern  # two random colours
-        crops = np.stack([self._crop(c, size) for c in drawn["crops"]])
+        crops = np.empty((n, size, size, 3), np.uint8)
+        for k, crop in enumerate(drawn["crops"]):
+            self._crop(crop, size, crops[k])
         return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255
 
-    def _crop(self, crop: tuple, size: int) -> np.ndarray:
-        """(size, size, 3) uint8 RGB: one drawn crop of a pool image, resized: bilinearly unless
-        it shrinks by more than 1.5x (then cv2's area filter, against aliasing; for 224 px
-        images it never does, as the pool's short side is 256 px: the area filter costs
-        ~5x bilinear when shrinking, 0.41 against 0.08 ms here)."""
+    def _crop(self, crop: tuple, size: int, out: np.ndarray) -> np.ndarray:
+        """One drawn crop of a pool image resized into ``out`` (size, size, 3) uint8 RGB:
+        bilinearly unless it shrinks by more than 1.5x (then cv2's area filter, against
+        aliasing; for 224 px images it never does, as the pool's short side is 256 px: the area
+        filter costs ~5x bilinear when shrinking, 0.41 against 0.08 ms here). Into ``out``: a
+        new 150 KB image per pair cost ~30 us more (fresh pages)."""
         i, y, x, side, flip = crop
         patch = self._pool[i][y:y + side, x:x + side]
         if flip:
             patch = cv2.flip(patch, 1)
         filt = cv2.INTER_AREA if side > 1.5 * size else cv2.INTER_LINEAR
-        return cv2.resize(patch, (size, size), interpolation=filt)
+        return cv2.resize(patch, (size, size), dst=out, interpolation=filt)
 
     def _bank(self, size: int) -> torch.Tensor:
         """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
@@ -168,9 +177,11 @@ class Backgrounds:
             for plane, level in zip(planes, _levels(drawn["colour"][b])):
                 plane.fill(level)
         elif self.kind == "images":
-            # Into the given planes: three new 50 KB outputs per pair cost more than the split
-            # itself (36 against 7.5 us at 224 px, the allocator's fresh pages).
-            cv2.split(self._crop(drawn["crops"][b], size), planes)
+            # Into kept arrays: three new 50 KB planes per pair cost more than the split itself
+            # (36 against 7.5 us at 224 px, the allocator's fresh pages).
+            if self._rgb is None or self._rgb.shape[0] != size:
+                self._rgb = np.empty((size, size, 3), np.uint8)
+            cv2.split(self._crop(drawn["crops"][b], size, self._rgb), planes)
         else:
             pattern = self._bank_levels(size)[int(drawn["flip"][b]), int(drawn["pattern"][b])]
             lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
@@ -257,15 +268,14 @@ class Lighting:
         field = (gain * colour * (1 + ramp)).to(img.device)
         return {**batch, "image": field.mul_(img).clamp_(0, 1)}
 
-    def terms(self, drawn: dict, b: int, y0: int, x0: int, h: int, w: int, size: int):
-        """Sample b's light over the rows y0..y0+h, columns x0..x0+w of an S = ``size`` image:
-        gains (3,), row terms (h,) and column terms (w,) float32, the field of channel c being
-        ``gains[c] (rows[:, None] + columns)`` (``drawn``: :meth:`draw`'s, as numpy)."""
-        coords, slope = _coords(size), self.ramp / math.sqrt(2)
-        angle = float(drawn["angle"][b])
-        rows = 1 + slope * math.sin(angle) * coords[y0:y0 + h]  # float32: Python floats are weak
-        columns = slope * math.cos(angle) * coords[x0:x0 + w]
-        return (drawn["gain"][b] * drawn["colour"][b]).astype(np.float32), rows, columns
+    def slopes(self, drawn: dict, b: int) -> tuple[list, float, float]:
+        """Sample b's light as gains (3 floats) and the ramp's slopes along rows and columns:
+        channel c's field at pixel (y, x) is ``gains[c] (1 + rows coords[y] + columns
+        coords[x])``, coords the pixel centres from -1 to 1 (``drawn``: :meth:`draw`'s, as
+        numpy)."""
+        slope, angle = self.ramp / math.sqrt(2), float(drawn["angle"][b])
+        gains = (drawn["gain"][b] * drawn["colour"][b]).tolist()  # float32 products
+        return gains, slope * math.sin(angle), slope * math.cos(angle)
 
     def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:
         """Sample b's light on ``image`` (3, S, S) uint8 in place; ``box`` (x, y, w, h): where
@@ -276,9 +286,11 @@ class Lighting:
         x0, y0, w, h = box if box is not None else (0, 0, size, size)
         if not w or not h:
             return
-        gains, rows, columns = self.terms(drawn, b, y0, x0, h, w, size)
-        field = rows[:, None] + columns  # 1 + ramp, a plane
-        for c, gain in enumerate(gains.tolist()):
+        gains, rows, columns = self.slopes(drawn, b)
+        coords = _coords(size)
+        # 1 + ramp, a plane (float32: Python floats are weak)
+        field = (1 + rows * coords[y0:y0 + h])[:, None] + columns * coords[x0:x0 + w]
+        for c, gain in enumerate(gains):
             plane = image[c, y0:y0 + h, x0:x0 + w]
             cv2.multiply(plane, field, dst=plane, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
 
@@ -427,11 +439,9 @@ class ThresholdSilhouette:
         """(3, S, S) uint8 image -> (S, S) uint8 {0, 1}: the levels whose float value
         (level / 255) is above the threshold."""
         level = _first_level_above(self.threshold)
-        brightest = cv2.max(cv2.max(image[0], image[1]), image[2])
         if level is None:
-            return np.zeros_like(brightest)
-        # 1 where brightest > level - 1, i.e. >= it (cv2: ~3x numpy's compare)
-        return cv2.threshold(brightest, level - 1, 1, cv2.THRESH_BINARY)[1]
+            return np.zeros(image.shape[1:], np.uint8)
+        return brightest_at_least(image, level)
 
 
 @functools.lru_cache(maxsize=16)
@@ -559,18 +569,17 @@ class PairRealism:
         else:
             image.fill(0)
         if isinstance(self.transforms[0], Lighting):
-            gains, rows, columns = self.transforms[0].terms(self.drawn[0], b, y0, x0, h, w,
-                                                            size)
+            gains, rows, columns = self.transforms[0].slopes(self.drawn[0], b)
         else:
-            gains = np.ones(3, np.float32)
-            rows, columns = np.ones(h, np.float32), np.zeros(w, np.float32)
+            gains, rows, columns = (1.0, 1.0, 1.0), 0.0, 0.0
         if len(planes) == 4 and not drop:
             alpha = planes[3]
         else:  # RGB, or RGBA whose alpha the background ignores
             if self._opaque is None or self._opaque.shape[0] < size:
                 self._opaque = np.full((size, size), 255, np.uint8)
             alpha = self._opaque[:h, :w]
-        compose_crop(planes, alpha, image, y0, x0, sil, gains, rows, columns)
+        compose_crop(planes, alpha, image, y0, x0, sil, np.array(gains, np.float32),
+                     np.float32(rows), np.float32(columns), _coords(size))
 
     def finish(self, small: dict) -> None:
         """Perturb ``small``'s cameras ``K``, ``R`` (B, 3, 3), ``t`` (B, 3) float32 (replaced);
