@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from ..images import blank_level, composite
+from .occluder_kernel import occluder_shape
 from .pair_kernels import brightest_at_least, compose_crop, packed_box
 
 BACKGROUND_KINDS = ("solid", "texture", "images")
@@ -46,9 +47,9 @@ def _uniform(lo_hi, shape, generator) -> torch.Tensor:
     return lo + (hi - lo) * torch.rand(shape, generator=generator)
 
 
-def _levels(colour: np.ndarray) -> list[int]:
-    """(3,) float32 in [0, 1] -> the nearest uint8 levels (ties to even, as torch.round)."""
-    return np.rint(colour * np.float32(255)).astype(np.uint8).tolist()
+def _levels(colour: np.ndarray) -> np.ndarray:
+    """(3,) float32 in [0, 1] -> (3,) uint8: the nearest levels (ties to even, as torch.round)."""
+    return np.rint(colour * np.float32(255)).astype(np.uint8)
 
 
 @functools.lru_cache(maxsize=4)
@@ -174,7 +175,7 @@ class Backgrounds:
         :meth:`draw`'s, as numpy)."""
         size = planes[0].shape[-1]
         if self.kind == "solid":
-            for plane, level in zip(planes, _levels(drawn["colour"][b])):
+            for plane, level in zip(planes, _levels(drawn["colour"][b]).tolist()):
                 plane.fill(level)
         elif self.kind == "images":
             # Into kept arrays: three new 50 KB planes per pair cost more than the split itself
@@ -302,8 +303,6 @@ def _occluder(sil: np.ndarray, box, fraction: float, centre: int, aspect: float,
     covered share of the silhouette), compiled
     (:func:`vipcdata.streaming.occluder_kernel.occluder_shape`); ``image`` (3, S, S) uint8, if
     given, is painted with ``levels`` (3,) uint8 inside the shape."""
-    from .occluder_kernel import occluder_shape
-
     r0, r1, c0, c1, mask, covered = occluder_shape(sil, *box, fraction, centre, aspect, rect,
                                                    image, levels)
     return slice(r0, r1), slice(c0, c1), mask.view(bool), covered
@@ -366,8 +365,7 @@ class Occluders:
             return 0.0
         # Painted by the shape's own kernel: a mask-sized plane per channel and its masked copy
         # cost ~20 us a pair more (docs/BENCHMARKS.md)
-        levels = np.array(_levels(drawn["colour"][b]), np.uint8)
-        return self._shape(sil, box, drawn, b, image, levels)[3]
+        return self._shape(sil, box, drawn, b, image, _levels(drawn["colour"][b]))[3]
 
 
 @dataclass
