@@ -289,6 +289,28 @@ def test_no_background_on_silhouette_pixels_outside_the_crop(ours_shards):  # no
     assert (levels(fast["image"]) - levels(ref["image"])).abs().max() <= 1
 
 
+def test_photograph_crops_resize_as_cv2_resize(pool):
+    """The banded warp of a crop is cv2.resize's bilinear resize of it (flipped when drawn so),
+    to within its 1/32 pixel positions; shrinking past 1.5x takes the area filter."""
+    photos = Backgrounds("images", pool)
+    image = photos._pool[0]
+    out = np.empty((224, 224, 4), np.uint8)
+    for y, x, side, flip in ((0, 0, 130, False), (3, 40, 200, True), (0, 0, 256, True),
+                             (10, 17, 224, False)):
+        photos._crop((0, y, x, side, flip), 224, out)
+        patch = image[y:y + side, x:x + side]
+        ref = cv2.resize(patch[:, ::-1] if flip else patch, (224, 224),
+                         interpolation=cv2.INTER_LINEAR)
+        diff = np.abs(out.astype(int) - ref)
+        assert diff.max() <= 1 and diff.mean() < 0.2, (side, flip)
+        assert (out[..., 3] == 255).all()
+    small = np.empty((64, 64, 4), np.uint8)
+    photos._crop((0, 5, 6, 200, True), 64, small)
+    ref = cv2.resize(np.ascontiguousarray(image[5:205, 6:206, :][:, ::-1]), (64, 64),
+                     interpolation=cv2.INTER_AREA)
+    assert np.array_equal(small, ref)
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
 def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
     """No OpenCV thread pool in the process that runs it: DataLoader workers forked after one
