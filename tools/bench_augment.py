@@ -12,14 +12,16 @@ ms per sample at most.
 
 Image realism runs on B pairs of real renders: ``vipc generate`` defaults at 8 views for 4
 procedural objects (made once under ``--work``, sharded, the pairs made by the stream's own
-``make_pair``: stored crops and packed silhouettes). Each round times, in turn:
+``make_pair``: stored crops and packed silhouettes). Two groups of interleaved rounds, the
+first group's rounds all before the second's, each round timing in turn:
 
-* ``collate_pairs(pairs, image_dtype="uint8")`` alone (the baseline: clouds, cameras and the
-  composition on black), and with each realism set through ``PairRealism`` (the pair path, what
-  a stream of realism transforms runs); the added cost is median(with) - median(without);
-* the composition on black alone (``vipcdata.images.composite`` per pair), for scale;
-* the float32 contract batch alone and then through the same transforms as batch transforms
-  (the float path, what runs when a stream mixes them with other transforms), added cost alike.
+1. ``collate_pairs(pairs, image_dtype="uint8")`` alone (the baseline: clouds, cameras and the
+   composition on black), the composition on black alone (``vipcdata.images.composite`` per
+   pair, for scale), and the collation with each realism set through ``PairRealism`` (the pair
+   path, what a stream runs for realism at the head of its transforms); the added cost is
+   median(with) - median(without);
+2. the float32 contract batch alone and then through the same transforms as batch transforms
+   (the float path, what runs for realism after another transform), added cost alike.
 
 Backgrounds ``images`` crop from ``--backgrounds-dir`` (default: 4 generated 400 x 300 noise
 photographs). Target (the issue): 0.2 ms per pair.
@@ -211,19 +213,26 @@ def image_realism(args) -> None:
                 batch = t(batch, g)
         return run
 
-    runs = {"compose": compose, "uint8": pair_path(()), "float32": float_path(())}
+    # Two groups timed one after the other, each in interleaved rounds (other load hits a
+    # variant and its baseline alike): the pair path's rows away from the float path's 20 MB
+    # batches, which a worker running realism alone never makes (they evicted its caches).
+    pair_runs = {"compose": compose, "uint8": pair_path(())}
+    float_runs = {"float32": float_path(())}
     for name, ts in sets.items():
-        runs[("pair", name)], runs[("float", name)] = pair_path(ts), float_path(ts)
-    for fn in runs.values():  # warm-up: banks, pools, caches
-        fn(0)
-    times = {k: [] for k in runs}
-    for seed in range(1, args.repeats + 1):  # interleaved: other load hits all alike
-        for k, fn in runs.items():
-            start = time.perf_counter()
-            fn(seed)
-            times[k].append(time.perf_counter() - start)
+        pair_runs[("pair", name)], float_runs[("float", name)] = pair_path(ts), float_path(ts)
+    times = {}
+    for runs in (pair_runs, float_runs):
+        for fn in runs.values():  # warm-up: banks, pools, caches
+            fn(0)
+        times.update({k: [] for k in runs})
+        for seed in range(1, args.repeats + 1):
+            for k, fn in runs.items():
+                start = time.perf_counter()
+                fn(seed)
+                times[k].append(time.perf_counter() - start)
     ms = {k: statistics.median(v) * 1e3 / B for k, v in times.items()}
-    print(f"\n{B} pairs of 224 px renders, median of {args.repeats} interleaved rounds, ms per "
+    print(f"\n{B} pairs of 224 px renders, median of {args.repeats} interleaved rounds (pair "
+          f"path and float path timed apart), ms per "
           f"pair: composition on black {ms['compose']:.3f}, uint8 collation (with it) "
           f"{ms['uint8']:.3f}, float32 collation {ms['float32']:.3f}\n")
     print("| transforms | float32 batch transforms: added ms per sample | pair path (uint8): "
