@@ -290,25 +290,26 @@ def test_no_background_on_silhouette_pixels_outside_the_crop(ours_shards):  # no
 
 
 def test_photograph_crops_resize_as_cv2_resize(pool):
-    """The banded warp of a crop is cv2.resize's bilinear resize of it (flipped when drawn so),
-    to within its 1/32 pixel positions; shrinking past 1.5x takes the area filter."""
+    """The warp of a crop is cv2.resize's bilinear resize of it (flipped when drawn so), to
+    within its 1/32 pixel positions; shrinking past 1.5x takes the area filter. (No larger
+    cv2.resize here: from ~400 px it starts the thread pool, and later forks would hang.)"""
     photos = Backgrounds("images", pool)
-    image = photos._pool[0]
-    out = np.empty((224, 224, 4), np.uint8)
-    for y, x, side, flip in ((0, 0, 130, False), (3, 40, 200, True), (0, 0, 256, True),
-                             (10, 17, 224, False)):
-        photos._crop((0, y, x, side, flip), 224, out)
+    image = photos._pool[0].transpose(1, 2, 0)  # (H, W, 3)
+    for y, x, side, flip, size in ((0, 0, 130, False, 224), (3, 40, 200, True, 224),
+                                   (0, 0, 256, True, 224), (10, 17, 224, False, 224),
+                                   (1, 2, 250, True, 300)):  # 300 px: in bands
+        out = np.empty((3, size, size), np.uint8)
+        photos._crop((0, y, x, side, flip), size, out)
         patch = image[y:y + side, x:x + side]
-        ref = cv2.resize(patch[:, ::-1] if flip else patch, (224, 224),
-                         interpolation=cv2.INTER_LINEAR)
+        ref = cv2.resize(np.ascontiguousarray(patch[:, ::-1] if flip else patch), (size, size),
+                         interpolation=cv2.INTER_LINEAR).transpose(2, 0, 1)
         diff = np.abs(out.astype(int) - ref)
         assert diff.max() <= 1 and diff.mean() < 0.2, (side, flip)
-        assert (out[..., 3] == 255).all()
-    small = np.empty((64, 64, 4), np.uint8)
+    small = np.empty((3, 64, 64), np.uint8)
     photos._crop((0, 5, 6, 200, True), 64, small)
-    ref = cv2.resize(np.ascontiguousarray(image[5:205, 6:206, :][:, ::-1]), (64, 64),
+    ref = cv2.resize(np.ascontiguousarray(image[5:205, 6:206][:, ::-1]), (64, 64),
                      interpolation=cv2.INTER_AREA)
-    assert np.array_equal(small, ref)
+    assert np.array_equal(small, ref.transpose(2, 0, 1))
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
@@ -329,7 +330,8 @@ def test_the_pair_path_starts_no_thread(ours_shards, pool):  # noqa: F811
             collate_pairs(pairs, cfg, "uint8", realism=PairRealism(ts, torch.Generator()))
         photos = realism_transforms("backgrounds", {pool!r})[0]
         for side in (130, 256):  # 224 px crops, bilinear (the test pairs' images are smaller)
-            photos._crop((0, 0, 0, side, True), 224, np.empty((224, 224, 3), np.uint8))
+            photos._crop((0, 0, 0, side, True), 224, np.empty((3, 224, 224), np.uint8))
+        photos._crop((0, 0, 0, 250, False), 400, np.empty((3, 400, 400), np.uint8))  # banded
         print(len(os.listdir("/proc/self/task")) - before)
     """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -40,7 +40,7 @@ from .pair_kernels import brightest_at_least, compose_crop, packed_box
 
 BACKGROUND_KINDS = ("solid", "texture", "images")
 PATTERNS = 64  # procedural textures in the bank
-WARP_BAND_PIXELS = 14336  # of 4 bytes: 56 KB (OpenCV threads calls of over 64 KB)
+WARP_BAND_BYTES = 56 * 1024  # OpenCV threads calls writing over 64 KB
 
 
 def _uniform(lo_hi, shape, generator) -> torch.Tensor:
@@ -79,7 +79,6 @@ class Backgrounds:
         if self.kind not in BACKGROUND_KINDS:
             raise ValueError(f"background kind must be one of {BACKGROUND_KINDS}")
         self._pool, self._patterns, self._levels, self._planes = None, None, None, None
-        self._rgba = self._alpha = None
         if self.kind == "images":
             self._pool = _read_folder(self.folder)
 
@@ -102,7 +101,7 @@ class Backgrounds:
         flip = (torch.rand(n, generator=generator) < 0.5).tolist()
         crops = []
         for i, f, (v, u), fl in zip(index, share, where, flip):
-            height, width = self._pool[i].shape[:2]
+            height, width = self._pool[i].shape[1:]
             side = int(f * min(height, width))
             y = min(int(v * (height - side + 1)), height - side)
             x = min(int(u * (width - side + 1)), width - side)
@@ -120,37 +119,39 @@ class Backgrounds:
                                   pattern)
             a, b = drawn["a"].view(n, 3, 1, 1), drawn["b"].view(n, 3, 1, 1)
             return b + (a - b) * pattern  # two random colours
-        crops = np.empty((n, size, size, 4), np.uint8)
+        crops = np.empty((n, 3, size, size), np.uint8)
         for k, crop in enumerate(drawn["crops"]):
             self._crop(crop, size, crops[k])
-        return torch.from_numpy(crops[..., :3]).permute(0, 3, 1, 2).float() / 255
+        return torch.from_numpy(crops).float() / 255
 
-    def _crop(self, crop: tuple, size: int, out: np.ndarray) -> np.ndarray:
-        """One drawn crop of a pool image resized into ``out`` (size, size, 4) uint8 RGBA
-        (alpha 255), bilinearly (pixel centres aligned, as ``cv2.resize``; its edge pixels
+    def _crop(self, crop: tuple, size: int, out) -> None:
+        """One drawn crop of a pool image resized into ``out``, 3 planes (size, size) uint8
+        RGB: bilinearly (pixel centres aligned, as ``cv2.resize``; the crop's edge pixels
         replicated) unless it shrinks by more than 1.5x (then cv2's area filter, against
         aliasing; for 224 px images it never does, the pool's short side being 256 px).
 
-        The bilinear resize is ``cv2.warpAffine`` of four-channel pixels, the flip in its map:
-        ~0.6x ``cv2.resize`` of three channels and a flipped copy (docs/BENCHMARKS.md); in
-        bands of at most 56 KB, as a call writing over 64 KB goes to OpenCV's thread pool and
-        would start it (a test checks). Into ``out``: a new 150 KB image per pair cost ~30 us
-        more."""
+        The bilinear resize is ``cv2.warpAffine`` of each plane, the flip in its map, straight
+        into the planes: ~0.6x ``cv2.resize`` of the three-channel crop, a flipped copy before
+        it and the split after it (docs/BENCHMARKS.md); in bands of at most 56 KB, as a call
+        writing over 64 KB goes to OpenCV's thread pool and would start it (a test checks)."""
         i, y, x, side, flip = crop
-        patch = self._pool[i][y:y + side, x:x + side]
+        planes = self._pool[i][:, y:y + side, x:x + side]
         if side > 1.5 * size:
-            return cv2.resize(cv2.flip(patch, 1) if flip else patch, (size, size), dst=out,
-                              interpolation=cv2.INTER_AREA)
-        s = side / size  # out pixel (u, v) samples patch ((u + .5) s - .5, (v + .5) s - .5)
-        x_map = (-s, side - 0.5 - 0.5 * s) if flip else (s, 0.5 * s - 0.5)
-        rows = math.ceil(size / math.ceil(size * size / WARP_BAND_PIXELS))
+            for plane, dst in zip(planes, out):
+                cv2.resize(cv2.flip(plane, 1) if flip else plane, (size, size), dst=dst,
+                           interpolation=cv2.INTER_AREA)
+            return
+        s = side / size  # out pixel (u, v) samples the crop at ((u + .5) s - .5, (v + .5) s - .5)
+        M = np.array([[-s if flip else s, 0.0, side - 0.5 - 0.5 * s if flip else 0.5 * s - 0.5],
+                      [0.0, s, 0.0]])
+        rows = math.ceil(size / math.ceil(size * size / WARP_BAND_BYTES))
         for r in range(0, size, rows):
-            band = out[r:r + rows]
-            M = np.array([[x_map[0], 0.0, x_map[1]], [0.0, s, (r + 0.5) * s - 0.5]])
-            cv2.warpAffine(patch, M, (size, len(band)), dst=band,
-                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                           borderMode=cv2.BORDER_REPLICATE)
-        return out
+            M[1, 2] = (r + 0.5) * s - 0.5
+            for plane, dst in zip(planes, out):
+                band = dst[r:r + rows]
+                cv2.warpAffine(plane, M, (size, len(band)), dst=band,
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE)
 
     def _bank(self, size: int) -> torch.Tensor:
         """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
@@ -193,13 +194,7 @@ class Backgrounds:
             for plane, level in zip(planes, _levels(drawn["colour"][b]).tolist()):
                 plane.fill(level)
         elif self.kind == "images":
-            # Into kept arrays: three new 50 KB planes per pair cost more than the split itself
-            # (36 against 7.5 us at 224 px, the allocator's fresh pages).
-            if self._rgba is None or self._rgba.shape[0] != size:
-                self._rgba = np.empty((size, size, 4), np.uint8)
-                self._alpha = np.empty((size, size), np.uint8)
-            cv2.split(self._crop(drawn["crops"][b], size, self._rgba), list(planes) +
-                      [self._alpha])
+            self._crop(drawn["crops"][b], size, planes)
         else:
             pattern = self._bank_levels(size)[int(drawn["flip"][b]), int(drawn["pattern"][b])]
             lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
@@ -227,8 +222,7 @@ class Backgrounds:
 
 
 def _read_folder(folder) -> list[np.ndarray]:
-    """The folder's images as (H, W, 4) uint8 RGBA (alpha 255: four-channel pixels warp
-    faster), their short side 256 px."""
+    """The folder's images as (3, H, W) uint8 RGB planes, their short side 256 px."""
     from PIL import Image
 
     if folder is None or not Path(folder).is_dir():
@@ -245,7 +239,7 @@ def _read_folder(folder) -> list[np.ndarray]:
         # this (often the main) process, and DataLoader workers forked after it hang.
         small = Image.fromarray(np.ascontiguousarray(img[..., ::-1])).resize(
             (round(img.shape[1] * side), round(img.shape[0] * side)), Image.BOX)
-        pool.append(np.dstack([np.array(small), np.full(small.size[::-1], 255, np.uint8)]))
+        pool.append(np.ascontiguousarray(np.array(small).transpose(2, 0, 1)))
     if not pool:
         raise ValueError(f"background images: no PNG or JPEG in {folder}")
     return pool
