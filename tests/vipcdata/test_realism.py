@@ -359,8 +359,8 @@ def test_realism_streams_send_uint8(ours_shards):  # noqa: F811
     assert not PairRealism.handles(realism_transforms("lighting") + (Mixup(),))
 
 
-def test_a_stream_runs_its_leading_realism_in_collation_and_the_rest_after(ours_shards,  # noqa: F811
-                                                                          monkeypatch):
+def test_leading_realism_runs_in_collation_and_the_rest_after(ours_shards,  # noqa: F811
+                                                               monkeypatch):
     cfg = StreamConfig(batch_size=4, mode="once", shuffle=False, pairs=PairConfig(points=256),
                        transforms=realism_transforms("lighting,backgrounds,occluders") +
                        (Mixup(), CalibrationError()))
