@@ -2,8 +2,9 @@
 stored crop, lights it and lays it over a background, the thresholded silhouette, and the
 bounding box of packed silhouette rows.
 
-As OpenCV calls the same work was 10 passes over the crop and 3 masked passes over the image,
-with a fresh float field per pair (~80 against ~35 us per 224 px pair, docs/BENCHMARKS.md).
+As OpenCV calls the same work was six passes over the crop (compositing, lighting) with a
+float field made per pair, then a masked add per channel over the whole image (~80 against ~35
+us per 224 px pair, docs/BENCHMARKS.md).
 The loops are written so that LLVM vectorises them: no branch inside a row, integers for the
 compositing, float32 for the light.
 """

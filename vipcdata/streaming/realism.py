@@ -94,7 +94,7 @@ class Backgrounds:
             flip = torch.rand(n, generator=generator) < 0.5
             a, b = torch.rand(2, n, 3, generator=generator)
             return {"on": on, "pattern": pattern, "flip": flip, "a": a, "b": b}
-        # Batched draws: a few calls per batch, not four per sample (~19 against ~1 us a pair)
+        # Batched draws: a few calls per batch, not four per sample (~19 against 1.6 us a pair)
         index = torch.randint(len(self._pool), (n,), generator=generator).tolist()
         share = _uniform((0.5, 1.0), (n,), generator).tolist()
         where = torch.rand(n, 2, generator=generator).tolist()
@@ -131,7 +131,7 @@ class Backgrounds:
         aliasing; for 224 px images it never does, the pool's short side being 256 px).
 
         The bilinear resize is ``cv2.warpAffine`` of each plane, the flip in its map, straight
-        into the planes: ~0.6x ``cv2.resize`` of the three-channel crop, a flipped copy before
+        into the planes: ~0.7x ``cv2.resize`` of the three-channel crop, a flipped copy before
         it and the split after it (docs/BENCHMARKS.md); in bands of at most 56 KB, as a call
         writing over 64 KB goes to OpenCV's thread pool and would start it (a test checks)."""
         i, y, x, side, flip = crop
