@@ -232,8 +232,8 @@ def image_realism(args) -> None:
                 times[k].append(time.perf_counter() - start)
     ms = {k: statistics.median(v) * 1e3 / B for k, v in times.items()}
     print(f"\n{B} pairs of 224 px renders, median of {args.repeats} interleaved rounds (pair "
-          f"path and float path timed apart), ms per "
-          f"pair: composition on black {ms['compose']:.3f}, uint8 collation (with it) "
+          f"path and float path timed apart), ms per pair: composition on black "
+          f"{ms['compose']:.3f}, uint8 collation (with it) "
           f"{ms['uint8']:.3f}, float32 collation {ms['float32']:.3f}\n")
     print("| transforms | float32 batch transforms: added ms per sample | pair path (uint8): "
           "added ms per pair | float / pair | pair added / composition on black |")

@@ -4,13 +4,13 @@ and the image-thresholded silhouette of the paper.
 Each transform runs two ways, drawing the same random numbers in the same order (``draw``):
 
 * as a batch transform ``t(batch, generator) -> batch`` (the :class:`vipcdata.loaders.StreamConfig`
-  ``transforms`` contract, float32 batches): the reference, and what a stream runs when its
-  transforms include others (e.g. :class:`vipcdata.augment.Mixup`);
+  ``transforms`` contract, float32 batches): the reference, and what a stream runs for a
+  realism transform placed after another kind (e.g. after :class:`vipcdata.augment.Mixup`);
 * inside :func:`vipcdata.streaming.pairs.collate_pairs` through :class:`PairRealism`, on each
   pair's uint8 image as it is composited (lighting and background in the same compiled pass,
-  the rest while the image is in cache), which is what a stream of realism transforms alone
-  runs: tens of microseconds per pair instead of float32 passes over the batch, and the
-  stream can send uint8 images. The two agree to within uint8 rounding
+  the rest while the image is in cache), which is what a stream runs for the realism
+  transforms at the head of its list: tens of microseconds per pair instead of float32 passes
+  over the batch, and with realism alone the stream can send uint8 images. The two agree to within uint8 rounding
   (tests/vipcdata/test_realism.py; timings in docs/BENCHMARKS.md).
 
 Seeded by the stream. They change what the network sees and leave the data's truth alone:
@@ -486,11 +486,11 @@ class PairRealism:
         in_box = [isinstance(t, Occluders) for t in self.transforms]
         self._boxes = any(in_box)
         self._boxes_after = [any(in_box[k + 1:]) for k in range(len(in_box))]
-        lead = 0  # how many leading transforms the composition does
-        for kind in (Lighting, Backgrounds):
-            if lead < len(self.transforms) and isinstance(self.transforms[lead], kind):
-                lead += 1
-        self._lead = lead
+        # The leading Lighting and Backgrounds the composition does (each optional, in order)
+        head = list(self.transforms[:2])
+        self._light = head.pop(0) if head and isinstance(head[0], Lighting) else None
+        self._backdrop = head[0] if head and isinstance(head[0], Backgrounds) else None
+        self._lead = (self._light is not None) + (self._backdrop is not None)
         self._opaque = None
 
     @staticmethod
@@ -541,8 +541,7 @@ class PairRealism:
         sil = silhouettes[b]
         (y0, x0), (channels, h, w) = at, planes.shape
         black = blank_level(channels, background) == 0
-        laid = self._lead and isinstance(self.transforms[self._lead - 1], Backgrounds) and \
-            self.drawn[self._lead - 1]["on"][b]
+        laid = self._backdrop is not None and self.drawn[self._lead - 1]["on"][b]
         # The object's box: where occluders work, and a laid background must not show through
         # (~1.6 us from packed rows, ~7 us by cv2.boundingRect).
         box = None
@@ -575,11 +574,11 @@ class PairRealism:
         (or black) into ``image``, then the crop composited, lit and laid over them."""
         (y0, x0), (h, w), size = at, planes.shape[1:], image.shape[-1]
         if laid:
-            self.transforms[self._lead - 1].fill(list(image), self.drawn[self._lead - 1], b)
+            self._backdrop.fill(list(image), self.drawn[self._lead - 1], b)
         else:
             image.fill(0)
-        if isinstance(self.transforms[0], Lighting):
-            gains, rows, columns = self.transforms[0].slopes(self.drawn[0], b)
+        if self._light is not None:
+            gains, rows, columns = self._light.slopes(self.drawn[0], b)
         else:
             gains, rows, columns = (1.0, 1.0, 1.0), 0.0, 0.0
         if len(planes) == 4 and not drop:
