@@ -1,13 +1,18 @@
-"""Picture of a trained model at work: for a few test pairs, the input image, the partial, the
-completion and the ground truth, seen from the image's own camera; one pair per category.
+"""Picture of trained models at work: for a few test pairs, the input image, the partial, each
+model's completion and the ground truth, seen from the image's own camera; one pair per category.
 
-Usage: python tools/demo_figures.py --checkpoint RUN/checkpoints/last.pt --shards SHARDS_DIR
+Usage: python tools/demo_figures.py --checkpoint CKPT [--checkpoint CKPT2 ...] --shards SHARDS_DIR
            [--split test] [--count 6] [--out completions.png]
+
+CKPT: a checkpoint file or a bundled model's name (xmfnet/pretrained). Every model is given the
+pair's whole stored partial (the column shown); a model with fewer input points reduces it by
+farthest point sampling, as it does with any larger partial.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -43,33 +48,35 @@ def _stacked(picked: list[dict]) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--checkpoint", required=True, action="append")
     ap.add_argument("--shards", required=True, help="folder with <split>.json")
     ap.add_argument("--split", default="test")
     ap.add_argument("--count", type=int, default=6)
     ap.add_argument("--out", default="completions.png")
     args = ap.parse_args()
 
-    model = load_model(args.checkpoint)
-    cfg = model.config
-    pairs = PairConfig(points=cfg.num_points, image_size=224)
+    # captions: a file by its run folder (RUN/checkpoints/last.pt), a bundled model by its name
+    models = {Path(c).parent.parent.name if Path(c).is_file() else c.removeprefix("procedural-"): load_model(c)
+              for c in args.checkpoint}
+    points = max(m.config.num_points for m in models.values())
     stream = ShardStream(f"{args.shards}/{args.split}.json",
                          StreamConfig(batch_size=args.count, mode="once", shuffle=False,
-                                      pairs=pairs))
+                                      pairs=PairConfig(points=points, image_size=224)))
     batch = _stacked(first_per_category(stream, args.count))
+    preds = {}
     with torch.no_grad():
-        image = None if cfg.unimodal else batch["image"]
-        pred = model(batch["partial"], image)
-    cd = completion_metrics(pred, batch["gt"])["cd"]
+        for name, model in models.items():
+            pred = model(batch["partial"], None if model.config.unimodal else batch["image"])
+            preds[name] = (pred, completion_metrics(pred, batch["gt"])["cd"])
     rows = []
-    for i in range(len(pred)):
+    for i in range(len(batch["gt"])):
         K, R, t = (batch[k][i].double().numpy() for k in ("K", "R", "t"))
         rgb = np.round(batch["image"][i].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
         cells = [labelled_cell(rgb, f"image {batch['category'][i]}", CELL)]
-        for name, pts in (("partial", batch["partial"][i]), ("completion", pred[i]),
-                          ("ground truth", batch["gt"][i])):
+        clouds = [(f"partial ({batch['partial'].shape[1]})", batch["partial"][i])]
+        clouds += [(f"{name} CD {cd[i]:.2f}", pred[i]) for name, (pred, cd) in preds.items()]
+        for text, pts in clouds + [("ground truth", batch["gt"][i])]:
             cam = pts.double().numpy() @ R.T + t
-            text = f"{name} CD {cd[i]:.2f}" if name == "completion" else name
             cells.append(labelled_cell(draw_points(cam, K, 224, 224, radius=1), text, CELL))
         rows.append(np.concatenate(cells, axis=1))
     sheet = np.concatenate(rows, axis=0)

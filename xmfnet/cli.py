@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from .config import PRESETS
+
 SHARD_HELP = ("A split manifest (<split>.json), a folder holding one (the split is chosen by "
               "--split), or shard URLs (a brace pattern; streamed in resampled mode).")
 
@@ -68,6 +70,9 @@ def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str =
     return PairConfig(policy=pairing, points=model_config.num_points,
                       image_size=model_config.image_size, **partials)
 
+
+CHECKPOINT_HELP = ("A checkpoint file (ours or the authors'), or the name of a bundled pretrained "
+                   "model: procedural-small-2048in, procedural-small-2048in-weak (xmfnet/pretrained).")
 
 SENSOR_HELP = ("Partials as a depth sensor measures them, from the shards' depth maps (`vipc "
                "shard --depth` of a clean `vipc generate` tree): none (the stored partials), "
@@ -131,12 +136,12 @@ def main():
               help="Run folder: checkpoints/, metrics.jsonl, curves.png.")
 @click.option("--mode", default="supervised", show_default=True,
               type=click.Choice(["supervised", "weakly"]))
-@click.option("--preset", type=click.Choice(["paper", "small", "small-2048", "paper-weak", "small-weak",
-                                            "small-2048-weak"]),
+@click.option("--preset", type=click.Choice(sorted(PRESETS)),
               help="The network: paper (the authors' supervised network), small (the same "
-                   "structure scaled down for CPUs: 512 points in and out) or small-2048 (small "
-                   "with the protocol's 2048 output points); with --mode weakly these mean their "
-                   "weakly supervised networks (-weak). Default: paper.")
+                   "structure scaled down for CPUs: 512 points in and out), small-2048 (small "
+                   "with the protocol's 2048 output points) or small-2048in (2048 in and out, "
+                   "the bundled weights' network); with --mode weakly these mean their weakly "
+                   "supervised networks (-weak). Default: paper.")
 @click.option("--unimodal", is_flag=True, help="The ablation without the image branch.")
 @click.option("--init-from", type=click.Path(exists=True, dir_okay=False),
               help="Start from these weights: a checkpoint of ours or the authors' (detected); "
@@ -281,7 +286,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 
 
 @main.command("eval")
-@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--checkpoint", required=True, help=CHECKPOINT_HELP)
 @click.option("--shards", required=True, help=SHARD_HELP)
 @click.option("--split", default="test", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
@@ -318,7 +323,9 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
                      shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
                             device=device, progress=True)
-    out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"
+    if out is None:
+        out = (Path(checkpoint).resolve().parent.parent / f"eval-{split}" if Path(checkpoint).exists()
+               else Path(f"eval-{checkpoint}-{split}"))
     paths = report.save(out)
     click.echo(report.to_markdown())
     click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
@@ -446,7 +453,7 @@ def _read_pcd(path: Path):
 
 
 @main.command()
-@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--checkpoint", required=True, help=CHECKPOINT_HELP)
 @click.option("--partial", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Partial cloud: .ply, .npy (N x 3) or .pcd.")
 @click.option("--image", type=click.Path(exists=True, dir_okay=False, path_type=Path),

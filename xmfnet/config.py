@@ -347,6 +347,11 @@ _SMALL = XMFnetConfig(
 # every decoded point is a convex mix of its branch's per-token points, and 32 anchors for
 # 384 points kept them off the surface (docs/RESULTS.md: CD 8.8 -> 6.2 at the same steps).
 _SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384, encoder_points=(256, 64))
+# The small network at the protocol's sizes in and out, as the paper's network: the whole
+# 2048-point partial in, FPS(partial)'s 1024 points kept, 4 x 256 decoder points (the bundled
+# pretrained weights, tools/pretrain.py). Pooling to the same 256 / 64 points as small-2048 keeps
+# its 64 tokens.
+_SMALL_2048IN = _SMALL_2048.replace(num_points=2048, keep_points=1024, decoder_points=256)
 
 PRESETS: dict[str, XMFnetConfig] = {
     # The authors' networks, parameter for parameter (10,039,130 and 10,962,266).
@@ -356,6 +361,8 @@ PRESETS: dict[str, XMFnetConfig] = {
     "small-weak": _weak(_SMALL, 512),
     "small-2048": _SMALL_2048,
     "small-2048-weak": _weak(_SMALL_2048, 2048),
+    "small-2048in": _SMALL_2048IN,
+    "small-2048in-weak": _weak(_SMALL_2048IN, 2048),
 }
 
 

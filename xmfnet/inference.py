@@ -7,19 +7,25 @@ import os
 import numpy as np
 import torch
 
-from .checkpoints import load_any
+from . import pretrained
+from .checkpoints import CheckpointError, load_any
 from .nn import XMFnet
 
 
 def load_model(checkpoint: str | os.PathLike, device: str | torch.device = "cpu") -> XMFnet:
     """Model (eval mode) from any checkpoint: a training checkpoint or ``{"model",
-    "model_config"}`` file of ours, or the authors' (supervised or weakly supervised,
-    detected from its keys and converted by :mod:`xmfnet.checkpoints`).
+    "model_config"}`` file of ours, the authors' (supervised or weakly supervised,
+    detected from its keys and converted by :mod:`xmfnet.checkpoints`), or the name of a
+    bundled model (:mod:`xmfnet.pretrained`, e.g. ``procedural-small-2048in``).
 
     Read with ``torch.load(weights_only=True)``; the architecture comes from the file, so no
     preset needs to be given. Raises ``xmfnet.checkpoints.CheckpointError`` for a file that
-    is neither.
+    is neither, or for a name that is neither a file nor a bundled model.
     """
+    try:
+        checkpoint = pretrained.resolve(checkpoint)
+    except FileNotFoundError as e:
+        raise CheckpointError(str(e)) from None
     config, state, _ = load_any(checkpoint)
     model = XMFnet(config)
     model.load_state_dict(state, strict=True)

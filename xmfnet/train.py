@@ -472,8 +472,11 @@ class Trainer:
         resume can bridge; option differences, which ``allow_changes`` accepts), each a list of
         ``"field: checkpoint -> now"``. ``epochs`` (the target a resumed run may extend) and the
         logging / saving cadence are not compared."""
-        network = config_differences(ckpt["model_config"], self.model_config.to_dict())
-        options = config_differences(ckpt["train_config"], self.config.to_dict(),
+        # A field the checkpoint lacks was added to the config after it was written: the
+        # checkpoint's run had its default, so a long run resumes across such additions.
+        network = config_differences({**XMFnetConfig().to_dict(), **ckpt["model_config"]},
+                                     self.model_config.to_dict())
+        options = config_differences({**TrainConfig().to_dict(), **ckpt["train_config"]}, self.config.to_dict(),
                                      skip=("epochs", "log_every", "save_every"))
         if ckpt.get("world_size", 1) != self.ctx.world_size:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")

@@ -200,6 +200,18 @@ def test_load_rejects_a_different_architecture(tmp_path):
         other.load_checkpoint(path)
 
 
+def test_resume_accepts_a_checkpoint_from_before_a_config_field_existed(tmp_path):
+    tr = Trainer(SMALL, TrainConfig(), progress=False)
+    path = tr.save_checkpoint(tmp_path / "c.pt")
+    ckpt = torch.load(path, weights_only=True)
+    del ckpt["train_config"]["dcd_count_eps"], ckpt["model_config"]["image_normalize"]  # "older" files
+    torch.save(ckpt, path)
+    assert Trainer(SMALL, TrainConfig(), progress=False).load_checkpoint(path) == []
+    # a field the checkpoint lacks still differs from a non-default value now
+    with pytest.raises(ValueError, match="dcd_count_eps: None -> 0.5|dcd_count_eps: 0.0 -> 0.5"):
+        Trainer(SMALL, TrainConfig(dcd_count_eps=0.5), progress=False).load_checkpoint(path)
+
+
 def test_run_training_resumes_from_last(tmp_path):
     data = [make_batch(2, seed=s) for s in range(2)]
     tr = run_training(SMALL, TrainConfig(epochs=1), data, tmp_path, progress=False)

@@ -1,0 +1,253 @@
+"""Pretrain the bundled XMFnet weights on procedural shapes: one resumable command per model.
+
+Usage:
+    python tools/pretrain.py --model supervised [--out runs/pretrain] [--threads 1]
+    python tools/pretrain.py --model weak
+    python tools/pretrain.py --model supervised --stage eval      # score the last checkpoint
+    python tools/pretrain.py --model supervised --stage bundle    # copy it into xmfnet/pretrained/
+
+Stages, each skipped when its output is complete, so the command resumes where it stopped:
+
+* data: ``vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED}`` with every object in
+  the train split (the pretraining tree), and the demo's own tree (``--procedural all:8 --seed
+  0``), whose test split validates every epoch and scores the card;
+* shards: ``vipc shard`` of both trees;
+* train: ``xmfnet train`` with the model's settings (``MODELS``); a rerun resumes exactly from
+  ``last.pt`` (the run's config is frozen in its checkpoints);
+* eval: ``xmfnet eval --pairing aligned`` of ``last.pt`` on the demo's test split and on a split
+  nobody tuned on (``--procedural all:4 --seed {UNTUNED_SEED}``);
+* bundle: the weights (model state and config only) as ``xmfnet/pretrained/<name>.pt`` with a
+  model card ``<name>.json`` (data, seeds, command, steps, wall time, machine, metrics, sha256),
+  its training log and its output on a fixed probe input; and the run's resumable state
+  (``last.pt`` with the optimizer, the logs and the curve's evaluations) into
+  ``pretrain/<name>/``, committed, from which ``--stage train`` continues on a fresh clone.
+
+The seeds: procedural shapes are drawn from sha256(seed, synset, model name) and every model
+name holds its seed, so trees of different seeds share no object. The demo and the tests use
+seeds 0-7 and 1000; pretraining uses PRETRAIN_SEED and the untuned split UNTUNED_SEED
+(tests/xmfnet/test_pretrained.py checks both against the demo's and the tests').
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PRETRAIN_SEED = 900_000
+UNTUNED_SEED = 31_337
+OBJECTS = 64  # per category, 8 categories: 512 objects, 12,288 pairs a epoch
+DEMO_SEED, DEMO_OBJECTS = 0, 8
+
+
+@dataclass(frozen=True)
+class PretrainSpec:
+    """One bundled model: its name, network and training options (``xmfnet train`` flags)."""
+
+    name: str
+    preset: str
+    mode: str
+    epochs: int
+    milestones: str
+    batch_size: int
+    extra: tuple[str, ...] = ()
+
+    def train_args(self, shards: Path, val: Path, out: Path, workers: int) -> list[str]:
+        return ["train", "--shards", str(shards), "--val-shards", str(val), "--out", str(out),
+                "--mode", self.mode, "--preset", self.preset, "--epochs", str(self.epochs),
+                "--milestones", self.milestones, "--batch-size", str(self.batch_size),
+                "--workers", str(workers), "--save-every", "1", "--no-progress", *self.extra]
+
+
+MODELS = {
+    # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
+    "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=20,
+                               milestones="16", batch_size=16, extra=("--dcd-weight", "2")),
+    # The paper's weakly supervised recipe: resampled partials, symmetric mixup, the rendering
+    # loss; the network of the same size with 8 fusion blocks and 2048 decoder points.
+    "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weakly", epochs=20,
+                         milestones="16", batch_size=16),
+}
+
+
+def run(cmd: list[str], env: dict[str, str], log: Path) -> None:
+    """Run one of the toolkit's CLIs, its output appended to ``log`` and echoed."""
+    print("+", " ".join(cmd), flush=True)
+    with open(log, "a") as f:
+        f.write(f"\n+ {' '.join(cmd)}  ({time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())})\n")
+        f.flush()
+        proc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
+    if proc.returncode:
+        sys.exit(f"{cmd[0]} {cmd[1]} failed (exit {proc.returncode}); see {log}")
+
+
+def cli(name: str) -> str:
+    return str(Path(sys.executable).with_name(name))
+
+
+def make_tree(tree: Path, seed: int, per_category: int, train_fraction: float, workers: int,
+              env: dict[str, str], log: Path) -> None:
+    """A procedural tree; a rerun skips the objects already made (``vipc generate`` resumes)."""
+    run([cli("vipc"), "generate", "--procedural", f"all:{per_category}", "--seed", str(seed),
+         "--train-fraction", str(train_fraction), "--out", str(tree), "--workers", str(workers),
+         "--no-progress"], env, log)
+
+
+def make_shards(tree: Path, shards: Path, split: str, workers: int, env: dict[str, str], log: Path) -> None:
+    if not (shards / f"{split}.json").is_file():
+        run([cli("vipc"), "shard", "--src", str(tree), "--out", str(shards), "--workers", str(workers)],
+            env, log)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", choices=sorted(MODELS), required=True)
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "pretrain")
+    ap.add_argument("--stage", choices=("train", "eval", "bundle"), default="train",
+                    help="train: data, shards and training (resumes); eval / bundle: see above.")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
+    ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
+    args = ap.parse_args()
+    spec = MODELS[args.model]
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / f"{args.model}.log"
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "GOMP_SPINCOUNT": "10000"}
+    data, demo, untuned = out / "data", out / "demo-data", out / "untuned-data"
+    make_tree(data, PRETRAIN_SEED, OBJECTS, 1.0, args.workers, env, log)
+    make_tree(demo, DEMO_SEED, DEMO_OBJECTS, 0.8, args.workers, env, log)
+    make_shards(data, out / "shards", "train", args.workers, env, log)
+    make_shards(demo, out / "demo-shards", "test", args.workers, env, log)
+    run_dir = out / spec.name
+    if args.stage == "train":
+        train(spec, out, run_dir, args, env, log)
+        return
+    last = run_dir / "checkpoints" / "last.pt"
+    if not last.is_file():
+        sys.exit(f"{last} does not exist: run --stage train first")
+    if args.stage == "eval":
+        make_tree(untuned, UNTUNED_SEED, 4, 0.0, args.workers, env, log)
+        make_shards(untuned, out / "untuned-shards", "test", args.workers, env, log)
+        for split_name, shards in (("demo-test", out / "demo-shards"), ("untuned-test", out / "untuned-shards")):
+            run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split", "test",
+                 "--workers", str(args.workers), "--out", str(run_dir / f"eval-{split_name}")],
+                env, log)
+        return
+    bundle(spec, run_dir, last)
+
+
+def curve_steps(total: int) -> list[int]:
+    """Where training pauses for a validation of the learning curve: 50, 100, 200, ... (log-spaced,
+    doubling), then every 1,600 steps, and the last step."""
+    steps, s = [], 50
+    while s < total:
+        steps.append(s)
+        s = s * 2 if s < 1600 else s + 1600
+    return steps + [total]
+
+
+STATE = ROOT / "pretrain"
+
+
+def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str], log: Path) -> None:
+    """Train in segments that end at ``curve_steps``; after each, ``xmfnet eval`` of the checkpoint
+    on the validation split (the demo's test split) into ``run_dir/curve/step-N``. A segment resumes
+    exactly where the last one stopped (``xmfnet train`` resumes from ``last.pt``, mid-epoch too);
+    a run folder that does not exist yet starts from the committed state (``pretrain/<name>``)."""
+    if not run_dir.exists() and (STATE / spec.name / "last.pt").is_file():
+        (run_dir / "checkpoints").mkdir(parents=True)
+        shutil.copy(STATE / spec.name / "last.pt", run_dir / "checkpoints" / "last.pt")
+        for item in ("metrics.jsonl", "wall_time.jsonl", "curve"):
+            src = STATE / spec.name / item
+            if src.is_dir():
+                shutil.copytree(src, run_dir / item)
+            elif src.is_file():
+                shutil.copy(src, run_dir / item)
+    pairs = json.loads((out / "shards" / "train.json").read_text())["pairs"]
+    total = spec.epochs * (pairs // spec.batch_size)
+    for stop in curve_steps(total):
+        point = run_dir / "curve" / f"step-{stop:06d}"
+        if (point / "metrics.json").is_file():
+            continue
+        t0 = time.time()
+        run([cli("xmfnet"), *spec.train_args(out / "shards", out / "demo-shards", run_dir, args.workers),
+             "--max-steps", str(stop)], env, log)
+        with open(run_dir / "wall_time.jsonl", "a") as f:
+            f.write(json.dumps({"until_step": stop, "seconds": round(time.time() - t0, 1),
+                                "threads": args.threads, "machine": platform.processor() or platform.machine(),
+                                "cpus": os.cpu_count()}) + "\n")
+        run([cli("xmfnet"), "eval", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
+             "--shards", str(out / "demo-shards"), "--split", "test", "--workers", str(args.workers),
+             "--out", str(point)], env, log)
+
+
+def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
+    """Weights and model card into the package (``xmfnet/pretrained``)."""
+    import numpy as np
+    import torch
+
+    from xmfnet import pretrained
+    from xmfnet.checkpoints import save_model_file
+    from xmfnet.config import XMFnetConfig
+    from xmfnet.inference import load_model
+
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)
+    dest = pretrained.HERE
+    weights = pretrained.weights_path(spec.name)
+    save_model_file(weights, XMFnetConfig.from_dict(ckpt["model_config"]), ckpt["model"],
+                    train_config=ckpt["train_config"], epoch=ckpt["epoch"], step=ckpt["step"])
+    model = load_model(weights)
+    with torch.no_grad():
+        np.save(pretrained.probe_path(spec.name), model(*pretrained.probe_input(model.config)).numpy())
+    walls = [json.loads(line) for line in (run_dir / "wall_time.jsonl").read_text().splitlines()]
+    evals = {}
+    for split_name in ("demo-test", "untuned-test"):
+        path = run_dir / f"eval-{split_name}" / "metrics.json"
+        if path.is_file():
+            evals[split_name] = json.loads(path.read_text())
+    card = {
+        "name": spec.name, "preset": spec.preset, "mode": spec.mode,
+        "data": {"pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
+                 "validation": f"vipc generate --procedural all:{DEMO_OBJECTS} --seed {DEMO_SEED} (test split)",
+                 "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0"},
+        "command": f"python tools/pretrain.py --model {'supervised' if spec.mode == 'supervised' else 'weak'}",
+        "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
+        "epoch": ckpt["epoch"], "step": ckpt["step"],
+        "wall_seconds": round(sum(w["seconds"] for w in walls), 1), "wall_sessions": walls,
+        "torch": torch.__version__,
+        "eval": evals,
+        "sha256": sha256(weights),
+    }
+    (dest / f"{spec.name}.json").write_text(json.dumps(card, indent=1) + "\n")
+    shutil.copy(run_dir / "metrics.jsonl", dest / f"{spec.name}.metrics.jsonl")
+    state = STATE / spec.name
+    shutil.rmtree(state, ignore_errors=True)
+    state.mkdir(parents=True)
+    shutil.copy(last, state / "last.pt")
+    for item in ("metrics.jsonl", "wall_time.jsonl"):
+        shutil.copy(run_dir / item, state / item)
+    for point in sorted((run_dir / "curve").glob("step-*/metrics.json")):
+        (state / "curve" / point.parent.name).mkdir(parents=True, exist_ok=True)
+        shutil.copy(point, state / "curve" / point.parent.name / "metrics.json")
+    print(f"bundled {weights} ({weights.stat().st_size / 1e6:.1f} MB), card {dest / (spec.name + '.json')}")
+
+
+if __name__ == "__main__":
+    main()
