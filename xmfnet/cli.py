@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import click
@@ -98,6 +99,18 @@ def _realism(spec: str, folder, silhouette_source: str = "render") -> tuple:
     return transforms
 
 
+def _warn_ignored_realism(spec: str, folder, cameras_used: bool) -> None:
+    """Warn about realism options that would change nothing: --backgrounds-dir without
+    backgrounds, and calibration (it perturbs the rendering loss's cameras) where no camera is
+    used. An unknown name is left to _realism's error."""
+    names = {n.strip() for n in spec.split(",")}
+    if folder and not names & {"backgrounds", "all"}:
+        warn("--backgrounds-dir is ignored without backgrounds in --realism")
+    if "calibration" in names and not cameras_used:
+        warn("--realism calibration is ignored here: it perturbs the cameras of the weakly "
+             "supervised rendering loss, which this run does not use")
+
+
 def _categories(text: str | None) -> tuple[str, ...]:
     from vipcdata.storage.tree import resolve_categories
 
@@ -115,6 +128,26 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
     except ValueError:
         raise click.BadParameter(f"expected integers separated by commas, got {text!r}",
                                  param_hint=name) from None
+
+
+# TrainConfig fields set by an option of `xmfnet train`: a ValueError of the config that names
+# one of them becomes a usage error naming the option.
+CONFIG_OPTIONS = {"epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr",
+                  "save_every": "--save-every", "milestones": "--milestones",
+                  "supervised_dcd": "--dcd-weight", "amp": "--amp", "init": "--init"}
+
+
+def _config_error(e: ValueError) -> click.UsageError:
+    """A config's ValueError as a usage error naming the option its field came from."""
+    option = CONFIG_OPTIONS.get(str(e).split(" ", 1)[0])
+    if option is None:
+        return click.UsageError(str(e))
+    return click.BadParameter(str(e), param_hint=option)
+
+
+def warn(message: str) -> None:
+    """One line on stderr for an option that is accepted but has no effect here."""
+    click.echo(f"warning: {message}", err=True)
 
 
 @click.group()
@@ -162,10 +195,12 @@ def main():
 @click.option("--pairing", default="random", show_default=True,
               type=click.Choice(["random", "aligned", "reference"]),
               help="View pairing; 'reference' also copies the reference preprocessing.")
-@click.option("--workers", default=2, show_default=True, type=int, help="Loader processes.")
-@click.option("--steps-per-epoch", default=0, type=int,
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0),
+              help="Loader processes.")
+@click.option("--steps-per-epoch", default=0, type=click.IntRange(min=0),
               help="Batches per epoch for manifest-less shard URLs (an error with a manifest).")
-@click.option("--max-steps", default=0, type=int, help="Stop (with a checkpoint) after N steps.")
+@click.option("--max-steps", default=0, type=click.IntRange(min=0),
+              help="Stop (with a checkpoint) after N steps (0: no limit).")
 @click.option("--resume/--no-resume", default=True, show_default=True,
               help="Continue from OUT/checkpoints/last.pt when it exists (with the same options).")
 @click.option("--allow-changes", is_flag=True,
@@ -219,7 +254,18 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
             milestones=None if milestones is None else _ints(milestones, "--milestones"), amp=amp,
             seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None)
     except ValueError as e:
-        raise click.UsageError(str(e)) from None
+        raise _config_error(e) from None
+    if image_weights and init_from:
+        raise click.UsageError("--image-weights and --init-from both set the image encoder: "
+                               "--init-from's checkpoint has one already; give one of them")
+    if unimodal and image_weights:
+        raise click.BadParameter("a --unimodal network has no image encoder",
+                                 param_hint="--image-weights")
+    _warn_ignored_realism(realism, backgrounds_dir, cameras_used=mode == "weakly")
+    if sensor_noise != "fixed" and sensor == "none":
+        warn("--sensor-noise is ignored without --sensor")
+    if silhouette_source != "render" and mode != "weakly":
+        warn("--silhouette-source is ignored in supervised mode (no rendering loss)")
     batch_size = train_cfg.batch_size
     cats = _categories(categories)
     pairs = _pairs(model_cfg, pairing, sensor, sensor_noise)
@@ -233,6 +279,13 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch,
                      transforms=_realism(realism, backgrounds_dir, silhouette_source))
+    if stream.config.mode == "exact" and stream.batches_per_epoch == 0:
+        pairs_total = sum(s.pairs for s in stream.shards)
+        processes = f" x {stream.world_size} processes" if stream.world_size > 1 else ""
+        raise click.BadParameter(
+            f"{pairs_total} training pairs make no full batch of {batch_size}{processes}: an "
+            f"epoch would train nothing; give a --batch-size of at most "
+            f"{pairs_total // stream.world_size}", param_hint="--batch-size")
     loader = make_loader(stream, num_workers=workers, device=device)
     val_loader = None
     if val_shards:
@@ -250,6 +303,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
             raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
                    + (" (--init-from ignored)" if init_from else "")
+                   + (" (--image-weights ignored)" if image_weights else "")
                    + (f"; changed: {'; '.join(changes)}" if changes else ""), err=True)
     elif init_from:
         try:
@@ -260,7 +314,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     elif image_weights:
         try:
             load_resnet18_weights(trainer.model, image_weights)
-        except (RuntimeError, ValueError, TypeError) as e:
+        except (RuntimeError, ValueError, TypeError, EOFError, pickle.UnpicklingError) as e:
             first = str(e).strip().splitlines()[0]
             raise click.BadParameter(f"{image_weights}: not a resnet18 state dict for this "
                                      f"model's image encoder ({first})",
@@ -285,13 +339,14 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 @click.option("--shards", required=True, help=SHARD_HELP)
 @click.option("--split", default="test", show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
-              help="Where metrics.json, metrics.md and samples.jsonl go (default: next to the "
-                   "checkpoint's run folder, eval-<split>/).")
+              help="Where metrics.json, metrics.md and samples.jsonl go (default: "
+                   "<run>/eval-<split>/ for a checkpoint in <run>/checkpoints/, else "
+                   "<stem>-eval-<split>/ beside the checkpoint file).")
 @click.option("--categories", help="Evaluate these categories only.")
 @click.option("--pairing", default="random", show_default=True,
               type=click.Choice(["random", "aligned", "reference"]))
-@click.option("--batch-size", default=32, show_default=True, type=int)
-@click.option("--workers", default=2, show_default=True, type=int)
+@click.option("--batch-size", default=32, show_default=True, type=click.IntRange(min=1))
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0))
 @click.option("--seed", default=0, show_default=True, type=int,
               help="View pairing seed (fixed: the table is deterministic).")
 @click.option("--device", default=None)
@@ -310,6 +365,7 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
 
     from .evaluate import evaluate_model
 
+    _warn_ignored_realism(realism, backgrounds_dir, cameras_used=False)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
@@ -318,10 +374,20 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
                      shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
                             device=device, progress=True)
-    out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"
+    out = out or default_eval_dir(Path(checkpoint), split)
     paths = report.save(out)
     click.echo(report.to_markdown())
     click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+
+
+def default_eval_dir(checkpoint: Path, split: str) -> Path:
+    """Where `xmfnet eval` writes without --out: the run folder of a checkpoint that sits in
+    <run>/checkpoints/ (a training run's layout), else a folder beside the checkpoint named
+    after it, so a loose file never sends the results outside its own folder."""
+    checkpoint = checkpoint.resolve()
+    if checkpoint.parent.name == "checkpoints":
+        return checkpoint.parent.parent / f"eval-{split}"
+    return checkpoint.parent / f"{checkpoint.stem}-eval-{split}"
 
 
 def _load_model(checkpoint: str, device):
@@ -454,7 +520,7 @@ def _read_pcd(path: Path):
 @click.option("--camera", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="cameras.json of a generated object: the partial is in that object's "
                    "canonical frame and is moved into --view's frame (the image's) first.")
-@click.option("--view", default=0, show_default=True, type=int)
+@click.option("--view", type=int, help="With --camera: the view of --image (default 0).")
 @click.option("--depth", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Instead of --partial: an RGB-D capture's depth (16-bit PNG or .npy), with "
                    "--rgb and --intrinsics.")
@@ -464,8 +530,9 @@ def _read_pcd(path: Path):
               help='JSON: {"K": 3x3} or {"fx", "fy", "cx", "cy"}.')
 @click.option("--mask", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The object's pixels (> 127); default every measured depth pixel.")
-@click.option("--depth-scale", default=1000.0, show_default=True, type=float,
-              help="Depth units per output unit (1000: millimetres in, metres out).")
+@click.option("--depth-scale", type=float,
+              help="With --depth: depth units per output unit (default 1000: millimetres in, "
+                   "metres out).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Completed cloud (.ply); a PNG of partial vs completion goes beside it.")
 @click.option("--device", default=None)
@@ -481,8 +548,6 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
     import cv2
     import numpy as np
 
-    from vipcdata.cameras import reference_rotation
-
     from .capture import CaptureError, from_model_frame, read_capture, to_model_frame
     from .inference import complete as run_complete
 
@@ -495,14 +560,28 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         raise click.UsageError("--rgb, --intrinsics and --mask go with --depth")
     if depth is not None and intrinsics is None:
         raise click.UsageError("--depth needs --intrinsics")
+    if out.suffix.lower() not in CLOUD_SUFFIXES:
+        raise click.BadParameter(f"{out}: a completed cloud is written as "
+                                 f"{', '.join(CLOUD_SUFFIXES)}", param_hint="--out")
+    if view is not None and camera is None:
+        warn("--view is ignored without --camera")
+    if depth_scale is not None and depth is None:
+        warn("--depth-scale is ignored without --depth")
+    if depth_scale is not None and not depth_scale > 0:
+        raise click.BadParameter(f"must be > 0, got {depth_scale}", param_hint="--depth-scale")
+    rotation = np.eye(3) if camera is None else _camera_rotation(camera, view or 0)
     model = _load_model(checkpoint, device or "cpu")
     multimodal = not model.config.unimodal
+    if not multimodal and (image or rgb):
+        warn(f"{'--image' if image else '--rgb'} is ignored: this checkpoint's network is "
+             f"unimodal (no image branch)")
     img = None
     if depth is not None:
         if multimodal and rgb is None:
             raise click.UsageError("this model uses images: pass --rgb")
         try:
-            capture = read_capture(depth, rgb, intrinsics, mask, depth_scale)
+            capture = read_capture(depth, rgb, intrinsics, mask,
+                                   1000.0 if depth_scale is None else depth_scale)
         except CaptureError as e:
             raise click.UsageError(str(e)) from None
         normalised, center, scale = to_model_frame(capture.points)
@@ -511,13 +590,6 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         result = from_model_frame(done, center, scale)
     else:
         pts = read_cloud(partial).astype(np.float64)
-        rotation = np.eye(3)
-        if camera is not None:
-            views = json.loads(camera.read_text())["views"]
-            if not 0 <= view < len(views):
-                raise click.BadParameter(f"{camera} has views 0..{len(views) - 1}",
-                                         param_hint="--view")
-            rotation = reference_rotation(views[view]["azimuth"], views[view]["elevation"])
         pts = pts @ rotation.T
         center = pts.mean(axis=0)
         scale = float(np.linalg.norm(pts - center, axis=1).max()) or 1.0
@@ -538,6 +610,30 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
     png = out.with_suffix(".png")
     _comparison_png(png, normalised, done)
     click.echo(f"wrote {out} ({len(result)} points) and {png}", err=True)
+
+
+CLOUD_SUFFIXES = (".ply", ".xyz", ".obj")
+
+
+def _camera_rotation(camera: Path, view: int):
+    """The rotation into ``view``'s frame from a generated object's cameras.json, with a file
+    that is not one reported as a usage error naming it."""
+    from vipcdata.cameras import reference_rotation
+
+    try:
+        views = json.loads(camera.read_text())["views"]
+        angles = [(float(v["azimuth"]), float(v["elevation"])) for v in views]
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise click.BadParameter(f"{camera}: not a cameras.json ({type(e).__name__}: {e})",
+                                 param_hint="--camera") from None
+    except (KeyError, TypeError) as e:
+        raise click.BadParameter(f"{camera}: not a cameras.json (no views with azimuth and "
+                                 f"elevation: {type(e).__name__} {e})",
+                                 param_hint="--camera") from None
+    if not 0 <= view < len(angles):
+        raise click.BadParameter(f"{camera} has views 0..{len(angles) - 1}, not {view}",
+                                 param_hint="--view")
+    return reference_rotation(*angles[view])
 
 
 def _to_rgb(img):

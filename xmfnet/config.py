@@ -228,6 +228,13 @@ class TrainConfig(_DictMixin):
     save_every: int = 10
 
     def __post_init__(self) -> None:
+        # Values that would make a run "finish" without training, or fail after it started
+        # (a modulo by save_every at the first epoch's end), are refused here, up front.
+        for name in ("epochs", "batch_size", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.mode not in ("supervised", "weak"):
             raise ValueError(f"mode must be 'supervised' or 'weak', got {self.mode!r}")
         if self.amp not in AMP_MODES:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import codec
-from .shards import MANIFEST_SCHEMA, ShardError, iter_tar, read_manifest, sha256_file
+from .shards import ShardError, iter_tar, read_manifest, sha256_file
 
 
 @dataclass
@@ -147,17 +147,9 @@ def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
     path = Path(path)
     report = Report()
     if path.is_dir():
+        # Every *.json is read as a manifest: one that does not parse, or whose schema is not
+        # a shard manifest's, is a problem of the folder, not something to pass over.
         targets = sorted(path.glob("*.json")) + sorted(path.glob("*.h5"))
-        manifests = []
-        for t in targets[:]:
-            if t.suffix == ".json":
-                try:
-                    if json.loads(t.read_text()).get("schema") == MANIFEST_SCHEMA:
-                        manifests.append(t)
-                        continue
-                except (OSError, ValueError):
-                    pass
-                targets.remove(t)
         if not targets:
             raise FileNotFoundError(f"{path}: no shard manifests or HDF5 files")
     else:
