@@ -98,6 +98,20 @@ DIRECTIONS: tuple[tuple[str, str, str], ...] = (
     ("sup-multimodal", "weak-render", "full supervision beats weak supervision"),
 )
 
+# A direction is called only when the difference is at least this many pooled seed standard
+# deviations: a smaller one is within what reseeding the same run moves by.
+VERDICT_STD = 2.0
+
+
+def verdict(difference: float, pooled_std: float, threshold: float = VERDICT_STD) -> str:
+    """"holds" when ``difference`` (the other row's CD minus the expected better row's) is at
+    least ``threshold`` pooled seed standard deviations, "reversed" when it is at most minus
+    that, else "unresolved" (also without a spread to compare with: one seed, or none)."""
+    if not pooled_std > 0 or math.isnan(difference):
+        return "unresolved"
+    z = difference / pooled_std
+    return "holds" if z >= threshold else "reversed" if z <= -threshold else "unresolved"
+
 
 @dataclass(frozen=True)
 class Scale:
@@ -366,7 +380,9 @@ def tables(results: list[dict[str, Any]], expected: list[Run], seconds: float | 
             lines.append(f"| {names[name].label} | "
                          + " | ".join(_pm(data["rows"][name]["per_category"][c][key]) for c in cats) + " |")
     lines += ["", "### The paper's directions (mean CD over categories)", "",
-              "| direction | lower CD expected | other | difference (other - expected) | in pooled seed std | holds |",
+              f"Verdict: \"holds\" or \"reversed\" when the difference is at least {VERDICT_STD:g} pooled seed "
+              "standard deviations one way or the other, else \"unresolved\".", "",
+              "| direction | lower CD expected | other | difference (other - expected) | in pooled seed std | verdict |",
               "|---|---|---|---:|---:|---|"]
     data["directions"] = []
     for better, worse, what in DIRECTIONS:
@@ -376,10 +392,12 @@ def tables(results: list[dict[str, Any]], expected: list[Run], seconds: float | 
         diff = mw - mb
         pooled = math.sqrt((sb ** 2 + sw ** 2) / 2) if nb > 1 and nw > 1 else float("nan")
         z = diff / pooled if pooled > 0 else float("nan")
+        call = verdict(diff, pooled)
         data["directions"].append({"direction": what, "better": better, "worse": worse, "difference": diff,
-                                   "pooled_std": pooled, "in_std": z, "holds": diff > 0})
+                                   "pooled_std": pooled, "in_std": z, "verdict": call,
+                                   "threshold_std": VERDICT_STD})
         lines.append(f"| {what} | {better} | {worse} | {diff:+.3f} | "
-                     f"{'-' if math.isnan(z) else f'{z:+.1f}'} | {'yes' if diff > 0 else 'no'} |")
+                     f"{'-' if math.isnan(z) else f'{z:+.1f}'} | {call} |")
     missing = [r.key for r in expected if r.key not in {x['run'] for x in results}]
     if missing:
         lines += ["", f"Not finished ({len(missing)}): " + ", ".join(missing[:40]) + (" ..." if len(missing) > 40 else "")]

@@ -24,8 +24,8 @@ def _range(text: str, name: str) -> tuple[float, float]:
 
 def executor_options(fn):
     """``--executor``, ``--ray-address``, ``--ray-cpus-per-task`` (vipcdata.executors)."""
-    fn = click.option("--ray-cpus-per-task", default=1.0, show_default=True, type=float,
-                      help="CPUs Ray reserves per object.")(fn)
+    fn = click.option("--ray-cpus-per-task", type=float,
+                      help="CPUs Ray reserves per object (default 1).")(fn)
     fn = click.option("--ray-address", default=None,
                       help="Ray cluster: auto (a running one, e.g. under `ray job submit`), "
                            "HOST:PORT or ray://HOST:PORT; default a local Ray.")(fn)
@@ -36,7 +36,12 @@ def executor_options(fn):
                              "every node).")(fn)
 
 
-def _executor(kind: str, workers: int, address, cpus_per_task: float) -> Executor:
+def _executor(kind: str, workers: int, address, cpus_per_task) -> Executor:
+    if kind != "ray" and (address is not None or cpus_per_task is not None):
+        given = " and ".join(o for o, v in (("--ray-address", address),
+                                            ("--ray-cpus-per-task", cpus_per_task)) if v is not None)
+        warn(f"{given} ignored: they are for --executor ray")
+    cpus_per_task = 1.0 if cpus_per_task is None else cpus_per_task
     try:
         executor = Executor(kind=kind, workers=workers, ray_address=address,
                             ray_cpus_per_task=cpus_per_task)
@@ -47,6 +52,11 @@ def _executor(kind: str, workers: int, address, cpus_per_task: float) -> Executo
         raise click.UsageError(f"--ray-address {address}: {e}") from None
     click.echo(f"executor: {executor.describe()}", err=True)
     return executor
+
+
+def warn(message: str) -> None:
+    """One line on stderr for an option that is accepted but has no effect here."""
+    click.echo(f"warning: {message}", err=True)
 
 
 @click.group()
@@ -99,6 +109,8 @@ def generate(meshes, procedural_spec, category, out, workers, views, size, point
 
     if bool(meshes) == bool(procedural_spec):
         raise click.UsageError("give exactly one of --meshes or --procedural")
+    if category and procedural_spec:
+        warn("--category is ignored with --procedural (its families name their categories)")
     try:
         sampling = CameraSampling(azimuth_deg=_range(azimuth, "--azimuth"),
                                   elevation_deg=_range(elevation, "--elevation"),

@@ -46,8 +46,12 @@ class Executor:
     def __post_init__(self):
         if self.kind not in EXECUTORS:
             raise ValueError(f"executor must be one of {EXECUTORS}, got {self.kind!r}")
-        if self.workers < 1 or not self.ray_cpus_per_task > 0 or self.max_retries < 0:
-            raise ValueError("workers >= 1, ray_cpus_per_task > 0 and max_retries >= 0 needed")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if not self.ray_cpus_per_task > 0:
+            raise ValueError(f"--ray-cpus-per-task must be > 0, got {self.ray_cpus_per_task}")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
 
     def describe(self) -> str:
         if self.kind == "local":

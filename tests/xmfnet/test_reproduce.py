@@ -44,6 +44,10 @@ def test_quick_study_has_every_row_and_column(study):
         assert set(row["per_category"]) == set(data["categories"])
     assert data["baseline"]["cd"] > 0 and 0 < data["baseline"]["fscore"] < 1
     assert len(data["directions"]) == len(tool.DIRECTIONS)
+    for d in data["directions"]:  # each verdict is the stated threshold's on its own numbers
+        assert d["verdict"] == tool.verdict(d["difference"], d["pooled_std"]), d
+        assert f"| {d['verdict']} |" in md
+    assert f"at least {tool.VERDICT_STD:g} pooled seed standard deviations" in md
     # every method row of the three tables, plus the partial-only row in each
     for a in tool.ABLATIONS:
         assert md.count(f"| {a.label} |") == 3, a.label
@@ -132,3 +136,17 @@ def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tool.main(["--out", str(tmp_path), "--quick", "--max-steps", "0"])
     assert "--max-steps must be at least 1" in capsys.readouterr().err
+
+
+def test_direction_verdict_needs_the_stated_number_of_seed_deviations():
+    """A difference of the right sign but within the seed spread is "unresolved", not "holds"."""
+    tool = load_tool()
+    assert tool.VERDICT_STD == 2.0
+    assert tool.verdict(+2.0, 1.0) == "holds"
+    assert tool.verdict(+1.9, 1.0) == "unresolved"
+    assert tool.verdict(+0.1, 0.01) == "holds"  # small but far outside the spread
+    assert tool.verdict(-1.9, 1.0) == "unresolved"
+    assert tool.verdict(-2.0, 1.0) == "reversed"
+    assert tool.verdict(+5.0, 0.0) == "unresolved"  # one seed: no spread to compare with
+    assert tool.verdict(+5.0, float("nan")) == "unresolved"
+    assert tool.verdict(+1.0, 1.0, threshold=1.0) == "holds"

@@ -88,6 +88,10 @@ class GenerateConfig:
             raise ValueError("--size must be at least 16")
         if self.points < 1 or self.complete_points < 0:
             raise ValueError("--points must be positive")
+        if 0 < self.complete_points < self.points:
+            raise ValueError(f"--complete-points {self.complete_points} is below --points "
+                             f"{self.points}: give 0 (the same as --points) or at least "
+                             f"{self.points}")
         if self.partial_method not in METHODS:
             raise ValueError(f"--partial-method must be one of {METHODS}")
         if self.background not in ("transparent", "black"):
