@@ -15,7 +15,13 @@ It then compares the weakly supervised losses of the reference-code recipe with 
 own functions on the same clouds (their ``L2_ChamferLoss_weighted`` and ``calc_dcd``, with the
 naive Chamfer stand-in) and our LoG kernel and squared-error rendering loss with the matrix
 and expression written in their weak ``train.py``.
-Exits 1 when an output differs by more than --tolerance (default 1e-4).
+Exits 1 when any of these is past its gate: an output or loss by more than --tolerance
+(default 1e-4, absolute; losses relative to their size past 1), a running statistic by more than
+--stats-tolerance (default: --tolerance), a compared gradient by more than --grad-tolerance
+relative to that parameter's largest reference gradient (default 0.1 in float32, 1e-6 with
+--double). The float32 gradient gate is loose because gradients behind train-mode BatchNorms are
+sums of nearly cancelling terms, whose rounding differs between two correct implementations; a
+wrong layer moves them by the order of the gradient itself, and --double tells the two apart.
 """
 
 from __future__ import annotations
@@ -165,12 +171,38 @@ def compare_losses(reference_dir: Path, seed: int) -> list[tuple[str, float, flo
     return rows
 
 
+def gate_failures(rows: list[dict], losses: list[tuple[str, float, float]], tolerance: float,
+                  grad_tolerance: float, stats_tolerance: float) -> list[str]:
+    """One line per comparison past its gate (empty: every gate passed): ``rows`` are
+    :func:`compare`'s results, ``losses`` :func:`compare_losses`'s."""
+    bad = []
+    for r in rows:
+        for key, what, limit in (("eval_max_abs_diff", "eval-mode output", tolerance),
+                                 ("train_max_abs_diff", "train-mode output", tolerance),
+                                 ("running_stats_max_abs_diff", "running statistics", stats_tolerance),
+                                 ("grad_max_rel_diff", "gradient (relative)", grad_tolerance)):
+            if not r[key] <= limit:  # NaN fails too
+                where = f" ({r['grad_worst_parameter']})" if key == "grad_max_rel_diff" else ""
+                bad.append(f"{r['variant']}: {what} differs by {r[key]:.2e}{where}, gate {limit:g}")
+    for name, a, b in losses:
+        limit = tolerance * max(1.0, abs(a))
+        if not abs(a - b) <= limit:
+            bad.append(f"{name}: differs by {abs(a - b):.2e}, gate {limit:.2g}")
+    return bad
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference-dir", required=True, type=Path, help="checkout of diegovalsesia/XMFnet")
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tolerance", type=float, default=1e-4)
+    parser.add_argument("--tolerance", type=float, default=1e-4,
+                        help="outputs and losses (absolute; losses relative past 1)")
+    parser.add_argument("--grad-tolerance", type=float,
+                        help="gradients, relative to each parameter's largest reference gradient "
+                             "(default 0.1 in float32, 1e-6 with --double)")
+    parser.add_argument("--stats-tolerance", type=float,
+                        help="BatchNorm running statistics, absolute (default: --tolerance)")
     parser.add_argument("--double", action="store_true", help="run both networks in float64")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
@@ -194,12 +226,15 @@ def main() -> int:
         print(f"| {name} | {a:.8g} | {b:.8g} | {abs(a - b):.2e} |")
     if args.json:
         args.json.write_text(json.dumps({"networks": rows, "losses": losses}, indent=2))
-    bad = [r["variant"] for r in rows if max(r["eval_max_abs_diff"], r["train_max_abs_diff"]) > args.tolerance]
-    bad += [name for name, a, b in losses if abs(a - b) > args.tolerance * max(1.0, abs(a))]
+    grad_tolerance = args.grad_tolerance if args.grad_tolerance is not None else (1e-6 if args.double else 0.1)
+    stats_tolerance = args.stats_tolerance if args.stats_tolerance is not None else args.tolerance
+    bad = gate_failures(rows, losses, args.tolerance, grad_tolerance, stats_tolerance)
+    for line in bad:
+        print(f"FAIL: {line}")
     if bad:
-        print(f"FAIL: outputs differ by more than {args.tolerance} for {', '.join(bad)}")
         return 1
-    print(f"OK: outputs within {args.tolerance}")
+    print(f"OK: outputs and losses within {args.tolerance}, running statistics within "
+          f"{stats_tolerance}, gradients within {grad_tolerance} (relative)")
     return 0
 
 
