@@ -41,6 +41,7 @@ def _executor(kind: str, workers: int, address, cpus_per_task) -> Executor:
         given = " and ".join(o for o, v in (("--ray-address", address),
                                             ("--ray-cpus-per-task", cpus_per_task)) if v is not None)
         warn(f"{given} ignored: they are for --executor ray")
+        address, cpus_per_task = None, None
     cpus_per_task = 1.0 if cpus_per_task is None else cpus_per_task
     try:
         executor = Executor(kind=kind, workers=workers, ray_address=address,

@@ -595,13 +595,14 @@ def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = Tr
             tqdm.write(msg, file=sys.stderr)
     src = Path(src).resolve()
     seed = generation_seed(src) if cfg.depth else None
+    splits = split_items(src, cfg.split, log)  # a bad split list is refused before any output
     executor = executor or Executor(workers=workers)
     remote = RemoteOutput(str(out), staging) if is_url(out) else None
     out = remote.staging if remote else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = Summary()
-    for split, items in split_items(src, cfg.split, log).items():
+    for split, items in splits.items():
         s, fails = _shard_split(src, out, split, items, cfg, executor, progress, log,
                                 remote.upload if remote else None, seed)
         if remote:
