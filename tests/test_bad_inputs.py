@@ -121,6 +121,7 @@ ROWS = {
     "train: --backgrounds-dir without backgrounds": Row("xmfnet", TINY_TRAIN + " --backgrounds-dir {empty}", 0, "--backgrounds-dir", warning=True),
     "train: --sensor-noise without --sensor": Row("xmfnet", TINY_TRAIN + " --sensor-noise per-epoch", 0, "--sensor-noise", warning=True),
     "train: --silhouette-source threshold, supervised": Row("xmfnet", TINY_TRAIN + " --silhouette-source threshold", 0, "--silhouette-source", warning=True),
+    "train: --realism calibration, supervised": Row("xmfnet", TINY_TRAIN + " --realism calibration", 0, "--realism calibration", warning=True),
     # --- xmfnet eval
     "eval: missing checkpoint": Row("xmfnet", "eval --checkpoint {missing} --shards {shards}", 2, "--checkpoint"),
     "eval: checkpoint not a checkpoint": Row("xmfnet", EVAL.replace("{ckpt}", "{text}"), 2, "--checkpoint"),
@@ -161,6 +162,7 @@ ROWS = {
     "generate: --complete-points below --points": Row("vipc", GENERATE + " --complete-points 32", 2, "--complete-points", subprocess=True),
     "generate: --train-fraction 2": Row("vipc", GENERATE + " --train-fraction 2", 2, "--train-fraction"),
     "generate: corrupt --sensor file": Row("vipc", GENERATE + " --partial-method depth --sensor {badjson}", 2, "bad.json"),
+    "generate: --ray-cpus-per-task 0": Row("vipc", GENERATE + " --executor ray --ray-cpus-per-task 0", 2, "--ray-cpus-per-task"),
     "generate: --category with --procedural": Row("vipc", GENERATE + " --category airplane", 0, "--category", warning=True),
     "generate: --ray-address with the local executor": Row("vipc", GENERATE + " --ray-address auto --ray-cpus-per-task 0", 0, "--ray-address and --ray-cpus-per-task", warning=True),
     # --- vipc shard
