@@ -183,7 +183,8 @@ def test_train_under_torchrun_two_processes(shards, tmp_path):
 
 def test_image_weights_reach_the_image_encoder(shards, tmp_path):
     """A torchvision-style resnet18 file (layer4/fc included) loads into the paper preset's
-    encoder; with lr 0 one step leaves the loaded weights in the checkpoint unchanged."""
+    encoder; with an lr far below float32 resolution (0 is refused) one step leaves the loaded
+    weights in the checkpoint unchanged."""
     from xmfnet.nn import ResNetTrunk
 
     g = torch.Generator().manual_seed(0)
@@ -195,7 +196,7 @@ def test_image_weights_reach_the_image_encoder(shards, tmp_path):
     torch.save(state, weights)
     run = tmp_path / "paper"
     args = ["train", "--shards", str(shards / "shards"), "--out", str(run), "--epochs", "1",
-            "--batch-size", "2", "--workers", "0", "--max-steps", "1", "--lr", "0",
+            "--batch-size", "2", "--workers", "0", "--max-steps", "1", "--lr", "1e-30",
             "--image-weights", str(weights), "--no-progress"]
     result = CliRunner().invoke(xmf, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output

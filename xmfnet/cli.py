@@ -282,10 +282,11 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     if stream.config.mode == "exact" and stream.batches_per_epoch == 0:
         pairs_total = sum(s.pairs for s in stream.shards)
         processes = f" x {stream.world_size} processes" if stream.world_size > 1 else ""
+        fix = (f"give a --batch-size of at most {pairs_total // stream.world_size}"
+               if pairs_total >= stream.world_size else "use fewer processes or more data")
         raise click.BadParameter(
             f"{pairs_total} training pairs make no full batch of {batch_size}{processes}: an "
-            f"epoch would train nothing; give a --batch-size of at most "
-            f"{pairs_total // stream.world_size}", param_hint="--batch-size")
+            f"epoch would train nothing; {fix}", param_hint="--batch-size")
     loader = make_loader(stream, num_workers=workers, device=device)
     val_loader = None
     if val_shards:
@@ -534,7 +535,8 @@ def _read_pcd(path: Path):
               help="With --depth: depth units per output unit (default 1000: millimetres in, "
                    "metres out).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Completed cloud (.ply); a PNG of partial vs completion goes beside it.")
+              help="Completed cloud (.ply, .xyz or .obj); a PNG of partial vs completion goes "
+                   "beside it.")
 @click.option("--device", default=None)
 def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
              depth_scale, out, device):
