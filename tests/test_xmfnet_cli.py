@@ -270,9 +270,10 @@ def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
                                       "--out", str(tmp_path / "done.ply")])
     assert result.exit_code == 0, result.output
     assert np.asarray(trimesh.load(tmp_path / "done.ply").vertices).shape == (512, 3)
-    # Fine-tuning from it: with lr 0 one step leaves its weights in place.
+    # Fine-tuning from it: with an lr far below float32 resolution (0 is refused) one step
+    # leaves its weights in place.
     run = tmp_path / "tuned"
-    result = _train(shards, run, "--init-from", str(ref), "--lr", "0", "--max-steps", "1")
+    result = _train(shards, run, "--init-from", str(ref), "--lr", "1e-30", "--max-steps", "1")
     assert "reference checkpoint" in result.output
     from xmfnet.checkpoints import to_reference
     from xmfnet.config import get_config
@@ -289,7 +290,7 @@ def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
     for bad, why in ((paper, "another network"), (junk, "not a readable torch checkpoint")):
         result = CliRunner().invoke(xmf, ["train", "--shards", str(shards / "shards"), "--out",
                                           str(tmp_path / f"x{bad.stem}"), "--preset", "small", "--workers", "0",
-                                          "--init-from", str(bad), "--no-progress"])
+                                          "--batch-size", "2", "--init-from", str(bad), "--no-progress"])
         assert result.exit_code == 2 and bad.name in result.output and why in result.output, result.output
     result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(junk), "--shards", str(shards / "shards")])
     assert result.exit_code == 2 and "junk.pth" in result.output
