@@ -350,3 +350,13 @@ def test_supervised_dcd_term_is_added_to_the_chamfer(monkeypatch):
     for bad in (dict(supervised_dcd=-1.0), dict(mode="weak", supervised_dcd=1.0)):
         with pytest.raises(ValueError, match="supervised_dcd"):
             TrainConfig(**bad)
+
+
+@pytest.mark.parametrize("field, value", [("epochs", 0), ("batch_size", 0), ("save_every", 0),
+                                          ("log_every", 0), ("lr", 0.0), ("lr", -1e-3)])
+def test_train_config_refuses_values_that_would_train_nothing(field, value):
+    """A run of zero epochs or batches, a zero lr or a zero checkpoint period is refused when
+    the config is made, with the field named, not found out mid-run."""
+    with pytest.raises(ValueError, match=f"^{field} must be"):
+        TrainConfig(**{field: value})
+    TrainConfig(**{field: 1 if field != "lr" else 1e-3})  # the smallest sensible value is fine
