@@ -5,6 +5,7 @@ Usage:
     python tools/pretrain.py --model weak
     python tools/pretrain.py --model supervised --stage eval      # score the last checkpoint
     python tools/pretrain.py --model supervised --stage bundle    # copy it into xmfnet/pretrained/
+    python tools/pretrain.py --stage curves [--memoriser CD,F]     # both models' learning curves
 
 Stages, each skipped when its output is complete, so the command resumes where it stopped:
 
@@ -33,6 +34,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -118,13 +120,22 @@ def sha256(path: Path) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", choices=sorted(MODELS), required=True)
+    ap.add_argument("--model", choices=sorted(MODELS))
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "pretrain")
-    ap.add_argument("--stage", choices=("train", "eval", "bundle"), default="train",
-                    help="train: data, shards and training (resumes); eval / bundle: see above.")
+    ap.add_argument("--stage", choices=("train", "eval", "bundle", "curves"), default="train",
+                    help="train: data, shards and training (resumes); eval / bundle / curves: see above.")
+    ap.add_argument("--memoriser", help="CD,F of a memoriser on the validation split, drawn as a level "
+                                        "(tools/completion_ceilings.py).")
+    ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
     args = ap.parse_args()
+    if args.stage == "curves":
+        memoriser = tuple(float(v) for v in args.memoriser.split(",")) if args.memoriser else None
+        print(f"wrote {curves(args.out, args.png, memoriser)}")
+        return
+    if args.model is None:
+        ap.error("--model is required for this stage")
     spec = MODELS[args.model]
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -196,6 +207,49 @@ def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str
         run([cli("xmfnet"), "eval", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
              "--shards", str(out / "demo-shards"), "--split", "test", "--workers", str(args.workers),
              "--out", str(point)], env, log)
+
+
+def curve_points(run_dir: Path) -> list[tuple[int, dict]]:
+    """(step, metrics.json summary) of a run's learning-curve evaluations, in step order; from the
+    run folder, else from the committed state."""
+    for root in (run_dir, STATE / run_dir.name):
+        found = sorted(root.glob("curve/step-*/metrics.json"))
+        if found:
+            return [(int(p.parent.name.split("-")[1]), json.loads(p.read_text())) for p in found]
+    return []
+
+
+def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
+    """Validation CD and F-score against training steps (log x) of every model, with the
+    partial's level (the stored partial scored as the completion) and a memoriser's."""
+    import cv2
+    import numpy as np
+
+    from xmfnet.plot import line_chart
+
+    panels = {"cd": {}, "fscore": {}}
+    levels: dict[str, tuple[float, float]] = {}
+    span = [math.inf, -math.inf]
+    for spec in MODELS.values():
+        points = curve_points(out / spec.name)
+        if not points:
+            continue
+        x = np.log10([s for s, _ in points])
+        span = [min(span[0], x[0]), max(span[1], x[-1])]
+        for k in panels:
+            panels[k][spec.name.removeprefix("procedural-")] = (x, np.array([m["mean"][k] for _, m in points]))
+        base = points[-1][1]["baseline"]["mean"]
+        levels["partial"] = (base["cd"], base["fscore"])
+    if memoriser:
+        levels["memoriser"] = memoriser
+    for name, (cd, f) in levels.items():
+        panels["cd"][name] = (np.array(span), np.array([cd, cd]))
+        panels["fscore"][name] = (np.array(span), np.array([f, f]))
+    img = np.concatenate([line_chart(panels["cd"], "validation CD x1e3 (demo test split)", "log10 step", (480, 560)),
+                          line_chart(panels["fscore"], "validation F-score@0.001", "log10 step", (480, 560))], axis=1)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), img)
+    return png
 
 
 def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
