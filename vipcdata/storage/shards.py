@@ -313,17 +313,24 @@ def sha256_file(path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
-def read_manifest(path) -> dict:
-    """Load and check a ``<split>.json`` manifest."""
-    path = Path(path)
+def read_manifest(path, read=None) -> dict:
+    """Load and check a ``<split>.json`` manifest: a local path, or any URL that
+    :mod:`vipcdata.storage.fetch` reads (``file://``, ``http(s)://``, fsspec schemes), with the
+    retries of ``read`` (a :class:`vipcdata.storage.fetch.ReadConfig`, default its defaults)."""
+    from .fetch import ReadConfig, local_path, read_bytes
+
+    where = local_path(path) or str(path)
     try:
-        m = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ShardError(f"{path}: unreadable manifest ({e})") from None
-    if m.get("schema") != MANIFEST_SCHEMA:
-        raise ShardError(f"{path}: not a vipc shard manifest")
+        m = json.loads(read_bytes(str(path), read or ReadConfig()))
+    except ValueError as e:
+        if isinstance(e, ShardError):
+            raise ShardError(f"{where}: unreadable manifest ({str(e).partition(': ')[2]})") \
+                from None
+        raise ShardError(f"{where}: unreadable manifest ({e})") from None
+    if not isinstance(m, dict) or m.get("schema") != MANIFEST_SCHEMA:
+        raise ShardError(f"{where}: not a vipc shard manifest")
     if m.get("schema_version") != MANIFEST_VERSION:
-        raise ShardError(f"{path}: manifest schema_version {m.get('schema_version')} is not "
+        raise ShardError(f"{where}: manifest schema_version {m.get('schema_version')} is not "
                          f"{MANIFEST_VERSION}")
     return m
 

@@ -44,7 +44,6 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import urljoin
 
 import numpy as np
 import torch
@@ -52,7 +51,8 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 
 from .. import layout
 from ..storage.codec import SampleError, decode_sample, key_synset
-from ..storage.shards import MappedTar, ShardError, iter_tar, read_manifest
+from ..storage.fetch import ReadConfig, join_url, open_shard
+from ..storage.shards import ShardError, iter_tar, read_manifest
 from .pairs import (
     PairConfig,
     collate_pairs,
@@ -82,7 +82,12 @@ class StreamConfig:
         epoch_batches: ``resampled`` mode: batches per rank per epoch (0: endless).
         drop_last: ``once`` mode: drop each worker's short last batch.
         errors: ``raise`` (default) or ``warn``: print one line naming the shard/sample, skip it,
-            go on (``exact`` counts still hold: the worker repeats to fill its quota).
+            go on. With ``warn`` a shard's samples are held back until its bytes are verified
+            (memory: about one shard per worker when remote; views of the file when local), so a
+            skipped shard gives no pair at all; each skip is an event
+            (:meth:`ShardStream.drain_skipped`). ``exact`` counts still hold: the batches per
+            rank are fixed by the manifest, and a worker whose range lost pairs fills its quota
+            by going over its remaining pairs again.
         pairs: pairing and preprocessing (:class:`vipcdata.pairs.PairConfig`).
         transforms: batch transforms ``f(batch, generator) -> batch`` run in the worker after
             collation, e.g. :class:`vipcdata.augment.Mixup`; the generator is seeded per batch.
@@ -95,6 +100,8 @@ class StreamConfig:
             :func:`vipcdata.pairs.collate_pairs`, converted by :func:`vipcdata.pairs.to_float`;
             what :func:`make_loader` uses between processes). ``uint8`` cannot be combined with
             ``transforms`` other than realism ones.
+        read: how shards are fetched and verified (:class:`vipcdata.storage.fetch.ReadConfig`:
+            size and sha256 checks, retries, local cache).
     """
 
     batch_size: int = 32
@@ -109,6 +116,7 @@ class StreamConfig:
     transforms: tuple = ()
     image_dtype: str = "float32"
     categories: tuple = ()
+    read: ReadConfig = field(default_factory=ReadConfig)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -127,40 +135,45 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class ShardInfo:
-    """One shard: a URL WebDataset can open (path, ``pipe:``, http...) and its counts if known."""
+    """One shard: a URL (path, ``file://``, ``http(s)://``, an fsspec scheme, ``pipe:``), its
+    counts if known, and the manifest's size and sha256 (checked as it streams) if known."""
 
     url: str
     samples: int | None = None
     pairs: int | None = None
+    bytes: int | None = None
+    sha256: str | None = None
 
 
 def shards_from_manifest(path, shard_url: str | None = None,
-                         keep: frozenset | None = None) -> list[ShardInfo]:
-    """Shards of a ``<split>.json`` manifest.
+                         keep: frozenset | None = None, manifest: dict | None = None,
+                         read: ReadConfig | None = None) -> list[ShardInfo]:
+    """Shards of a ``<split>.json`` manifest (a local path or any URL, see
+    :mod:`vipcdata.storage.fetch`).
 
     Args:
         shard_url: template for the shard URLs, e.g. ``pipe:aws s3 cp s3://b/vipc/{name} -``;
-            default: next to the manifest.
-        keep: synsets to keep: counts are those of the kept samples, shards without any left out.
+            default: next to the manifest (relative to its URL).
+        keep: synsets to keep: counts are those of the kept samples, shards without any left
+            out (never fetched).
+        manifest: the manifest already read from ``path`` (not read again).
+        read: retries for reading the manifest.
     """
-    m = read_manifest(path)
+    m = manifest if manifest is not None else read_manifest(path, read)
     if keep is not None:
         layout.missing_categories(keep, m["categories"], str(path))
     base = str(path)
     out = []
     for rec in m["shardlist"]:
-        if shard_url:
-            url = shard_url.format(name=rec["url"])
-        elif "://" in base:
-            url = urljoin(base, rec["url"])
-        else:
-            url = str(Path(base).parent / rec["url"])
+        url = shard_url.format(name=rec["url"]) if shard_url else join_url(base, rec["url"])
+        check = dict(bytes=rec.get("bytes"), sha256=rec.get("sha256"))
         if keep is None:
-            out.append(ShardInfo(url, rec["nsamples"], rec.get("pairs")))
+            out.append(ShardInfo(url, rec["nsamples"], rec.get("pairs"), **check))
             continue
         kept = [c for syn, c in rec["categories"].items() if syn in keep]
         if kept:
-            out.append(ShardInfo(url, sum(c[0] for c in kept), sum(c[1] for c in kept)))
+            out.append(ShardInfo(url, sum(c[0] for c in kept), sum(c[1] for c in kept),
+                                 **check))
     return out
 
 
@@ -202,42 +215,55 @@ def _warn(msg: str) -> None:
 
 
 def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
-                 keep: frozenset | None = None):
+                 keep: frozenset | None = None, read: ReadConfig = ReadConfig(),
+                 hold: bool = False):
     """Raw samples [start, stop) of one shard (stop None: to the end); with ``keep``, of its
-    samples of those synsets (the others are passed over undecoded). A local file is
-    memory-mapped (:class:`vipcdata.storage.shards.MappedTar`: large payloads are views into the page
-    cache), any other URL goes through WebDataset's ``gopen``.
+    samples of those synsets (the others are passed over undecoded). Opened by
+    :func:`vipcdata.storage.fetch.open_shard`: a local file is memory-mapped (large payloads
+    are views into the page cache), a remote one streamed with retries; the bytes are hashed
+    as they pass and checked against the manifest's size and sha256 once the shard ends.
+
+    A shard read to its end is verified before the generator finishes (its samples were
+    already yielded: a stream that must not use unverified bytes passes ``hold``); one left
+    early (``stop``) is verified by the reader whose range holds its end, unless ``hold``
+    or the cache needs its whole bytes: then the rest is read too.
+
+    Args:
+        hold: keep the samples back until the shard is verified (a shard that fails gives
+            none).
 
     Raises:
-        ShardError: unreadable, truncated (fewer samples than the manifest says) or corrupt.
+        ShardError: missing, unreadable, truncated (fewer samples or bytes than the manifest
+            says), corrupt (a bad tar header, a sha256 that differs).
     """
-    from webdataset.gopen import gopen
-
-    try:  # local shards are memory-mapped: payloads are views, not copies
-        stream = MappedTar(info.url) if os.path.isfile(info.url) and os.path.getsize(
-            info.url) else gopen(info.url, "rb")
-    except Exception as e:
-        raise ShardError(f"{info.url}: cannot open ({type(e).__name__}: {e})") from None
+    stream = open_shard(info.url, info.bytes, info.sha256, read)
+    held = [] if hold and stream.verifies else None
     n = 0
     try:
+        ended = True
         for sample in iter_tar(stream, info.url):
             if keep is not None and key_synset(sample["__key__"]) not in keep:
                 continue
             if stop is not None and n >= stop:
+                ended = False
                 break
             if n >= start:
-                yield sample
+                if held is None:
+                    yield sample
+                else:
+                    held.append(sample)
             n += 1
         else:
             expected = info.samples if stop is None else stop
             if expected is not None and n < expected:
                 raise ShardError(f"{info.url}: ends after {n} samples, the manifest lists "
                                  f"{info.samples} (truncated?)")
+        if ended or held is not None or stream.caching:
+            stream.finish()
+        if held:
+            yield from held
     finally:
-        try:
-            stream.close()
-        except Exception:  # a pipe closed early reports a broken pipe; nothing was lost
-            pass
+        stream.close()
 
 
 def shuffled(items, bufsize: int, rng: np.random.Generator):
@@ -286,8 +312,9 @@ class ShardStream(IterableDataset):
         self.keep = frozenset(resolve_categories(config.categories)) if config.categories \
             else None
         if isinstance(source, (str, Path)):
-            self.shards = shards_from_manifest(source, shard_url, self.keep)
-            check_depth(read_manifest(source)["config"], source, config.pairs)
+            manifest = read_manifest(source, config.read)
+            self.shards = shards_from_manifest(source, shard_url, self.keep, manifest)
+            check_depth(manifest["config"], source, config.pairs)
         else:
             self.shards = [s if isinstance(s, ShardInfo) else ShardInfo(str(s)) for s in source]
         if not self.shards:
@@ -304,6 +331,21 @@ class ShardStream(IterableDataset):
         # Epoch and resume step in shared memory: persistent DataLoader workers see set_epoch.
         self._state = torch.zeros(2, dtype=torch.int64).share_memory_()
         self.arena = None  # a SlotArena for uint8 transport batches (make_loader sets it)
+        # Skipped shards (errors="warn"), from whichever process read them: see drain_skipped.
+        import multiprocessing
+
+        self._events = multiprocessing.get_context().SimpleQueue()
+        self._bad: set = set()  # (epoch, url) found bad by this process: not read again
+
+    def drain_skipped(self) -> list[dict]:
+        """The shards skipped (``errors="warn"``) since the last call, by this rank's workers
+        or this process: ``{"shard", "reason", "epoch", "rank", "samples_lost",
+        "pairs_lost"}`` each, one per reader that met the shard (the losses are those of its
+        range: summed, the epoch's)."""
+        out = []
+        while not self._events.empty():
+            out.append(self._events.get())
+        return out
 
     @property
     def epoch(self) -> int:
@@ -352,7 +394,7 @@ class ShardStream(IterableDataset):
             while empty < 10 * len(self.shards):
                 got = False
                 for sample in self._read(self.shards[int(rng.integers(len(self.shards)))], 0,
-                                         None):
+                                         None, epoch):
                     got = True
                     yield sample
                 empty = 0 if got else empty + 1
@@ -361,21 +403,42 @@ class ShardStream(IterableDataset):
                  .permutation(len(self.shards)) if cfg.shuffle else np.arange(len(self.shards)))
         for j, a, b in reader_segments(self.shards, order, reader, readers,
                                        wrap=cfg.mode == "exact"):
-            yield from self._read(self.shards[j], a, b)
+            yield from self._read(self.shards[j], a, b, epoch)
 
-    def _read(self, info: ShardInfo, start: int, stop: int | None):
+    def _read(self, info: ShardInfo, start: int, stop: int | None, epoch: int):
+        warn = self.config.errors == "warn"
+        if (epoch, info.url) in self._bad:  # exact mode's further rounds: known bad, not refetched
+            return
+        got = 0
         try:
-            for raw in read_segment(info, start, stop, self.keep):
+            for raw in read_segment(info, start, stop, self.keep, self.config.read, hold=warn):
+                got += 1
                 try:
                     yield decode_sample(raw, info.url)
                 except SampleError as e:
-                    if self.config.errors == "raise":
+                    if not warn:
                         raise
                     _warn(f"skipped: {e}")
         except ShardError as e:
-            if self.config.errors == "raise":
+            if not warn:
                 raise
-            _warn(f"skipped the rest of a shard: {e}")
+            self._bad.add((epoch, info.url))
+            self._skipped(info, start, stop, got, e, epoch)
+
+    def _skipped(self, info: ShardInfo, start: int, stop: int | None, got: int,
+                 error: ShardError, epoch: int) -> None:
+        """Report a shard given up: one line, one event with what this reader lost."""
+        total = info.samples
+        if total is None:
+            lost, pairs = None, None
+        else:
+            lost = max(0, (total if stop is None else stop) - start - got)
+            pairs = None if info.pairs is None else (
+                info.pairs if lost == total else round(info.pairs * lost / max(total, 1)))
+        counts = f"; {lost} samples ({pairs} pairs) of it lost" if lost is not None else ""
+        _warn(f"skipped shard {error}{counts}")
+        self._events.put({"shard": info.url, "reason": str(error), "epoch": epoch,
+                          "rank": self.rank, "samples_lost": lost, "pairs_lost": pairs})
 
     def _specs(self, epoch: int, reader: int, readers: int, logical: int):
         """Pair specs after the shuffle buffer; ``exact`` mode cycles its range endlessly."""
@@ -539,11 +602,33 @@ class PairLoader:
             if hasattr(obj, "set_epoch"):
                 obj.set_epoch(epoch)
 
+    def drain_skipped(self) -> list[dict]:
+        """Shards the stream skipped since the last call (:meth:`ShardStream.drain_skipped`;
+        empty for map-style datasets)."""
+        drain = getattr(self.dataset, "drain_skipped", None)
+        return drain() if drain is not None else []
+
     def __iter__(self):
         non_blocking = self.device is not None and torch.device(self.device).type == "cuda"
         arena = getattr(self.loader.dataset, "arena", None)
-        for batch in self.loader:
-            yield to_float(batch, self.device, non_blocking, arena)
+        try:
+            for batch in self.loader:
+                yield to_float(batch, self.device, non_blocking, arena)
+        except (ShardError, SampleError) as e:
+            # A worker's error comes back with its traceback in the message: keep its own line.
+            raise type(e)(worker_message(e)) from None
+
+
+def worker_message(error: BaseException) -> str:
+    """The original message of an exception a DataLoader worker raised (torch re-raises it in
+    the main process with the worker's traceback as its message)."""
+    text = str(error)
+    if "Original Traceback" not in text:
+        return text
+    last = [line for line in text.splitlines() if line.strip()][-1]
+    head, sep, rest = last.partition(": ")
+    name = type(error).__name__
+    return rest if sep and (head == name or head.endswith("." + name)) else last
 
 
 def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int = 2,
