@@ -2,43 +2,69 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
 import click
 
-SHARD_HELP = ("A split manifest (<split>.json), a folder holding one (the split is chosen by "
-              "--split), or shard URLs (a brace pattern; streamed in resampled mode).")
+SHARD_HELP = ("A split manifest (<split>.json) or a folder holding one (the split is chosen by "
+              "--split), as a local path or a URL: file://, http(s)://, s3://, gs://, ... "
+              "(fsspec backends: the s3, gcs, azure extras); or shard URLs (a brace pattern; "
+              "streamed in resampled mode, training only).")
 
 
-def _manifest_or_urls(shards: str, split: str):
-    p = Path(shards)
-    if p.is_dir():
-        p = p / f"{split}.json"
-        if not p.is_file():
-            raise click.BadParameter(f"{p} does not exist", param_hint="--shards")
-        return str(p), None
-    if p.suffix == ".json":
-        if not p.is_file():
-            raise click.BadParameter(f"{p} does not exist", param_hint="--shards")
-        return str(p), None
-    import webdataset as wds
+def _manifest_or_urls(shards: str, split: str, param: str = "--shards"):
+    """vipcdata.storage.fetch.resolve_source with its error as a usage error on ``param``."""
+    from vipcdata.storage.fetch import resolve_source
 
-    urls = list(wds.shardlists.expand_urls(shards))
-    if not urls:
-        raise click.BadParameter(f"no shards in {shards!r}", param_hint="--shards")
-    return None, urls
+    try:
+        source = resolve_source(shards, split)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint=param) from None
+    return (source, None) if isinstance(source, str) else (None, source)
+
+
+def reading_options(fn):
+    """``--on-corrupt``, ``--cache-dir``, ``--cache-size`` (vipcdata.storage.fetch)."""
+    fn = click.option("--cache-size", default=50.0, show_default=True, type=float,
+                      help="With --cache-dir: the most it holds, in GB (least recently used "
+                           "shards are removed first).")(fn)
+    fn = click.option("--cache-dir", type=click.Path(file_okay=False),
+                      help="Keep remote shards here once verified: later epochs and runs read "
+                           "them locally.")(fn)
+    return click.option("--on-corrupt", default="fail", show_default=True,
+                        type=click.Choice(["fail", "skip"]),
+                        help="A shard whose bytes differ from the manifest (size, sha256), "
+                             "truncated or missing: stop with one line naming it, or skip it "
+                             "(a warning, and a skipped_shard record with the pairs lost in "
+                             "metrics.jsonl; every rank keeps the manifest's batch count).")(fn)
+
+
+def _read_config(cache_dir, cache_size: float):
+    from vipcdata.storage.fetch import ReadConfig
+
+    if cache_size <= 0:
+        raise click.BadParameter("must be > 0", param_hint="--cache-size")
+    return ReadConfig(cache_dir=cache_dir, cache_bytes=int(cache_size * 1e9))
 
 
 def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, pairs,
             categories: tuple[str, ...] = (), shuffle: bool = True, epoch_batches: int = 0,
-            transforms: tuple = ()):
+            transforms: tuple = (), param: str = "--shards", on_corrupt: str = "fail",
+            read=None):
     from vipcdata.loaders import ShardStream, StreamConfig
+    from vipcdata.storage.fetch import ReadConfig
+    from vipcdata.storage.shards import ShardError
 
-    manifest, urls = _manifest_or_urls(shards, split)
+    manifest, urls = _manifest_or_urls(shards, split, param)
     if manifest is not None and epoch_batches:
         raise click.UsageError("--steps-per-epoch is for shard URLs without a manifest; with a "
                                "manifest an epoch is one pass over its pairs")
+    if urls is not None and mode == "once":
+        raise click.BadParameter(f"{shards!r} names shard files without a manifest: reading "
+                                 "each pair once needs the counts of the manifest "
+                                 "(<split>.json; a local path or a URL)", param_hint=param)
     if urls is not None and mode != "resampled":
         mode = "resampled"
         if not epoch_batches:
@@ -46,9 +72,12 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
                                    "--steps-per-epoch, or pass the manifest")
     cfg = StreamConfig(batch_size=batch_size, mode=mode, seed=seed, pairs=pairs,
                        shuffle=shuffle, epoch_batches=epoch_batches, categories=categories,
-                       transforms=transforms)
+                       transforms=transforms, read=read or ReadConfig(),
+                       errors="warn" if on_corrupt == "skip" else "raise")
     try:
         return ShardStream(manifest or urls, cfg)
+    except ShardError as e:  # a manifest unreadable, missing, not ours
+        raise click.BadParameter(str(e), param_hint=param) from None
     except ValueError as e:
         raise click.UsageError(str(e)) from None
 
@@ -181,6 +210,7 @@ def main():
 @click.option("--save-every", default=10, show_default=True, type=int)
 @click.option("--no-progress", is_flag=True)
 @realism_options
+@reading_options
 @click.option("--silhouette-source", default="render", show_default=True,
               type=click.Choice(["render", "threshold"]),
               help="Silhouettes of the rendering loss: the stored (rendered) ones, or the image "
@@ -195,7 +225,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
           categories, recipe, epochs, batch_size, lr, milestones, dcd_weight, init, pairing, workers,
           steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
-          no_progress, realism, backgrounds_dir, silhouette_source, sensor, sensor_noise):
+          no_progress, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size,
+          silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -230,14 +261,17 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         resample = (RangeImageResample(points=model_cfg.num_points) if chosen.resample == "range-image"
                     else Resample())
         mixup = Mixup(**chosen.mixup_config())
+    read = _read_config(cache_dir, cache_size)
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch,
-                     transforms=_realism(realism, backgrounds_dir, silhouette_source))
+                     transforms=_realism(realism, backgrounds_dir, silhouette_source),
+                     on_corrupt=on_corrupt, read=read)
     loader = make_loader(stream, num_workers=workers, device=device)
     val_loader = None
     if val_shards:
         val = _stream(val_shards, val_split, batch_size=batch_size, mode="once", seed=seed,
-                      pairs=_pairs(model_cfg, pairing, sensor), categories=cats, shuffle=False)
+                      pairs=_pairs(model_cfg, pairing, sensor), categories=cats, shuffle=False,
+                      param="--val-shards", on_corrupt=on_corrupt, read=read)
         val_loader = make_loader(val, num_workers=workers, device=device)
 
     trainer = Trainer(model_cfg, train_cfg, out, resample=resample, mixup=mixup, device=device,
@@ -273,8 +307,9 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     def val_data(epoch: int):
         return val_loader
 
-    trainer.fit(epoch_data, epochs, max_steps=max_steps or None,
-                val_data=val_data if val_loader is not None else None)
+    with _data_errors(on_corrupt):
+        trainer.fit(epoch_data, epochs, max_steps=max_steps or None,
+                    val_data=val_data if val_loader is not None else None)
     if trainer.ctx.is_main:
         click.echo(f"done: epoch {trainer.epoch}, step {trainer.step}; {out}/checkpoints, "
                    f"{out}/metrics.jsonl, {out}/curves.png", err=True)
@@ -296,11 +331,12 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
               help="View pairing seed (fixed: the table is deterministic).")
 @click.option("--device", default=None)
 @realism_options
+@reading_options
 @click.option("--sensor", default="none", show_default=True,
               help=SENSOR_HELP + " The noise is the generation's: the scores equal those on "
                                  "a `vipc generate --sensor` tree.")
 def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, workers, seed,
-             device, realism, backgrounds_dir, sensor):
+             device, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size, sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
     (seeded: the same perturbations for every model); --sensor on sensor partials."""
@@ -315,13 +351,30 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
                      pairs=_pairs(model.config, pairing, sensor),
                      categories=_categories(categories),
-                     shuffle=False, transforms=_realism(realism, backgrounds_dir))
-    report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
-                            device=device, progress=True)
+                     shuffle=False, transforms=_realism(realism, backgrounds_dir),
+                     on_corrupt=on_corrupt, read=_read_config(cache_dir, cache_size))
+    with _data_errors(on_corrupt):
+        report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
+                                device=device, progress=True)
     out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"
     paths = report.save(out)
     click.echo(report.to_markdown())
     click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+
+
+@contextlib.contextmanager
+def _data_errors(on_corrupt: str):
+    """A shard or sample that cannot be used, met while streaming: one line, exit status 1
+    (the last checkpoint is the one written before; nothing is saved on the way out)."""
+    from vipcdata.storage.codec import SampleError
+    from vipcdata.storage.shards import ShardError
+
+    try:
+        yield
+    except (ShardError, SampleError) as e:
+        hint = " (--on-corrupt skip goes on without it)" if on_corrupt == "fail" and \
+            isinstance(e, ShardError) else ""
+        raise click.ClickException(f"{e}{hint}") from None
 
 
 def _load_model(checkpoint: str, device):

@@ -371,6 +371,7 @@ class Trainer:
                         self.save_checkpoint()
                         return summary
                 bar.close()
+                self._log_skipped(batches)
                 self.pass_in_epoch += 1
                 self.batch_in_epoch = 0
             self.pass_in_epoch = 0
@@ -400,9 +401,21 @@ class Trainer:
         data = val_data(self.epoch) if callable(val_data) else val_data
         # The baseline is the same every epoch, and the curves do not show it.
         report = evaluate_model(self.model, data, device=self.device, baseline=False)
+        self._log_skipped(data, "val", self.epoch)
         samples = gather_lists(report.samples, self.ctx)
         mean = EvalReport(samples, report.threshold).summary()["mean"]
         return {"val_cd": mean["cd"], "val_fscore": mean["fscore"], "val_pairs": len(samples)}
+
+    def _log_skipped(self, batches: Any, data: str = "train", epoch: int | None = None) -> None:
+        """Shards the loader skipped (a vipcdata stream's ``drain_skipped``: corrupt, truncated
+        or missing, with the pairs lost), gathered over ranks, as ``kind="skipped_shard"``
+        records in ``metrics.jsonl``."""
+        drain = getattr(batches, "drain_skipped", None)
+        if drain is None:
+            return
+        for event in gather_lists(drain(), self.ctx):
+            self._log({**event, "kind": "skipped_shard", "data": data,
+                       "epoch": self.epoch + 1 if epoch is None else epoch, "step": self.step})
 
     # ------------------------------------------------------------------ files
 
