@@ -22,6 +22,11 @@ all of them alike:
   view, 2048 random points, black background) through :func:`vipcdata.loaders.make_loader`;
 * ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
 * ``shards-raw``, ``shards-raw-reference``: the same two over the raw shards;
+* ``shards-unverified``, ``shards-raw-unverified``: ``shards`` and ``shards-raw`` without the
+  size and sha256 checks (``ReadConfig(verify=False)``): the cost of verifying;
+* ``shards-http``, ``shards-raw-http``: ``shards`` and ``shards-raw`` with the manifest and
+  shards over HTTP from 127.0.0.1 (``python -m http.server`` in its own process, started here;
+  verified as they stream): the cost of reading remotely, against the local files;
 * ``hdf5``: :class:`vipcdata.loaders.HDF5Pairs` through ``make_loader``;
 * ``files``: :class:`vipcdata.streaming.reference.ReferenceTreeDataset`, the reference loader's way (two
   pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
@@ -55,19 +60,22 @@ from vipcdata import layout
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.loaders import HDF5Pairs, ShardStream, StreamConfig, make_loader
 from vipcdata.pairs import PairConfig
+from vipcdata.storage.fetch import ReadConfig
 from vipcdata.storage.shards import ShardConfig, shard_tree
 from vipcdata.streaming.reference import ReferenceTreeDataset
 
 CATEGORIES = ("airplane", "chair", "car", "table", "lamp", "sofa")
 
 
-def prepare(work: Path, per_category: int, progress: bool) -> dict[str, Path]:
+def prepare(work: Path, per_category: int, progress: bool,
+            kinds=("generated", "release-like")) -> dict[str, Path]:
     """{kind: tree}, each with its shards in ``<tree>-shards``."""
     tasks = procedural_tasks([(c, per_category) for c in CATEGORIES], seed=0)
     workers = os.cpu_count() or 1
-    trees = {"generated": work / "tree", "release-like": work / "release"}
-    generate(tasks, trees["generated"], GenerateConfig(), workers=workers, progress=progress)
-    if not (trees["release-like"] / layout.TRAIN_LIST).is_file():
+    trees = {k: v for k, v in {"generated": work / "tree", "release-like": work / "release"}
+             .items() if k in kinds}
+    generate(tasks, work / "tree", GenerateConfig(), workers=workers, progress=progress)
+    if "release-like" in trees and not (trees["release-like"] / layout.TRAIN_LIST).is_file():
         gen137 = work / "tree137"
         generate(tasks, gen137, GenerateConfig(size=137), workers=workers, progress=progress)
         release_like(gen137, trees["release-like"])
@@ -103,13 +111,19 @@ def release_like(src: Path, dst: Path, seed: int = 0) -> None:
         shutil.copy(src / name, dst / name)
 
 
-def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = None) -> dict:
+def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = None,
+            http: str | None = None) -> dict:
     shards = Path(f"{tree}-shards")
 
-    def stream(pairs, where=shards):
-        return make_loader(ShardStream(where / "train.json",
-                                       StreamConfig(batch_size=batch, pairs=pairs)),
+    def stream(pairs, where=shards, read=ReadConfig()):
+        return make_loader(ShardStream(where if isinstance(where, str) else where / "train.json",
+                                       StreamConfig(batch_size=batch, pairs=pairs, read=read)),
                            num_workers=workers)
+
+    def url(folder: str) -> str:
+        if http is None:
+            raise SystemExit("the -http loaders need the HTTP server (started by main)")
+        return f"{http}/{folder}/train.json"
 
     items = layout.read_list(tree / layout.TRAIN_LIST)
 
@@ -128,6 +142,11 @@ def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = No
         "shards-raw": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw")),
         "shards-raw-reference": lambda: stream(PairConfig.reference(),
                                                Path(f"{tree}-shards-raw")),
+        "shards-unverified": lambda: stream(PairConfig(), read=ReadConfig(verify=False)),
+        "shards-raw-unverified": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw"),
+                                                ReadConfig(verify=False)),
+        "shards-http": lambda: stream(PairConfig(), url(f"{tree.name}-shards")),
+        "shards-raw-http": lambda: stream(PairConfig(), url(f"{tree.name}-shards-raw")),
         "hdf5": lambda: make_loader(HDF5Pairs(shards / "train.h5"), batch_size=batch,
                                     num_workers=workers),
         "files": lambda: DataLoader(ReferenceTreeDataset(tree, items), batch_size=batch,
@@ -147,8 +166,8 @@ def run_once(loader) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bench(tree: Path, names, args) -> list[tuple]:
-    make = loaders(tree, args.batch_size, args.workers, args.reference_dir)
+def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
+    make = loaders(tree, args.batch_size, args.workers, args.reference_dir, http)
     built = {name: make[name]() for name in names}
     rates = {name: [] for name in names}
     for r in range(args.repeats):
@@ -168,8 +187,43 @@ def bench(tree: Path, names, args) -> list[tuple]:
         rounds = statistics.median(a / b for a, b in zip(rates[name], rates[base]))
         return f"{med:.1f}x", f"{rounds:.1f}x"
 
+    for name in names:  # the variants against their baseline, measured in the same rounds
+        for suffix in ("-unverified", "-http"):
+            if not name.endswith(suffix):
+                continue
+            base = name[:-len(suffix)]
+            if base in rates:
+                checked, other = (base, name) if suffix == "-unverified" else (name, base)
+                med = statistics.median(rates[checked]) / statistics.median(rates[other])
+                rounds = statistics.median(a / b for a, b in zip(rates[checked], rates[other]))
+                print(f"{tree.name}: {checked} / {other}: {med:.3f} (medians), {rounds:.3f} "
+                      f"(per-round median)")
     return [(name, statistics.median(rates[name]), min(rates[name]), max(rates[name]),
              *versus(name, "files"), *versus(name, "authors")) for name in names]
+
+
+def http_server(root: Path):
+    """``python -m http.server`` serving ``root`` on 127.0.0.1 in its own process: (process,
+    base URL)."""
+    import socket
+    import subprocess
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1",
+                             "--directory", str(root), str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(100):
+        try:
+            urllib.request.urlopen(url, timeout=1).close()
+            return proc, url
+        except OSError:
+            time.sleep(0.1)
+    proc.kill()
+    raise SystemExit("the HTTP server did not start")
 
 
 def main(argv=None) -> None:
@@ -185,14 +239,22 @@ def main(argv=None) -> None:
     ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
     ap.add_argument("--reference-dir", help="A checkout of the authors' code: adds their loader.")
     args = ap.parse_args(argv)
-    trees = prepare(args.work, args.per_category, sys.stderr.isatty())
+    trees = prepare(args.work, args.per_category, sys.stderr.isatty(),
+                    tuple(args.trees.split(",")))
     names = args.only.split(",") if args.only else [
         "shards-raw", "shards-raw-reference", "shards", "shards-reference", "hdf5", "files"] + (
         ["authors"] if args.reference_dir else [])
-    load_before = os.getloadavg()
-    results = {kind: bench(trees[kind], names, args) for kind in args.trees.split(",")}
-    load_after = os.getloadavg()
-    pairs = len(layout.read_list(trees["generated"] / layout.TRAIN_LIST))
+    server, http = http_server(args.work) if any(n.endswith("-http") for n in names) \
+        else (None, None)
+    try:
+        load_before = os.getloadavg()
+        results = {kind: bench(trees[kind], names, args, http) for kind in args.trees.split(",")}
+        load_after = os.getloadavg()
+    finally:
+        if server is not None:
+            server.terminate()
+            server.wait()
+    pairs = len(layout.read_list((args.work / "tree") / layout.TRAIN_LIST))
     print(f"{pairs} train pairs per epoch, batch {args.batch_size}, {args.workers} workers, "
           f"{os.cpu_count()} CPUs, torch {torch.__version__}, load average "
           f"{load_before[0]:.1f} -> {load_after[0]:.1f}")
