@@ -19,7 +19,7 @@ from _shards_data import ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.storage.fetch import ReadConfig, join_url, open_shard, read_bytes, resolve_source
 from vipcdata.storage.shards import ShardError, read_manifest
-from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.loaders import ShardInfo, ShardStream, StreamConfig, make_loader
 from vipcdata.streaming.pairs import PairConfig
 
 SMALL = PairConfig(points=64, image_size=32)
@@ -261,28 +261,75 @@ def test_categories_fetch_only_their_shards(ours_shards):
     assert len(pair_ids(got)) == m["categories"]["03001627"]["pairs"]
 
 
-def test_ddp_two_ranks_stream_exact_mode_over_http(ours_shards, tmp_path):
-    """torchrun, gloo, 2 ranks x 2 workers, the manifest and shards over HTTP: equal batch
-    counts (an all_reduce per batch would hang otherwise), disjoint objects, and each shard
-    requested by the readers whose range holds it only."""
-    out = tmp_path / "ddp"
+def torchrun_over_http(root: Path, out: Path, *extra):
     out.mkdir()
-    with ShardServer(ours_shards) as server:
+    with ShardServer(root) as server:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
                "--master_port", str(29700 + os.getpid() % 1000),
                str(Path(__file__).parent / "_shards_ddp.py"), f"{server.url}/train.json",
-               str(out)]
+               str(out), *extra]
         res = subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"),
                              capture_output=True, text=True, timeout=240)
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
         reqs = server.requests()
-    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
+    return [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)], reqs, server
+
+
+def test_ddp_two_ranks_stream_exact_mode_over_http(ours_shards, tmp_path):
+    """torchrun, gloo, 2 ranks x 2 workers, the manifest and shards over HTTP: equal batch
+    counts (an all_reduce per batch would hang otherwise), disjoint objects, and each shard
+    requested by the readers whose range holds it only."""
+    ranks, reqs, _ = torchrun_over_http(ours_shards, tmp_path / "ddp")
     for e in range(2):
         n = [len(r["epochs"][e]) for r in ranks]
         assert n[0] == n[1] == ranks[0]["len"] == 4
         models = [{mm for b in r["epochs"][e] for mm, _ in b} for r in ranks]
         assert not models[0] & models[1]
-    # 2 epochs x the (reader, shard) pairs of 4 readers over 6 one-object shards: each shard
-    # read by exactly one reader per epoch (and again only where a reader repeats to fill its
-    # exact quota)
-    assert 12 <= len(reqs) <= 24
+    # Each shard is requested by the reader whose range holds it, once per pass over that range
+    # (a reader whose range holds fewer pairs than its quota of 2 batches x 3 goes over it
+    # twice); no reader requests another's shards.
+    from collections import Counter
+
+    from vipcdata.streaming.loaders import reader_segments
+    from vipcdata.streaming.pairs import derive_seed
+
+    m = read_manifest(ours_shards / "train.json")
+    infos = [ShardInfo(r["url"], r["nsamples"], r["pairs"]) for r in m["shardlist"]]
+    want = Counter()
+    for epoch in range(2):
+        order = np.random.default_rng(derive_seed(0, epoch, "shards")).permutation(len(infos))
+        for reader in range(4):
+            segs = reader_segments(infos, order, reader, 4)
+            held = sum(infos[j].pairs for j, _, _ in segs)
+            for j, _, _ in segs:
+                want["/" + infos[j].url] += -(-6 // held)
+    assert Counter(r.path for r in reqs) == want
+
+
+def test_ddp_skip_keeps_ranks_in_lockstep_over_http(copy, tmp_path):
+    """The same with a corrupt shard and errors='warn': every rank still runs the manifest's
+    batch count (all_reduce per batch), the shard's object never appears, each epoch reports
+    the skip once."""
+    corrupt(copy / "train-000003.tar")
+    bad = read_manifest(copy / "train.json")["shardlist"][3]
+    ranks, _, server = torchrun_over_http(copy, tmp_path / "ddp", "warn")
+    seen = set()
+    for e in range(2):
+        n = [len(r["epochs"][e]) for r in ranks]
+        assert n[0] == n[1] == ranks[0]["len"] == 4
+        seen |= {mm for r in ranks for b in r["epochs"][e] for mm, _ in b}
+        events = [ev for r in ranks for ev in r["skipped"][e]]
+        assert [ev["shard"] for ev in events] == [f"{server.url}/train-000003.tar"]
+        assert events[0]["pairs_lost"] == bad["pairs"] and events[0]["epoch"] == e
+    assert len(seen) == 5
+
+
+def test_a_local_shard_changed_after_its_verified_read_is_checked_again(copy):
+    """Local files are hashed once per process and file version: rewritten in place (same
+    size) after a verified epoch, the shard is caught on the next read."""
+    config = cfg(mode="once", shuffle=False)
+    assert len(pair_ids(run(copy / "train.json", config)[0])) == 24
+    time.sleep(0.01)  # past the filesystem's timestamp granularity
+    corrupt(copy / "train-000002.tar")
+    with pytest.raises(ShardError, match=r"train-000002\.tar: corrupt \(sha256"):
+        run(copy / "train.json", config)

@@ -8,7 +8,11 @@ fsspec (``s3://``, ``gs://``, ``az://``, ``memory://``: the user's backend, the 
 Integrity: :func:`open_shard` hashes the bytes as the reader takes them (sha256 of what passes
 through, no second read) and compares size and digest with the manifest's when the shard ends
 (:meth:`ShardReader.finish`); a size that differs from the manifest's is refused before any
-sample is read. Every failure is a :class:`vipcdata.storage.shards.ShardError` whose one-line
+sample is read. Remote bytes are verified on every read (each fetch may differ); a local file
+(a path, ``file://``, a cached shard) once per process and file version: it is hashed again
+when its size, modification or change time, device or inode differ from those of the verified
+read (so a file rewritten in place is checked again; later epochs over unchanged files do not
+pay the hash). Every failure is a :class:`vipcdata.storage.shards.ShardError` whose one-line
 message names the shard and what differs.
 
 Transient failures (connection reset or closed early, timeouts, HTTP 5xx/408/429) are retried
@@ -273,6 +277,15 @@ def read_bytes(url: str, cfg: ReadConfig = ReadConfig()) -> bytes:
         reader.close()
 
 
+_VERIFIED: set = set()  # local files verified in this process: (path, stat fields, sha256)
+
+
+def _file_version(path: str, sha256: str) -> tuple:
+    st = os.stat(path)
+    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
+            st.st_ctime_ns, sha256)
+
+
 class ShardReader:
     """The bytes of one shard as :func:`vipcdata.storage.shards.iter_tar` reads them, hashed
     on the way (``sha256``/``size`` None: not checked). ``finish()`` reads what is left, checks
@@ -283,8 +296,9 @@ class ShardReader:
     """
 
     def __init__(self, raw, url: str, size: int | None, sha256: str | None,
-                 cache: "ShardCache | None" = None):
+                 cache: "ShardCache | None" = None, version: tuple | None = None):
         self.raw, self.url, self.size, self.sha256 = raw, url, size, sha256
+        self.version = version  # a local file's: remembered once verified
         self._hash = hashlib.sha256() if sha256 else None
         self.read_bytes = 0
         self.cache = cache
@@ -319,6 +333,8 @@ class ShardReader:
                              f"differs from the manifest's {self.sha256[:16]}...; size "
                              f"{self.read_bytes} bytes as listed)")
         self.finished = True
+        if self.version is not None and self._hash is not None:
+            _VERIFIED.add(self.version)
         if self._tee is not None:
             self.cache.commit(self._tee, self.sha256)
             self._tee = None
@@ -358,12 +374,17 @@ def open_shard(url: str, size: int | None = None, sha256: str | None = None,
         hit = cache.lookup(sha256, size)
         if hit is not None:
             path, cache = hit, None
+    version = None
     try:
         if path is not None:
             if not os.path.isfile(path):
                 raise ShardError(f"{url}: missing (no such file)")
             actual = os.path.getsize(path)
             _size_check(url, actual, size)
+            if sha256:
+                version = _file_version(path, sha256)
+                if version in _VERIFIED:  # this very file verified before: not hashed again
+                    sha256, version = None, None
             raw = MappedTar(path) if actual else open(path, "rb")
         elif is_http(url) or "://" in url:
             raw = RemoteReader(url, cfg)
@@ -380,7 +401,7 @@ def open_shard(url: str, size: int | None = None, sha256: str | None = None,
         raise
     except Exception as e:
         raise ShardError(f"{url}: cannot open ({type(e).__name__}: {e})") from None
-    return ShardReader(raw, url, size, sha256, cache)
+    return ShardReader(raw, url, size, sha256, cache, version)
 
 
 class ShardCache:

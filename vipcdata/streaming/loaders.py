@@ -87,7 +87,7 @@ class StreamConfig:
             skipped shard gives no pair at all; each skip is an event
             (:meth:`ShardStream.drain_skipped`). ``exact`` counts still hold: the batches per
             rank are fixed by the manifest, and a worker whose range lost pairs fills its quota
-            by going over its remaining pairs again.
+            by going over its remaining pairs again (none left: the next reader's range).
         pairs: pairing and preprocessing (:class:`vipcdata.pairs.PairConfig`).
         transforms: batch transforms ``f(batch, generator) -> batch`` run in the worker after
             collation, e.g. :class:`vipcdata.augment.Mixup`; the generator is seeded per batch.
@@ -441,8 +441,12 @@ class ShardStream(IterableDataset):
                           "rank": self.rank, "samples_lost": lost, "pairs_lost": pairs})
 
     def _specs(self, epoch: int, reader: int, readers: int, logical: int):
-        """Pair specs after the shuffle buffer; ``exact`` mode cycles its range endlessly."""
+        """Pair specs after the shuffle buffer; ``exact`` mode cycles its range endlessly. A
+        range with nothing readable left (its shards skipped, ``errors="warn"``) is replaced by
+        the next reader's range, and so on: the quota is filled from pairs other readers see
+        too, rather than stop one rank (and hang the others)."""
         cfg = self.config
+        source = reader  # whose range this round goes over
         for rnd in range(sys.maxsize):
             base = (cfg.seed, epoch, self.rank, logical, rnd)
             rng = np.random.default_rng(derive_seed(*base, "buffer"))
@@ -450,7 +454,7 @@ class ShardStream(IterableDataset):
 
             def specs():
                 nonlocal produced
-                for obj in self._objects(epoch, reader, readers, derive_seed(*base, "resample")):
+                for obj in self._objects(epoch, source, readers, derive_seed(*base, "resample")):
                     produced = True
                     yield from expand(obj, cfg.pairs, derive_seed(cfg.seed, epoch, rnd, obj.key))
 
@@ -460,8 +464,10 @@ class ShardStream(IterableDataset):
             if cfg.mode != "exact":
                 return
             if not produced:
-                raise ShardError(f"rank {self.rank} worker {logical}: no readable samples to "
-                                 f"fill its quota")
+                source = (source + 1) % readers
+                if source == reader:
+                    raise ShardError(f"rank {self.rank} worker {logical}: no readable samples "
+                                     f"in any shard to fill its quota")
 
     def __iter__(self):
         cfg = self.config
