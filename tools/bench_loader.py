@@ -25,8 +25,10 @@ all of them alike:
 * ``shards-unverified``, ``shards-raw-unverified``: ``shards`` and ``shards-raw`` without the
   size and sha256 checks (``ReadConfig(verify=False)``): the cost of verifying;
 * ``shards-http``, ``shards-raw-http``: ``shards`` and ``shards-raw`` with the manifest and
-  shards over HTTP from 127.0.0.1 (``python -m http.server`` in its own process, started here;
-  verified as they stream): the cost of reading remotely, against the local files;
+  shards over HTTP from 127.0.0.1 (Python's http.server in its own process, started here,
+  sending files with ``sendfile`` as static servers and object stores' front ends do; verified
+  as they stream): the cost of reading remotely, against the local files. The server shares
+  this machine's cores with the loader.
 * ``hdf5``: :class:`vipcdata.loaders.HDF5Pairs` through ``make_loader``;
 * ``files``: :class:`vipcdata.streaming.reference.ReferenceTreeDataset`, the reference loader's way (two
   pickles, a PIL PNG and the metadata text per pair) with torch's default collation.
@@ -202,9 +204,25 @@ def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
              *versus(name, "files"), *versus(name, "authors")) for name in names]
 
 
+def serve(root: str, port: int) -> None:
+    """A static file server on 127.0.0.1 (http.server, bodies sent with ``sendfile``)."""
+    import functools
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    class Handler(SimpleHTTPRequestHandler):
+        def copyfile(self, source, outputfile):
+            self.wfile.flush()
+            self.connection.sendfile(source)
+
+        def log_message(self, *args):
+            pass
+
+    ThreadingHTTPServer(("127.0.0.1", port),
+                        functools.partial(Handler, directory=root)).serve_forever()
+
+
 def http_server(root: Path):
-    """``python -m http.server`` serving ``root`` on 127.0.0.1 in its own process: (process,
-    base URL)."""
+    """:func:`serve` on ``root`` in its own process: (process, base URL)."""
     import socket
     import subprocess
     import urllib.request
@@ -212,8 +230,7 @@ def http_server(root: Path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1",
-                             "--directory", str(root), str(port)],
+    proc = subprocess.Popen([sys.executable, __file__, "--serve", str(root), str(port)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     for _ in range(100):
@@ -227,6 +244,9 @@ def http_server(root: Path):
 
 
 def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--serve"]:  # the HTTP server process of the -http loaders
+        return serve(argv[1], int(argv[2]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/vipc_bench"))
     ap.add_argument("--per-category", type=int, default=16,

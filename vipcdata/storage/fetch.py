@@ -215,6 +215,7 @@ class RemoteReader:
     def _retrying(self, action):
         attempt = 0
         while True:
+            start = self.pos
             try:
                 if self._f is None:
                     self._open()
@@ -227,6 +228,8 @@ class RemoteReader:
                 self._drop()
                 if _missing(e):
                     raise ShardError(f"{self.url}: missing ({_describe(e)})") from None
+                if self.pos > start:  # it moved on before failing: a fresh count
+                    attempt = 0
                 if not _transient(e) or attempt >= self.cfg.retries:
                     tries = f" after {attempt + 1} attempts" if _transient(e) else ""
                     raise ShardError(f"{self.url}: read failed{tries} at byte {self.pos} "
@@ -234,21 +237,33 @@ class RemoteReader:
                 time.sleep(min(self.cfg.max_backoff, self.cfg.backoff * 2 ** attempt))
                 attempt += 1
 
-    def _read_once(self, n: int):
-        data = self._f.read(n)
-        if not data and n and self.size is not None and self.pos < self.size:
-            # http.client reports a connection closed early as the end of the body
-            raise ConnectionResetError(f"connection closed at byte {self.pos} of {self.size}")
-        self.pos += len(data)
-        return data
-
     def read(self, n: int = -1) -> bytes:
+        """``n`` bytes (fewer at the end). What arrives before a failure is kept: the retry
+        asks for the rest only."""
         if n is None or n < 0:
             parts = []
             while chunk := self.read(1 << 22):
                 parts.append(chunk)
             return b"".join(parts)
-        return self._retrying(lambda: self._read_once(n))
+        parts, want = [], n
+
+        def more():
+            nonlocal want
+            while want:
+                f = self._f
+                data = f.read1(want) if hasattr(f, "read1") else f.read(want)
+                if not data:
+                    if self.size is not None and self.pos < self.size:
+                        # http.client reports a connection closed early as the body's end
+                        raise ConnectionResetError(f"connection closed at byte {self.pos} "
+                                                   f"of {self.size}")
+                    return
+                parts.append(data)
+                self.pos += len(data)
+                want -= len(data)
+
+        self._retrying(more)
+        return parts[0] if len(parts) == 1 else b"".join(parts)
 
     def _drop(self) -> None:
         if self._f is not None:
@@ -286,10 +301,18 @@ def _file_version(path: str, sha256: str) -> tuple:
             st.st_ctime_ns, sha256)
 
 
+_BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
+
+
 class ShardReader:
     """The bytes of one shard as :func:`vipcdata.storage.shards.iter_tar` reads them, hashed
     on the way (``sha256``/``size`` None: not checked). ``finish()`` reads what is left, checks
     size and digest, and keeps a shard being cached; ``close()`` gives everything back.
+
+    The tar reader asks for a 512-byte header, a payload and its padding per member: rather than
+    hash (and fetch) each, a memory-mapped file is hashed in 1 MiB blocks behind the read
+    position, and a stream is fetched in 1 MiB blocks, each hashed and cached once, that the
+    small reads are served from.
 
     Raises (from ``read``/``finish``):
         ShardError: a failed read (after retries), or bytes that differ from the manifest's.
@@ -304,6 +327,9 @@ class ShardReader:
         self.cache = cache
         self._tee = cache.begin(sha256) if cache is not None else None
         self.finished = False
+        self._mapped = isinstance(raw, MappedTar)
+        self._hashed = 0  # mapped: bytes hashed so far
+        self._buf, self._off = b"", 0  # streams: the current block and the position in it
 
     @property
     def verifies(self) -> bool:
@@ -313,18 +339,54 @@ class ShardReader:
     def caching(self) -> bool:
         return self._tee is not None
 
-    def read(self, n: int = -1):
-        data = self.raw.read(n)
+    def _took(self, data) -> None:
         if self._hash is not None:
             self._hash.update(data)
         if self._tee is not None:
             self._tee.write(data)
         self.read_bytes += len(data)
-        return data
+
+    def read(self, n: int = -1):
+        if self._mapped:
+            data = self.raw.read(n)
+            pos = self.raw.tell()
+            if self._hash is not None and pos - self._hashed >= _BLOCK:
+                self._hash.update(self.raw.view[self._hashed:pos])
+                self._hashed = pos
+            self.read_bytes = pos
+            return data
+        if n is None or n < 0:
+            parts = []
+            while chunk := self.read(_BLOCK):
+                parts.append(chunk)
+            return b"".join(parts)
+        if self._off == len(self._buf) and n >= _BLOCK:  # a large payload: straight through
+            data = self.raw.read(n)
+            self._took(data)
+            return data
+        out = []
+        while n:
+            if self._off == len(self._buf):
+                self._buf, self._off = self.raw.read(_BLOCK), 0
+                if not self._buf:
+                    break
+                self._took(self._buf)
+            take = min(n, len(self._buf) - self._off)
+            out.append(self._buf[self._off:self._off + take])
+            self._off += take
+            n -= take
+        return out[0] if len(out) == 1 else b"".join(out)
 
     def finish(self) -> None:
-        while self.read(1 << 20):
-            pass
+        if self._mapped:
+            end = len(self.raw.view)
+            if self._hash is not None:
+                self._hash.update(self.raw.view[self._hashed:end])
+            self._hashed = self.read_bytes = end
+        else:
+            self._buf, self._off = b"", 0  # what is left of the block was hashed already
+            while self.read(_BLOCK):
+                pass
         if self.size is not None and self.read_bytes != self.size:
             raise ShardError(f"{self.url}: {'truncated' if self.read_bytes < self.size else 'changed'}"
                              f" ({self.read_bytes} bytes, the manifest says {self.size})")

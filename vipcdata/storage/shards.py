@@ -210,6 +210,14 @@ class MappedTar:
         chunk = self._view[start:end]
         return chunk if end - start >= self.zero_copy else chunk.tobytes()
 
+    def tell(self) -> int:
+        return self._pos
+
+    @property
+    def view(self) -> memoryview:
+        """The whole mapped file."""
+        return self._view
+
     def close(self) -> None:
         self._view = memoryview(b"")
 

@@ -236,7 +236,11 @@ def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
         ShardError: missing, unreadable, truncated (fewer samples or bytes than the manifest
             says), corrupt (a bad tar header, a sha256 that differs).
     """
-    stream = open_shard(info.url, info.bytes, info.sha256, read)
+    # A range that ends inside the shard is checked by the reader whose range holds the end:
+    # not hashed here unless held back or cached (both read the whole shard).
+    partial = stop is not None and info.samples is not None and stop < info.samples
+    stream = open_shard(info.url, info.bytes, None if partial and not hold and not
+                        read.cache_dir else info.sha256, read)
     held = [] if hold and stream.verifies else None
     n = 0
     try:
