@@ -157,21 +157,39 @@ def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = No
     }
 
 
-def run_once(loader) -> float:
-    """Pairs per second after the first batch, over one epoch."""
+def cpu_seconds(loader) -> float:
+    """CPU time (user + system) so far of this process and the loader's worker processes."""
+    import resource
+
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    total = use.ru_utime + use.ru_stime
+    inner = getattr(loader, "loader", loader)  # a PairLoader's DataLoader
+    for w in getattr(getattr(inner, "_iterator", None), "_workers", None) or []:
+        try:
+            fields = Path(f"/proc/{w.pid}/stat").read_text().rpartition(")")[2].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
+def run_once(loader) -> tuple[float, float]:
+    """Pairs per second after the first batch, over one epoch, and CPU milliseconds per pair
+    (this process and the workers over the same span; robust to other load on the machine)."""
     t0, n = None, 0
     for b in loader:
         if t0 is None:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), cpu_seconds(loader)
             continue
         n += len(b["partial"]) if isinstance(b, dict) else len(b[0])  # the authors' loader: tuples
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), 1e3 * (cpu_seconds(loader) - c0) / n
 
 
 def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
     make = loaders(tree, args.batch_size, args.workers, args.reference_dir, http)
     built = {name: make[name]() for name in names}
     rates = {name: [] for name in names}
+    cpu = {name: [] for name in names}
     for r in range(args.repeats):
         for name in names[r % len(names):] + names[:r % len(names)]:  # rotate the order
             loader = built[name]
@@ -179,7 +197,9 @@ def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
                 if hasattr(target, "set_epoch"):
                     target.set_epoch(r)
                     break
-            rates[name].append(run_once(loader))
+            rate, ms = run_once(loader)
+            rates[name].append(rate)
+            cpu[name].append(ms)
         print(f"{tree.name} round {r + 1}: " + ", ".join(f"{n} {rates[n][-1]:.0f}"
                                                         for n in names), file=sys.stderr)
     def versus(name, base):
@@ -198,8 +218,17 @@ def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
                 checked, other = (base, name) if suffix == "-unverified" else (name, base)
                 med = statistics.median(rates[checked]) / statistics.median(rates[other])
                 rounds = statistics.median(a / b for a, b in zip(rates[checked], rates[other]))
-                print(f"{tree.name}: {checked} / {other}: {med:.3f} (medians), {rounds:.3f} "
-                      f"(per-round median)")
+                first = rates[checked][0] / rates[other][0]
+                cmed = statistics.median(cpu[other]) / statistics.median(cpu[checked])
+                cfirst = cpu[other][0] / cpu[checked][0]
+                print(f"{tree.name}: {checked} / {other}: pairs/s {med:.3f} (medians), "
+                      f"{rounds:.3f} (per-round median), {first:.3f} (first round); CPU per "
+                      f"pair {other} / {checked}: {cmed:.3f} (medians), {cfirst:.3f} "
+                      f"(first round)")
+    for name in names:
+        print(f"{tree.name} {name}: CPU ms per pair (loader processes): median "
+              f"{statistics.median(cpu[name]):.3f}, rounds " +
+              ", ".join(f"{c:.3f}" for c in cpu[name]))
     return [(name, statistics.median(rates[name]), min(rates[name]), max(rates[name]),
              *versus(name, "files"), *versus(name, "authors")) for name in names]
 
