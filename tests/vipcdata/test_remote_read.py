@@ -333,3 +333,50 @@ def test_a_local_shard_changed_after_its_verified_read_is_checked_again(copy):
     corrupt(copy / "train-000002.tar")
     with pytest.raises(ShardError, match=r"train-000002\.tar: corrupt \(sha256"):
         run(copy / "train.json", config)
+
+
+def test_large_members_across_blocks_read_and_verify_alike(tmp_path):
+    """Members larger than the 1 MiB hashing/fetch block and members straddling blocks: the
+    same payloads and a passing check from a mapped file, HTTP and memory://; one changed
+    byte past the first block is caught on each."""
+    import fsspec
+
+    from vipcdata.storage.shards import TarShard, iter_tar
+
+    rng = np.random.default_rng(1)
+    sizes = [3 * (1 << 20) + 100, 700_000, 10, 1 << 20, 500_001]
+    fields = [(f"f{i}.bin", rng.bytes(n)) for i, n in enumerate(sizes)]
+    (tmp_path / "s").mkdir()
+    shard = TarShard(tmp_path / "s" / "big-000000.tar")
+    shard.add("obj", fields, "02691156", 1)
+    rec = shard.close()
+    path = tmp_path / "s" / rec["url"]
+    fs = fsspec.filesystem("memory")
+    fs.pipe("/vipc-big/big-000000.tar", path.read_bytes())
+
+    def read_all(url):
+        reader = open_shard(url, rec["bytes"], rec["sha256"], FAST)
+        try:
+            got = list(iter_tar(reader, url))
+            reader.finish()
+        finally:
+            reader.close()
+        return {k: bytes(v) for k, v in got[0].items() if k != "__key__"}
+
+    from vipcdata.storage import fetch
+
+    fetch._VERIFIED.clear()
+    with ShardServer(tmp_path / "s") as server:
+        urls = [str(path), f"{server.url}/{rec['url']}", "memory://vipc-big/big-000000.tar"]
+        for url in urls:
+            got = read_all(url)
+            assert [got[n] for n, _ in fields] == [d for _, d in fields]
+        data = bytearray(path.read_bytes())
+        data[(1 << 20) + 5000] ^= 1
+        time.sleep(0.01)
+        path.write_bytes(bytes(data))
+        fs.pipe("/vipc-big/big-000000.tar", bytes(data))
+        for url in urls:
+            with pytest.raises(ShardError, match="corrupt"):
+                read_all(url)
+    fs.rm("/vipc-big", recursive=True)
