@@ -38,6 +38,12 @@ all of them alike:
   ``dataloader.ViPCDataLoader``, run unmodified from a temporary copy (tools/reference_code.py),
   through a DataLoader with the same batch size and workers.
 
+With ``--read``, instead: the CPU cost of reading alone (the tar reader over every train shard,
+no decoding), in CPU seconds of this process per MB, for local files verified (first read),
+local files already verified in this process, unverified, and HTTP verified and unverified;
+medians over ``--repeats``. CPU time, not wall time, so that other load on the machine does not
+move it.
+
 Every loader delivers the batch contract's float32 images. A round's rate counts the pairs after
 its first batch, from that batch's arrival to the end of the epoch. Reported: the median over the
 rounds (the first, with the workers' warm-up, included) and its ratio to ``files``, and the
@@ -155,6 +161,51 @@ def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = No
                                     shuffle=True, num_workers=workers, drop_last=True,
                                     persistent_workers=workers > 0),
     }
+
+
+def read_costs(work: Path, trees, repeats: int) -> None:
+    """``--read``: CPU ms per MB of reading each train shard through the tar reader."""
+    import json
+
+    from vipcdata.storage import fetch
+    from vipcdata.storage.shards import iter_tar
+
+    server, http = http_server(work)
+    try:
+        for tree in trees.values():
+            for folder in (f"{tree.name}-shards", f"{tree.name}-shards-raw"):
+                recs = json.loads((work / folder / "train.json").read_text())["shardlist"]
+                total = sum(r["bytes"] for r in recs) / 1e6
+
+                def cost(base, verify=True, fresh=False):
+                    if fresh:
+                        fetch._VERIFIED.clear()
+                    t = time.process_time()
+                    for r in recs:
+                        s = fetch.open_shard(f"{base}/{r['url']}", r["bytes"], r["sha256"],
+                                             ReadConfig(verify=verify))
+                        for _ in iter_tar(s, r["url"]):
+                            pass
+                        s.finish()
+                        s.close()
+                    return 1e3 * (time.process_time() - t) / total
+
+                kinds = {"local, verified (first read)": (str(work / folder), True, True),
+                         "local, verified before": (str(work / folder), True, False),
+                         "local, unverified": (str(work / folder), False, False),
+                         "http, verified": (f"{http}/{folder}", True, False),
+                         "http, unverified": (f"{http}/{folder}", False, False)}
+                got = {k: [] for k in kinds}
+                for _ in range(repeats):
+                    for k, a in kinds.items():
+                        got[k].append(cost(*a))
+                print(f"{folder} ({total:.0f} MB in {len(recs)} train shards): CPU ms per MB, "
+                      f"medians of {repeats}")
+                for k, v in got.items():
+                    print(f"  {k:<30} {statistics.median(v):.3f}")
+    finally:
+        server.terminate()
+        server.wait()
 
 
 def cpu_seconds(loader) -> float:
@@ -287,9 +338,13 @@ def main(argv=None) -> None:
     ap.add_argument("--trees", default="generated,release-like")
     ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
     ap.add_argument("--reference-dir", help="A checkout of the authors' code: adds their loader.")
+    ap.add_argument("--read", action="store_true",
+                    help="Only the CPU cost of reading and verifying shards (see above).")
     args = ap.parse_args(argv)
     trees = prepare(args.work, args.per_category, sys.stderr.isatty(),
                     tuple(args.trees.split(",")))
+    if args.read:
+        return read_costs(args.work, trees, args.repeats)
     names = args.only.split(",") if args.only else [
         "shards-raw", "shards-raw-reference", "shards", "shards-reference", "hdf5", "files"] + (
         ["authors"] if args.reference_dir else [])
