@@ -217,7 +217,7 @@ class RemoteReader:
         while True:
             start = self.pos
             try:
-                if self._f is None:
+                if self._f is None and not self._at_end():
                     self._open()
                 return action()
             except ShardError:
@@ -249,7 +249,7 @@ class RemoteReader:
 
         def more():
             nonlocal want
-            while want:
+            while want and not self._at_end():
                 f = self._f
                 data = f.read1(want) if hasattr(f, "read1") else f.read(want)
                 if not data:
@@ -264,6 +264,11 @@ class RemoteReader:
 
         self._retrying(more)
         return parts[0] if len(parts) == 1 else b"".join(parts)
+
+    def _at_end(self) -> bool:
+        """Every byte of a known size read (a connection lost after the last one is not
+        reopened: a range past the end would be refused)."""
+        return self.size is not None and self.pos >= self.size
 
     def _drop(self) -> None:
         if self._f is not None:
