@@ -115,13 +115,13 @@ class ShardServer:
         h.end_headers()
         if drop:
             stop = int(len(body) * fault.cut)
+            rec.sent = stop  # before the client can see the bytes: the log is read after
             h.wfile.write(body[:stop])
             h.wfile.flush()
-            rec.sent = stop
             if fault.reset:
                 h.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER,
                                         struct.pack("ii", 1, 0))
             h.connection.close()
             return
-        h.wfile.write(body)
         rec.sent = len(body)
+        h.wfile.write(body)
