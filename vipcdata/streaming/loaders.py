@@ -11,6 +11,10 @@ Image realism (:mod:`vipcdata.streaming.realism`) at the head of the transforms 
 collation instead, on each pair's uint8 image as it is composited; when it is all there is, the
 batches can travel as uint8.
 
+Reading: shards are opened by :func:`vipcdata.storage.fetch.open_shard` (local files
+memory-mapped, HTTP and fsspec URLs streamed with retries), their bytes checked against the
+manifest's size and sha256 as they pass (``StreamConfig.read``).
+
 Distribution: the manifest's shard list is permuted per epoch (seed, epoch) and laid end to end;
 the S = world_size x num_workers readers each take a contiguous 1/S of its samples (a reader
 reads only the shards its range covers, at most two of them partly). So ranks and workers see disjoint
@@ -298,8 +302,10 @@ class ShardStream(IterableDataset):
     """Batches of training pairs streamed from WebDataset shards.
 
     Args:
-        source: a manifest path (``<split>.json``) or a list of shard URLs (``exact``/``once``
-            then need counts: pass a manifest, or :class:`ShardInfo` objects with ``samples``).
+        source: a manifest (``<split>.json``: a path or a URL, ``file://``, ``http(s)://``,
+            fsspec schemes; its shards resolve next to it, and their size and sha256 are
+            checked as they stream) or a list of shard URLs (``exact``/``once`` then need
+            counts: pass a manifest, or :class:`ShardInfo` objects with ``samples``).
         config: :class:`StreamConfig`.
         rank, world_size: override torch.distributed / the environment.
         shard_url: URL template for the manifest's shards (:func:`shards_from_manifest`).
