@@ -231,11 +231,12 @@ def test_bad_input(name, env, tmp_path):
     assert snapshot(Path(env["root"]), tmp_path) == before, "a refused run changed a folder"
 
 
-@pytest.mark.xfail(strict=False, reason="issue 27 branch")
-def test_mistyped_shards_folder(env, tmp_path):
-    code, text = run(Row("xmfnet", "", 2, ""), ["train", "--shards", env["shards"] + "-typo",
-                                                "--out", str(tmp_path / "out")])
-    assert code == 2 and "Traceback" not in text and "-typo" in text
+@pytest.mark.parametrize("command", ["train", "eval"])
+def test_mistyped_shards_folder(env, tmp_path, command):
+    args = ["--out", str(tmp_path / "out")] + (["--checkpoint", env["ckpt"]] if command == "eval" else [])
+    code, text = run(Row("xmfnet", "", 2, ""), [command, "--shards", env["shards"] + "-typo", *args])
+    assert code == 2 and "Traceback" not in text and "-typo" in text and "does not exist" in text
+    assert not (tmp_path / "out").exists()
 
 
 def test_eval_of_a_loose_checkpoint_writes_beside_it(env, tmp_path):
