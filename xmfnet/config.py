@@ -369,7 +369,9 @@ PRESETS: dict[str, XMFnetConfig] = {
     "small-2048": _SMALL_2048,
     "small-2048-weak": _weak(_SMALL_2048, 2048),
     "small-2048in": _SMALL_2048IN,
-    "small-2048in-weak": _weak(_SMALL_2048IN, 2048),
+    # The weak network makes all 2048 points with its decoder: the paper's layout of 8 branches
+    # of 256 points from 128 tokens (docs/RESULTS.md section 5: tools/fit_capacity.py).
+    "small-2048in-weak": _weak(_SMALL_2048IN.replace(encoder_points=(512, 128), decoder_branches=8), 2048),
 }
 
 

@@ -139,9 +139,11 @@ def test_load_torchvision_state_dict_file(tmp_path):
 
 def test_config_presets_round_trip_and_validation():
     assert set(PRESETS) == {"paper", "small", "paper-weak", "small-weak", "small-2048",
-                            "small-2048-weak"}
-    for name in ("small-2048", "small-2048-weak"):  # the protocol's output size
+                            "small-2048-weak", "small-2048in", "small-2048in-weak"}
+    for name in ("small-2048", "small-2048-weak", "small-2048in", "small-2048in-weak"):  # the protocol's output size
         assert get_config(name).output_points == 2048
+    for name in ("small-2048in", "small-2048in-weak"):  # and its input size
+        assert get_config(name).num_points == 2048
     paper = get_config()
     assert paper.num_points == 2048 and paper.edge_channels == (64, 64, 128, 256) and paper.token_dim == 256
     assert paper.edge_k == 20 and paper.pool_k == (16, 6) and paper.num_heads == 4
