@@ -29,3 +29,21 @@ def small_tree(tmp_path_factory):
     tasks = procedural_tasks([("airplane", 2), ("chair", 2), ("lamp", 2)], seed=0)
     generate(tasks, root, SMALL, workers=1, progress=False, log=lambda m: None)
     return root
+
+
+# A tree laid out like the public release where it matters to the protocol: GT files of
+# 3,500 points (our trees store 2,048), partials of more points than the network's input.
+RELEASE_LIKE = GenerateConfig(views=3, size=64, points=2500, complete_points=3500)
+
+
+@pytest.fixture(scope="session")
+def release_like_shards(tmp_path_factory):
+    """(tree, shards folder) of two objects, 3 views, 3,500-point GTs, 2,500-point partials."""
+    from vipcdata.storage.shards import ShardConfig, shard_tree
+
+    root = tmp_path_factory.mktemp("release_like")
+    tasks = procedural_tasks([("chair", 2), ("airplane", 2)], seed=0)
+    generate(tasks, root / "data", RELEASE_LIKE, workers=1, progress=False, log=lambda m: None)
+    shard_tree(root / "data", root / "shards", ShardConfig(image_size=0), workers=1, progress=False,
+               log=lambda m: None)
+    return root / "data", root / "shards"

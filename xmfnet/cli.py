@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from .evaluate import GT_CHOICES
+
 SHARD_HELP = ("A split manifest (<split>.json), a folder holding one (the split is chosen by "
               "--split), or shard URLs (a brace pattern; streamed in resampled mode).")
 
@@ -53,7 +55,17 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
         raise click.UsageError(str(e)) from None
 
 
-def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str = "fixed"):
+PAIRINGS = ("random", "aligned", "reference", "reference-aligned")
+PAIRING_HELP = ("View pairing: random or aligned image views; 'reference' also copies the "
+                "reference preprocessing (the partial repeated to 3,500 points, FPS from index 0 "
+                "to the network's input), 'reference-aligned' that with aligned views (the "
+                "authors' view_align=True).")
+
+
+def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str = "fixed",
+           stored_points: int = 0):
+    """The PairConfig of a --pairing; ``stored_points`` > 0 also makes the batches'
+    ``partial_stored`` (evaluation's do-nothing row)."""
     from vipcdata.pairs import PairConfig
     from vipcdata.sensors import sensor_model
 
@@ -61,10 +73,13 @@ def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str =
         partials = dict(sensor=sensor_model(sensor), sensor_noise=sensor_noise)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--sensor") from None
-    if pairing == "reference":
+    partials["stored_partial_points"] = stored_points
+    if pairing in ("reference", "reference-aligned"):
         # The reference's 3,500-point padded partials; the model reduces them to num_points by
         # FPS, as the authors' training script does before its network.
-        return PairConfig.reference(image_size=model_config.image_size, **partials)
+        return PairConfig.reference(image_size=model_config.image_size,
+                                    policy="aligned" if pairing == "reference-aligned" else "random",
+                                    **partials)
     return PairConfig(policy=pairing, points=model_config.num_points,
                       image_size=model_config.image_size, **partials)
 
@@ -159,9 +174,8 @@ def main():
               help="Weight initialisation: PyTorch's defaults, or the authors' script's "
                    "(convolutions N(0, 0.02), BatchNorm N(1, 0.02)). Default: the recipe's "
                    "(paper: default; reference-code: reference).")
-@click.option("--pairing", default="random", show_default=True,
-              type=click.Choice(["random", "aligned", "reference"]),
-              help="View pairing; 'reference' also copies the reference preprocessing.")
+@click.option("--pairing", default="random", show_default=True, type=click.Choice(PAIRINGS),
+              help=PAIRING_HELP)
 @click.option("--workers", default=2, show_default=True, type=int, help="Loader processes.")
 @click.option("--steps-per-epoch", default=0, type=int,
               help="Batches per epoch for manifest-less shard URLs (an error with a manifest).")
@@ -288,8 +302,12 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
               help="Where metrics.json, metrics.md and samples.jsonl go (default: next to the "
                    "checkpoint's run folder, eval-<split>/).")
 @click.option("--categories", help="Evaluate these categories only.")
-@click.option("--pairing", default="random", show_default=True,
-              type=click.Choice(["random", "aligned", "reference"]))
+@click.option("--pairing", default="random", show_default=True, type=click.Choice(PAIRINGS),
+              help=PAIRING_HELP)
+@click.option("--gt", "gt", default="protocol", show_default=True, type=click.Choice(GT_CHOICES),
+              help="Score against the protocol's GT (a stored GT of more than 2,048 points, as "
+                   "the release's 3,500, reduced to 2,048 by FPS from index 0, as the authors' "
+                   "evaluation does) or against the GT as stored (every point).")
 @click.option("--batch-size", default=32, show_default=True, type=int)
 @click.option("--workers", default=2, show_default=True, type=int)
 @click.option("--seed", default=0, show_default=True, type=int,
@@ -299,7 +317,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 @click.option("--sensor", default="none", show_default=True,
               help=SENSOR_HELP + " The noise is the generation's: the scores equal those on "
                                  "a `vipc generate --sensor` tree.")
-def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, workers, seed,
+def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size, workers, seed,
              device, realism, backgrounds_dir, sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
@@ -313,11 +331,12 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
-                     pairs=_pairs(model.config, pairing, sensor),
+                     pairs=_pairs(model.config, pairing, sensor,
+                                  stored_points=model.config.output_points),
                      categories=_categories(categories),
                      shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
-                            device=device, progress=True)
+                            device=device, progress=True, gt=gt)
     out = out or Path(checkpoint).resolve().parent.parent / f"eval-{split}"
     paths = report.save(out)
     click.echo(report.to_markdown())

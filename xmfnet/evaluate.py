@@ -1,10 +1,19 @@
 """Evaluation: per-sample metrics, per-category / per-view summaries, Markdown + JSON reports.
 
-The numbers follow ``xmfnet.metrics`` (CD x 10^3 on squared distances, F-score@0.001).
+The numbers follow ``xmfnet.metrics`` (CD x 10^3 on squared distances, F-score@0.001) against
+the protocol's GT (:func:`protocol_gt`: a stored GT of more than 2,048 points, such as the
+public release's 3,500, is reduced to 2,048 by farthest point sampling from index 0, as the
+authors' evaluation does; ``gt="stored"`` scores against every stored point instead).
 The headline "mean" is the mean over categories of the per-category means, which is
 how ViPC / XMFnet tables are averaged; the mean over all samples is reported too.
 Results do not depend on batch order: samples are sorted before aggregation and the
 model runs in eval mode with deterministic FPS.
+
+Two do-nothing rows make a table honest: the stored partial (every stored point, brought to
+the completion's count: ``partial_stored`` of ``vipcdata.pairs``, or :func:`partial_baseline`)
+scored as the completion, the partial as a user has it; and the network's own input (the
+pairing's resampled partial) scored the same way, which a preset with a small input
+(``small-2048``: 512 points) under-reports.
 """
 
 from __future__ import annotations
@@ -23,9 +32,11 @@ from tqdm import tqdm
 
 from vipcdata.layout import CATEGORY_NAMES
 
-from .metrics import FSCORE_THRESHOLD, completion_metrics
+from .metrics import FSCORE_THRESHOLD, PROTOCOL_POINTS, completion_metrics
 from .ops import sample_farthest_points
 
+# What the completion is scored against: the protocol's GT (protocol_gt) or every stored point.
+GT_CHOICES = ("protocol", "stored")
 
 
 def _mean(values: Iterable[float]) -> float:
@@ -38,11 +49,15 @@ class EvalReport:
     """Per-sample results; summaries are computed on demand.
 
     samples: one dict per evaluated pair with keys category, model, view_partial,
-        view_image, cd (x 10^3), fscore.
+        view_image, cd (x 10^3), fscore, gt_points (scored), gt_stored_points; with the
+        baselines also baseline_cd / baseline_fscore (the stored partial), baseline_points
+        (its stored count) and input_cd / input_fscore (the network's input), input_points.
+    gt: "protocol" or "stored", how the GT was chosen (:func:`protocol_gt`).
     """
 
     samples: list[dict[str, Any]] = field(default_factory=list)
     threshold: float = FSCORE_THRESHOLD
+    gt: str = "protocol"
 
     def sorted_samples(self) -> list[dict[str, Any]]:
         return sorted(self.samples, key=lambda s: (s["category"], s["model"], s["view_partial"], s["view_image"]))
@@ -56,6 +71,12 @@ class EvalReport:
             "per_view": {synset: {"views": {view: {"n", "cd", "fscore"}}, "mean_cd",
                 "best_view", "best_cd", "worst_view", "worst_cd"}} grouped by the partial's view
                 index (mean_cd: mean over views of the per-view means),
+            "baseline" (the stored partial as completion) and "input_baseline" (the network's
+                input as completion): {"per_category": {synset: {"cd", "fscore"}}, "mean"
+                ({"cd", "fscore"} over categories), "points": stored / input point counts seen
+                (sorted)}; per_category empty and mean None when not scored,
+            "gt": "protocol" | "stored", "gt_points" and "gt_stored_points": the GT point
+                counts scored and stored (sorted lists), "gt_selection": in words,
             "threshold".
         """
         samples = self.sorted_samples()
@@ -77,25 +98,40 @@ class EvalReport:
                              "mean_cd": _mean(m["cd"] for m in table.values()),
                              "best_view": best, "best_cd": table[best]["cd"],
                              "worst_view": worst, "worst_cd": table[worst]["cd"]}
-        baseline = {cat: {"cd": _mean(r["baseline_cd"] for r in rows), "fscore": _mean(r["baseline_fscore"] for r in rows)}
-                    for cat, rows in by_cat.items() if all("baseline_cd" in r for r in rows)}
+        def row(prefix: str) -> dict[str, Any]:
+            cats = {cat: {"cd": _mean(r[f"{prefix}_cd"] for r in rows),
+                          "fscore": _mean(r[f"{prefix}_fscore"] for r in rows)}
+                    for cat, rows in by_cat.items() if all(f"{prefix}_cd" in r for r in rows)}
+            return {"per_category": cats,
+                    "mean": {"cd": _mean(c["cd"] for c in cats.values()),
+                             "fscore": _mean(c["fscore"] for c in cats.values())} if cats else None,
+                    "points": sorted({int(r[f"{prefix}_points"]) for r in samples if f"{prefix}_points" in r})}
+
+        gt_points = sorted({int(s["gt_points"]) for s in samples if "gt_points" in s})
+        stored = sorted({int(s["gt_stored_points"]) for s in samples if "gt_stored_points" in s})
         return {
             "per_category": per_category,
             "mean": {"cd": _mean(c["cd"] for c in per_category.values()),
                      "fscore": _mean(c["fscore"] for c in per_category.values())},
-            "baseline": {"per_category": baseline,
-                         "mean": {"cd": _mean(c["cd"] for c in baseline.values()),
-                                  "fscore": _mean(c["fscore"] for c in baseline.values())}},
+            "baseline": row("baseline"),
+            "input_baseline": row("input"),
             "overall": {"n": len(samples), "cd": _mean(s["cd"] for s in samples),
                         "fscore": _mean(s["fscore"] for s in samples)},
             "per_view": per_view,
+            "gt": self.gt,
+            "gt_points": gt_points,
+            "gt_stored_points": stored,
+            "gt_selection": gt_selection(self.gt, stored),
             "threshold": self.threshold,
         }
 
     def to_markdown(self) -> str:
-        """Table per category (CD x 10^3, F-score, best / worst view) plus the means."""
+        """A line saying what the completions were scored against, then a table per category
+        (CD x 10^3, F-score, best / worst view), the means and the do-nothing rows."""
         s = self.summary()
-        lines = [f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | best view (CD) | worst view (CD) |",
+        lines = [f"Scored against {s['gt_selection']}; CD x 10^3 on squared distances, F-score with "
+                 f"the threshold {self.threshold:g} on squared distances.", "",
+                 f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | best view (CD) | worst view (CD) |",
                  "|---|---|---:|---:|---:|---:|---:|"]
         for cat, m in s["per_category"].items():
             v = s["per_view"][cat]
@@ -105,10 +141,11 @@ class EvalReport:
                      f"**{s['mean']['fscore']:.3f}** | | |")
         lines.append(f"| mean (over samples) | | {s['overall']['n']} | {s['overall']['cd']:.3f} | "
                      f"{s['overall']['fscore']:.3f} | | |")
-        if s["baseline"]["per_category"]:
-            b = s["baseline"]["mean"]
-            lines.append(f"| baseline: the partial as completion (mean over categories) | | {s['overall']['n']} | "
-                         f"{b['cd']:.3f} | {b['fscore']:.3f} | | |")
+        for key, name in (("baseline", BASELINE_ROW), ("input_baseline", INPUT_ROW)):
+            if s[key]["per_category"]:
+                b = s[key]["mean"]
+                lines.append(f"| {name} ({_counts(s[key]['points'])} points; mean over categories) | | "
+                             f"{s['overall']['n']} | {b['cd']:.3f} | {b['fscore']:.3f} | | |")
         return "\n".join(lines) + "\n"
 
     def save(self, out_dir: str | os.PathLike) -> dict[str, Path]:
@@ -122,9 +159,45 @@ class EvalReport:
         return paths
 
 
+BASELINE_ROW = "baseline: the stored partial as completion"
+INPUT_ROW = "baseline: the network's input as completion"
+
+
+def _counts(points: list[int]) -> str:
+    if not points:
+        return "?"
+    return f"{points[0]:,}" if len(points) == 1 else f"{points[0]:,}-{points[-1]:,}"
+
+
+def gt_selection(gt: str, stored: list[int], points: int = PROTOCOL_POINTS) -> str:
+    """In words, which GT points a report scored against (``stored``: the stored counts)."""
+    if gt == "stored":
+        return f"the GT as stored ({_counts(stored)} points)"
+    if stored and stored[-1] > points:
+        return (f"the protocol's GT: {points:,} points by farthest point sampling from index 0 of the "
+                f"stored {_counts(stored)}")
+    return f"the protocol's GT: the stored {_counts(stored)} points (at most {points:,}: kept as stored)"
+
+
+def protocol_gt(gt: torch.Tensor, points: int = PROTOCOL_POINTS) -> torch.Tensor:
+    """The GT that the protocol scores against: a stored GT of more than ``points`` points
+    reduced by farthest point sampling from index 0 (the authors' evaluation: FPS of the
+    release's 3,500-point GT to 2,048, after normalising with all of them); smaller GTs as
+    they are. Scoring against all 3,500 release points instead raises F-score by ~0.03.
+
+    Args:
+        gt: (B, M, 3) float, normalised; points: the protocol's count.
+    Returns:
+        (B, min(M, points), 3) float (``gt`` itself when M <= points).
+    """
+    return sample_farthest_points(gt, points)[0] if gt.shape[1] > points else gt
+
+
 def partial_baseline(partial: torch.Tensor, points: int) -> torch.Tensor:
     """The do-nothing completion: the partial itself at the evaluated point count, by farthest
-    point sampling from index 0 when it has more points, tiled when it has fewer.
+    point sampling from index 0 when it has more points, tiled when it has fewer (every point
+    kept, multiplicities within one of each other: the rule of ``partial_stored``,
+    :func:`vipcdata.streaming.pairs.stored_partial_indices`).
 
     Args:
         partial: (B, N, 3) float; points: the completion's size.
@@ -145,6 +218,7 @@ def evaluate_model(
     threshold: float = FSCORE_THRESHOLD,
     progress: bool = False,
     baseline: bool = True,
+    gt: str = "protocol",
 ) -> EvalReport:
     """Run ``model`` over batches (the training batch contract) and score against "gt".
 
@@ -152,35 +226,50 @@ def evaluate_model(
         model: an :class:`xmfnet.nn.XMFnet` (or DDP-unwrapped equivalent); put in eval
             mode for the call and restored afterwards.
         data: iterable of batch dicts with "partial", "image", "gt", "category", "model",
-            "view_partial", "view_image".
+            "view_partial", "view_image", optionally "partial_stored" (B, K, 3) (the stored
+            partial, ``PairConfig.stored_partial_points``).
         device: where to run (default: the model's device).
         threshold: F-score threshold on squared distance.
-        baseline: also score the partial as the completion (``baseline_*`` per sample).
+        baseline: also score the do-nothing completions, each brought to the completion's
+            count: the stored partial ("partial_stored"; ``baseline_*`` per sample, only for
+            batches that carry it) and the network's input ("partial"; ``input_*``).
+        gt: "protocol" (:func:`protocol_gt`) or "stored" (every stored GT point).
 
     Returns:
         :class:`EvalReport`.
     """
+    if gt not in GT_CHOICES:
+        raise ValueError(f"gt must be one of {GT_CHOICES}, got {gt!r}")
     device = torch.device(device) if device is not None else next(model.parameters()).device
     was_training = model.training
     model.eval()
     unimodal = getattr(getattr(model, "config", None), "unimodal", False)
-    report = EvalReport(threshold=threshold)
+    report = EvalReport(threshold=threshold, gt=gt)
+    policy = gt
     try:
         for batch in tqdm(data, desc="eval", disable=not progress, leave=False):
             image = None if unimodal else batch["image"].to(device)
-            partial, gt = batch["partial"].to(device), batch["gt"].to(device)
+            partial, stored_gt = batch["partial"].to(device), batch["gt"].to(device)
+            target = protocol_gt(stored_gt) if policy == "protocol" else stored_gt
             pred = model(partial, image)
-            m = completion_metrics(pred, gt, threshold)
-            cd, fs = m["cd"].cpu().tolist(), m["fscore"].cpu().tolist()
+            m = completion_metrics(pred, target, threshold)
+            extra: dict[str, list] = {"cd": m["cd"].cpu().tolist(), "fscore": m["fscore"].cpu().tolist()}
             if baseline:
-                base = completion_metrics(partial_baseline(partial, pred.shape[1]), gt, threshold)
-                bcd, bfs = base["cd"].cpu().tolist(), base["fscore"].cpu().tolist()
-            for i in range(len(cd)):
+                rows = [("input", partial, partial.shape[1])]
+                if batch.get("partial_stored") is not None:
+                    counts = batch.get("partial_stored_points")
+                    rows.insert(0, ("baseline", batch["partial_stored"].to(device), counts))
+                for prefix, cloud, count in rows:
+                    b = completion_metrics(partial_baseline(cloud, pred.shape[1]), target, threshold)
+                    extra[f"{prefix}_cd"], extra[f"{prefix}_fscore"] = b["cd"].cpu().tolist(), b["fscore"].cpu().tolist()
+                    extra[f"{prefix}_points"] = (count.tolist() if isinstance(count, torch.Tensor)
+                                                 else [count if count is not None else cloud.shape[1]] * len(pred))
+            for i in range(len(pred)):
                 row = {"category": str(batch["category"][i]), "model": str(batch["model"][i]),
                        "view_partial": int(batch["view_partial"][i]),
-                       "view_image": int(batch["view_image"][i]), "cd": cd[i], "fscore": fs[i]}
-                if baseline:
-                    row.update(baseline_cd=bcd[i], baseline_fscore=bfs[i])
+                       "view_image": int(batch["view_image"][i]),
+                       "gt_points": int(target.shape[1]), "gt_stored_points": int(stored_gt.shape[1])}
+                row.update({k: v[i] for k, v in extra.items()})
                 report.samples.append(row)
     finally:
         model.train(was_training)

@@ -16,6 +16,9 @@ from .ops import nearest_neighbours
 
 CD_SCALE = 1e3
 FSCORE_THRESHOLD = 1e-3
+# Points of the clouds the protocol scores: the completion's, and the GT's after farthest
+# point sampling from index 0 (the release stores 3,500; ``xmfnet.evaluate.protocol_gt``).
+PROTOCOL_POINTS = 2048
 
 
 def completion_metrics(

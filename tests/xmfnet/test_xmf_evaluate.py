@@ -44,18 +44,22 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
 
     again = evaluate_model(model, list(reversed(data)))
     assert again.summary() == report.summary()
-    # The baseline: the partial itself (512 points, the output's count) scored as the completion.
+    # The network-input row: the partial fed to the network (512 points, the output's count)
+    # scored as the completion. These batches carry no stored partial: no stored-partial row.
     b = completion_metrics(data[0]["partial"], data[0]["gt"])
-    assert [s["baseline_cd"] for s in first] == pytest.approx(b["cd"].tolist())
+    assert [s["input_cd"] for s in first] == pytest.approx(b["cd"].tolist())
     summary = report.summary()
-    per_cat = summary["baseline"]["per_category"]
+    per_cat = summary["input_baseline"]["per_category"]
     assert set(per_cat) == set(summary["per_category"])
-    assert summary["baseline"]["mean"]["cd"] == pytest.approx(np.mean([c["cd"] for c in per_cat.values()]))
-    assert "baseline: the partial as completion" in report.to_markdown()
-    # Without it (training's validation): the same model rows, no baseline anywhere.
+    assert summary["input_baseline"]["mean"]["cd"] == pytest.approx(np.mean([c["cd"] for c in per_cat.values()]))
+    assert summary["input_baseline"]["points"] == [512]
+    assert "baseline: the network's input as completion (512 points" in report.to_markdown()
+    assert not summary["baseline"]["per_category"] and summary["baseline"]["mean"] is None
+    assert "stored partial" not in report.to_markdown()
+    # Without them (training's validation): the same model rows, no baseline anywhere.
     bare = evaluate_model(model, data, baseline=False)
     assert [s["cd"] for s in bare.samples] == [s["cd"] for s in report.samples]
-    assert not bare.summary()["baseline"]["per_category"]
+    assert not bare.summary()["input_baseline"]["per_category"]
     assert "baseline" not in bare.to_markdown()
 
 
@@ -68,6 +72,129 @@ def test_partial_baseline_sizes():
     assert partial_baseline(p, 700) is p
     tiled = partial_baseline(p[:, :300], 512)
     assert tiled.shape == (2, 512, 3) and torch.equal(tiled[:, 300:], p[:, :212])
+
+
+def numpy_fps(points: np.ndarray, k: int) -> np.ndarray:
+    """Farthest point sampling of one (N, 3) cloud from index 0, written out in float64:
+    k indices, each the point farthest from those already chosen (first on ties)."""
+    points = points.astype(np.float64)
+    chosen = [0]
+    dist = np.full(len(points), np.inf)
+    for _ in range(k - 1):
+        dist = np.minimum(dist, ((points - points[chosen[-1]]) ** 2).sum(1))
+        chosen.append(int(np.argmax(dist)))
+    return np.array(chosen)
+
+
+def test_protocol_gt_is_fps_2048_of_a_larger_gt(model):
+    """GTs of 3,500 points (the release's count) are scored as their FPS-2048 subset from
+    index 0; ``gt="stored"`` scores all of them, and the two differ."""
+    data = [make_batch(2, n_gt=3500, seed=s) for s in range(2)]
+    protocol = evaluate_model(model, data)
+    stored = evaluate_model(model, data, gt="stored")
+    model.eval()
+    with torch.no_grad():
+        for batch, rows_p, rows_s in zip(data, (protocol.samples[:2], protocol.samples[2:]),
+                                         (stored.samples[:2], stored.samples[2:])):
+            pred = model(batch["partial"], batch["image"])
+            subset = torch.stack([g[numpy_fps(g.numpy(), 2048)] for g in batch["gt"]])
+            want = completion_metrics(pred, subset)
+            assert [r["cd"] for r in rows_p] == pytest.approx(want["cd"].tolist(), rel=1e-6)
+            assert [r["fscore"] for r in rows_p] == pytest.approx(want["fscore"].tolist())
+            every = completion_metrics(pred, batch["gt"])
+            assert [r["cd"] for r in rows_s] == pytest.approx(every["cd"].tolist(), rel=1e-6)
+            # The do-nothing rows are scored against the same GT as the model.
+            base = completion_metrics(batch["partial"], subset)
+            assert [r["input_fscore"] for r in rows_p] == pytest.approx(base["fscore"].tolist())
+    model.train()
+    for a, b in zip(protocol.samples, stored.samples):
+        assert a["cd"] != pytest.approx(b["cd"], rel=1e-3)
+    sp, ss = protocol.summary(), stored.summary()
+    assert (sp["gt"], sp["gt_points"], sp["gt_stored_points"]) == ("protocol", [2048], [3500])
+    assert (ss["gt"], ss["gt_points"], ss["gt_stored_points"]) == ("stored", [3500], [3500])
+    assert "2,048 points by farthest point sampling from index 0 of the stored 3,500" in protocol.to_markdown()
+    assert "the GT as stored (3,500 points)" in stored.to_markdown()
+    # A GT of at most 2,048 points is the protocol's GT as it is.
+    small = [make_batch(2, n_gt=1000)]
+    assert evaluate_model(model, small).summary()["per_category"] == \
+        evaluate_model(model, small, gt="stored").summary()["per_category"]
+    with pytest.raises(ValueError, match="gt must be one of"):
+        evaluate_model(model, small, gt="all")
+
+
+def test_the_stored_partial_row_scores_the_partial_as_stored(model):
+    """The main baseline is ``partial_stored`` (all the stored points, brought to the output's
+    count); the network's input is the second row."""
+    g = torch.Generator().manual_seed(3)
+    batch = make_batch(2, seed=3)
+    stored = torch.cat([batch["partial"], torch.rand(2, 300, 3, generator=g) - 0.5], 1)  # 812 points
+    batch.update(partial_stored=stored, partial_stored_points=torch.tensor([812, 812]))
+    report = evaluate_model(model, [batch])
+    want = completion_metrics(torch.stack([c[numpy_fps(c.numpy(), 512)] for c in stored]), batch["gt"])
+    assert [r["baseline_cd"] for r in report.samples] == pytest.approx(want["cd"].tolist(), rel=1e-6)
+    inp = completion_metrics(batch["partial"], batch["gt"])
+    assert [r["input_cd"] for r in report.samples] == pytest.approx(inp["cd"].tolist(), rel=1e-6)
+    s = report.summary()
+    assert s["baseline"]["points"] == [812] and s["input_baseline"]["points"] == [512]
+    md = report.to_markdown()
+    assert md.index("the stored partial as completion (812 points") < md.index("the network's input as completion")
+
+
+def test_release_like_tree_protocol_gt_and_stored_partial(release_like_shards):
+    """On a tree with 3,500-point GTs: the batches carry all of them (normalised with all of
+    them), the evaluation scores the FPS-2048 subset from index 0 (independently computed from
+    the .dat files), the stored partial row scores the stored partial FPS-reduced from index 0
+    to the completion's count, and skipping the subsampling would change the table."""
+    import pickle
+
+    from vipcdata.loaders import ShardStream, StreamConfig
+    from vipcdata.pairs import PairConfig
+
+    tree, shards = release_like_shards
+    cfg = get_config("small-2048")
+    torch.manual_seed(0)
+    net = XMFnet(cfg)
+    pairs = PairConfig(policy="aligned", points=cfg.num_points, image_size=cfg.image_size,
+                       stored_partial_points=cfg.output_points)
+    split = "train" if (shards / "train.json").is_file() else "test"
+    stream = ShardStream(str(shards / f"{split}.json"),
+                         StreamConfig(batch_size=3, mode="once", shuffle=False, pairs=pairs))
+    batches = list(stream)
+    protocol = evaluate_model(net, batches)
+    every = evaluate_model(net, batches, gt="stored")
+    assert len(protocol.samples) >= 3
+    net.eval()
+    rows = {(r["model"], r["view_partial"]): r for r in protocol.samples}
+    with torch.no_grad():
+        for batch in batches:
+            assert batch["gt"].shape[1] == 3500 and batch["partial_stored"].shape[1] == 2048
+            pred = net(batch["partial"], batch["image"])
+            for b in range(len(pred)):
+                syn, mod, v = batch["category"][b], batch["model"][b], int(batch["view_partial"][b])
+                gt = pickle.load(open(tree / "ShapeNetViPC-GT" / syn / mod / f"{v:02d}.dat", "rb"))
+                part = pickle.load(open(tree / "ShapeNetViPC-Partial" / syn / mod / f"{v:02d}.dat", "rb"))
+                mean = gt.astype(np.float64).mean(0)
+                scale = np.linalg.norm(gt - mean, axis=1).max()
+                gt_n, part_n = (gt - mean) / scale, (part - mean) / scale
+                assert len(part_n) == 2500 and int(batch["partial_stored_points"][b]) == 2500
+                want_part = part_n[numpy_fps(part_n, 2048)]
+                # Same points (near-ties in float32 may swap two of them in the order).
+                got = batch["partial_stored"][b].numpy()
+                np.testing.assert_allclose(got[np.lexsort(got.T)], want_part[np.lexsort(want_part.T)], atol=2e-6)
+                subset = torch.from_numpy(gt_n[numpy_fps(gt_n, 2048)]).float()[None]
+                m = completion_metrics(pred[b:b + 1], subset)
+                r = rows[(mod, v)]
+                assert r["cd"] == pytest.approx(m["cd"].item(), rel=1e-4)
+                assert r["fscore"] == pytest.approx(m["fscore"].item(), abs=1e-6)
+                base = completion_metrics(torch.from_numpy(want_part).float()[None], subset)
+                assert r["baseline_fscore"] == pytest.approx(base["fscore"].item(), abs=2e-3)
+                assert r["baseline_cd"] == pytest.approx(base["cd"].item(), rel=1e-3)
+    sp, se = protocol.summary(), every.summary()
+    assert sp["gt_points"] == [2048] and sp["gt_stored_points"] == [3500]
+    assert sp["mean"]["cd"] != pytest.approx(se["mean"]["cd"], rel=1e-3)
+    assert sp["baseline"]["mean"]["fscore"] != pytest.approx(se["baseline"]["mean"]["fscore"], abs=1e-3)
+    # The stored partial (2,500 points) scores above the network's 512-point input.
+    assert sp["baseline"]["mean"]["fscore"] > sp["input_baseline"]["mean"]["fscore"]
 
 
 def test_summary_aggregation_by_hand():

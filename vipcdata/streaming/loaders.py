@@ -555,7 +555,8 @@ def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int
     ``allocate=False`` nothing is allocated yet (see :meth:`SlotArena.allocate`)."""
     p = config.pairs
     size = p.image_size or 224
-    fields = transport_fields(config.batch_size, p.points, p.gt_points or gt_points, size, size)
+    fields = transport_fields(config.batch_size, p.points, p.gt_points or gt_points, size, size,
+                              stored_points=p.stored_partial_points)
     return SlotArena(num_workers, prefetch_factor + 2, layout_bytes(fields), allocate=allocate)
 
 

@@ -15,10 +15,12 @@ A pair (partial view p, image view i) of one object becomes, in order (the refer
    in uint8.
 
 Batches are dicts (THE CONTRACT, docs/FORMAT.md "Loader batches"): ``partial`` (B, N, 3) float32,
-``gt`` (B, P, 3) float32 (P = 2048 for the release and default trees), ``image`` (B, 3, S, S)
-float32 in [0, 1], ``silhouette`` (B, 1, S, S) float32 in {0, 1}, ``K`` (B, 3, 3), ``R``
-(B, 3, 3), ``t`` (B, 3) float32, ``category`` list[str] (synset ids), ``model`` list[str],
-``view_partial`` (B,) int64, ``view_image`` (B,) int64.
+``gt`` (B, P, 3) float32 (P = 2048 for the default trees, 3,500 for the public release),
+``image`` (B, 3, S, S) float32 in [0, 1], ``silhouette`` (B, 1, S, S) float32 in {0, 1}, ``K``
+(B, 3, 3), ``R`` (B, 3, 3), ``t`` (B, 3) float32, ``category`` list[str] (synset ids), ``model``
+list[str], ``view_partial`` (B,) int64, ``view_image`` (B,) int64; with
+``PairConfig.stored_partial_points`` K > 0 also ``partial_stored`` (B, K, 3) float32 and
+``partial_stored_points`` (B,) int64 (how many points each had as stored).
 """
 
 from __future__ import annotations
@@ -76,6 +78,11 @@ class PairConfig:
             draws for the (object, view) with the tree's seed, so a clean tree's depth shards
             give the partials of a ``--sensor`` tree, the same every epoch (evaluation);
             ``per-epoch``: fresh ones for every pair drawn (an augmentation for training).
+        stored_partial_points: K > 0 adds ``partial_stored`` (B, K, 3) to each batch: the
+            partial as stored (every point, before step 3), in the same frame and
+            normalisation, brought to K points deterministically (:func:`stored_partial_indices`).
+            Evaluation scores it as the do-nothing completion: the partial as a user has it,
+            not the network's resampled input. 0: not made (training).
     """
 
     policy: str = "random"
@@ -89,6 +96,7 @@ class PairConfig:
     release_cameras: ReleaseCameras = field(default_factory=ReleaseCameras)
     sensor: SensorModel | None = None
     sensor_noise: str = "fixed"
+    stored_partial_points: int = 0
 
     def __post_init__(self):
         if self.sensor_noise not in SENSOR_NOISE:
@@ -100,8 +108,8 @@ class PairConfig:
             raise ValueError(f"sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
-        if self.points < 1 or self.gt_points < 0 or self.image_size < 0:
-            raise ValueError("points must be >= 1, gt_points and image_size >= 0")
+        if self.points < 1 or self.gt_points < 0 or self.image_size < 0 or self.stored_partial_points < 0:
+            raise ValueError("points must be >= 1, gt_points, image_size and stored_partial_points >= 0")
 
     @classmethod
     def reference(cls, **overrides) -> "PairConfig":
@@ -118,6 +126,16 @@ def derive_seed(*parts) -> int:
     """A 63-bit seed from any parts (stable across processes and runs)."""
     digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
+
+
+def stored_partial_indices(n: int, count: int) -> np.ndarray | None:
+    """How a stored partial of n points becomes ``count`` points for ``partial_stored``:
+    None when n >= count (farthest point sampling from index 0, the protocol's FPS, done
+    batched at collation; n == count keeps every point in order), else ``arange(count) % n``:
+    every stored point once, the first ``count - n`` twice (no point dropped, multiplicities
+    within one of each other; the reference's in-place ``np.repeat`` then first-N would drop
+    the last points whenever n < count < 2n)."""
+    return None if n >= count else np.arange(count) % n
 
 
 def _resample_indices(n: int, count: int, method: str, rng) -> np.ndarray:
@@ -222,6 +240,8 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
 
     Returns:
         dict: partial (M, 3) float32 in view p's frame (M = N, or all points for ``fps``),
+        partial_stored (all stored points, (M0, 3), or None without
+        ``cfg.stored_partial_points``),
         gt (P, 3) float32 (all points: the normalisation uses them), gt_index (indices to keep
         after normalising, or None), move (3, 3) float64 view p -> view i, image (3|4, h, w)
         uint8 RGB(A) planes (straight alpha) of the S x S image, zero outside them, image_at
@@ -232,6 +252,7 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     cfg, s = obj.cfg, obj.sample
     gt = s.gt_view(i)
     part = s.partial_view(p) if cfg.sensor is None else sensor_view(obj, p, seed)
+    stored = part if cfg.stored_partial_points else None
     n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
     n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
     # A Generator costs ~12 us to make: made on the first draw (fps_start is the seed's).
@@ -245,7 +266,7 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     move = _view_frame_move(s.metadata, p, i) if p != i else np.eye(3)
     image, at, sil, bits = obj.view(i)
     K, R_w, t_w = obj.camera(i)
-    return {"partial": part, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
+    return {"partial": part, "partial_stored": stored, "gt": gt, "gt_index": gt_index, "move": move, "image": image,
             "image_at": at, "image_size": obj.size, "silhouette": sil, "silhouette_bits": bits, "K": K, "R_world": R_w, "t_world": t_w,
             "rotation": obj.rotation(i), "category": s.synset, "model": s.model,
             "view_partial": p, "view_image": i, "fps_start": seed >> 33,
@@ -281,7 +302,9 @@ def normalise(pairs: list[dict]):
     Returns:
         partials: list of (M, 3) float32 in the image view's frame, normalised;
         gts: list of (P', 3) float32 normalised (``gt_index`` applied);
-        mean (B, 3) float32 and scale (B,) float32 of each GT.
+        mean (B, 3) float32 and scale (B,) float32 of each GT;
+        stored: list of the pairs' ``partial_stored`` moved and normalised the same way
+        ((M0, 3) float32 each), or None when the pairs have none.
     """
     gts = [q["gt"] for q in pairs]
     uniform = len({len(g) for g in gts}) == 1
@@ -307,8 +330,11 @@ def normalise(pairs: list[dict]):
                            -mean.astype(np.float64)[:, :, None]], axis=2)
     maps /= scale.astype(np.float64)[:, None, None]
     partials = [_affine(q["partial"], m) for q, m in zip(pairs, maps)]
+    stored = None
+    if pairs[0].get("partial_stored") is not None:
+        stored = [_affine(q["partial_stored"], m) for q, m in zip(pairs, maps)]
     gts = [g if q["gt_index"] is None else g[q["gt_index"]] for g, q in zip(normed, pairs)]
-    return partials, gts, mean, scale
+    return partials, gts, mean, scale, stored
 
 
 def _affine(points: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -352,12 +378,15 @@ def _empty(shape, dtype: torch.dtype, shared: bool) -> torch.Tensor:
 
 
 def transport_fields(batch: int, points: int, gt_points: int, height: int, width: int,
-                     bits: bool = True) -> dict:
+                     bits: bool = True, stored_points: int = 0) -> dict:
     """{name: (shape, numpy dtype)} of the arrays of a transport batch (:func:`collate_pairs`):
-    ``partial``, ``gt``, ``image`` and, with ``bits``, ``silhouette_bits``."""
+    ``partial``, ``gt``, ``image``, with ``bits`` ``silhouette_bits``, and with
+    ``stored_points`` > 0 ``partial_stored``."""
     fields = {"partial": ((batch, points, 3), np.float32),
               "gt": ((batch, gt_points, 3), np.float32),
               "image": ((batch, 3, height, width), np.uint8)}
+    if stored_points:
+        fields["partial_stored"] = ((batch, stored_points, 3), np.float32)
     if bits:
         fields["silhouette_bits"] = ((batch, 1, height, -(-width // 8)), np.uint8)
     return fields
@@ -397,7 +426,7 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
                           f"PairConfig.gt_points")
     h = w = pairs[0]["image_size"]
     fields = transport_fields(B, cfg.points, cfg.gt_points if fps_gt else sizes.pop(), h, w,
-                              bits=image_dtype == "uint8")
+                              bits=image_dtype == "uint8", stored_points=cfg.stored_partial_points)
     # Unpacked when needed: the float contract's silhouettes, or the realism's masks.
     sils = _silhouettes(pairs, w) if realism is not None or image_dtype != "uint8" else None
     if realism is not None:
@@ -429,6 +458,8 @@ def collate_pairs(pairs: list[dict], cfg: PairConfig | None = None,
         "view_partial": np.array([q["view_partial"] for q in pairs], dtype=np.int64),
         "view_image": np.array([q["view_image"] for q in pairs], dtype=np.int64),
     }
+    if cfg.stored_partial_points:
+        small["partial_stored_points"] = np.array([len(q["partial_stored"]) for q in pairs], dtype=np.int64)
     if realism is not None:
         realism.finish(small)
     if shared:  # by value in the worker's message: no shared memory segment each
@@ -452,9 +483,13 @@ def _fill(pairs: list[dict], cfg: PairConfig, fps_gt: bool, starts, out: dict, r
     ``silhouette_bits``) into ``out``, each image through ``realism`` (with the silhouettes
     ``sils``, (S, S) uint8 each, which it may replace) when given; return the GT means (B, 3)
     and scales (B,)."""
-    parts, gts, mean, scale = normalise(pairs)
+    parts, gts, mean, scale, stored = normalise(pairs)
     _stack_points(parts, cfg.points, cfg.sampling == "fps", starts, out["partial"])
     _stack_points(gts, cfg.gt_points, fps_gt, starts, out["gt"])
+    if stored is not None:
+        k = cfg.stored_partial_points
+        tiled = [c if (idx := stored_partial_indices(len(c), k)) is None else c[idx] for c in stored]
+        _stack_points(tiled, k, True, [0] * len(tiled), out["partial_stored"])
     for b, q in enumerate(pairs):
         if realism is None:
             composite(q["image"], cfg.background, out["image"][b], at=q["image_at"])
