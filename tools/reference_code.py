@@ -7,7 +7,9 @@ this module supplies them without editing their checkout:
 * their ``get_graph_feature`` builds index offsets on ``torch.device('cuda')``: the sources are
   copied to a temporary folder with that device replaced by the input tensor's;
 * the compiled ``fps`` and ``chamfer_distance`` extensions: naive PyTorch stand-ins (FPS
-  from index 0, the CUDA kernel's convention; brute-force nearest neighbours);
+  from index 0, the CUDA kernel's convention; brute-force nearest neighbours, returning what
+  the extension their module loads returns: squared distances and indices for the weakly
+  supervised code's, squared distances only for the supervised code's);
 * the weak network imports its PyTorch3D renderer module and plotting / summary libraries
   (matplotlib, scipy.io, torchsummary), none used by ``forward``: stubs where not installed.
 
@@ -60,15 +62,16 @@ def _fps_module() -> types.ModuleType:
     return mod
 
 
-def _chamfer_module() -> types.ModuleType:
+def _chamfer_module(indices: bool = True) -> types.ModuleType:
     class ChamferDistance(torch.nn.Module):
-        """Squared nearest distances both ways and their indices, brute force, as the CUDA
-        extension returns them: (B, N, 3), (B, M, 3) -> (B, N), (B, M), (B, N), (B, M)."""
+        """Squared nearest distances both ways and (``indices``) their indices, brute force, as
+        the CUDA extension returns them: (B, N, 3), (B, M, 3) -> (B, N), (B, M)[, (B, N),
+        (B, M)]. The differences are taken coordinate by coordinate, as the kernel does."""
 
         def forward(self, a, b):
             d = ((a.unsqueeze(2) - b.unsqueeze(1)) ** 2).sum(-1)
             (d1, i1), (d2, i2) = d.min(2), d.min(1)
-            return d1, d2, i1.int(), i2.int()
+            return (d1, d2, i1.int(), i2.int()) if indices else (d1, d2)
 
     mod = types.ModuleType("chamfer_distance")
     mod.ChamferDistance = ChamferDistance
@@ -108,9 +111,11 @@ def _stub_missing_plotting() -> None:
             sys.modules[name] = _placeholder_module(name)
 
 
-def _import_from_copy(reference_dir: str | Path, sources: list[str], module: str):
+def _import_from_copy(reference_dir: str | Path, sources: list[str], module: str,
+                      chamfer_indices: bool = True):
     """Import ``module`` from a temporary copy of their ``sources`` (paths relative to the
-    checkout; a leading ``weakly_supervised/`` is dropped), with the stand-ins installed."""
+    checkout; a leading ``weakly_supervised/`` is dropped), with the stand-ins installed
+    (``chamfer_indices``: which Chamfer extension's return values, see the module docstring)."""
     root = Path(reference_dir)
     import warnings
 
@@ -130,7 +135,8 @@ def _import_from_copy(reference_dir: str | Path, sources: list[str], module: str
         dst = tmp / rel.removeprefix("weakly_supervised/")
         dst.parent.mkdir(parents=True, exist_ok=True)
         dst.write_text(src.read_text().replace("torch.device('cuda')", "x.device"))
-    sys.modules.update(fps=_fps_module(), chamfer_distance=_chamfer_module(), renderer=_renderer_module())
+    sys.modules.update(fps=_fps_module(), chamfer_distance=_chamfer_module(chamfer_indices),
+                       renderer=_renderer_module())
     _stub_missing_plotting()
     sys.path.insert(0, str(tmp))
     try:
@@ -145,6 +151,15 @@ def load_reference_dataset(reference_dir: str | Path):
     dataset root, status) -> (image, gt, 3,500-point partial) items."""
     return _import_from_copy(reference_dir, ["dataloader.py", "config.py", "decoder/utils/utils.py"],
                              "dataloader").ViPCDataLoader
+
+
+def load_reference_eval(reference_dir: str | Path):
+    """The supervised code's utilities as their ``eval.py`` uses them, with the stand-ins:
+    ``farthest_point_sample(xyz (B, N, 3), n) -> (B, n, 3)``, ``L2_ChamferEval_1000`` (the
+    batch's mean squared distances both ways, summed, x 1000) and ``F1Score`` (per cloud,
+    threshold 0.001 on squared distances), from ``decoder/utils/utils.py``."""
+    return _import_from_copy(reference_dir, ["decoder/utils/utils.py"], "decoder.utils.utils",
+                             chamfer_indices=False)
 
 
 def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.Module:
