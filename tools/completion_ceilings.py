@@ -8,8 +8,10 @@ TREE is a ShapeNet-ViPC-layout tree with train_list.txt / test_list.txt (``vipc 
 Every cloud is moved into the object's world frame (the metrics do not change under a rotation;
 across objects only the world frame is shared). Rows, over the test split's (object, view) pairs:
 
-* partial: the view's partial, ``--points`` random points of it tiled to the GT's count, scored
-  as the completion (the baseline of every ``xmfnet eval`` table);
+* partial, as stored: the view's partial with all its stored points, brought to the scored GT's
+  count (FPS from index 0, or tiled), scored as the completion (the first baseline row of every
+  ``xmfnet eval`` table);
+* partial, network input: ``--points`` random points of it tiled the same way (the second row);
 * retrieval: the training GT of the same category nearest to that partial (mean squared
   partial -> GT distance), alone and as the partial's points plus the farthest points of it;
 * oracle: per test object, the training GT of its category with the best F-score against the
@@ -30,7 +32,7 @@ import torch
 
 from vipcdata import layout
 from vipcdata.cameras import reference_rotation
-from xmfnet.evaluate import partial_baseline
+from xmfnet.evaluate import partial_baseline, protocol_gt
 from xmfnet.metrics import FSCORE_THRESHOLD, completion_metrics
 from xmfnet.ops import nearest_neighbours, sample_farthest_points
 
@@ -67,7 +69,7 @@ def ceilings(tree: Path, points: int, seed: int) -> dict[str, dict[str, list[tup
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for key in sorted({k for k, _ in layout.read_list(tree / "test_list.txt")}, key=str):
         gt, parts, rots = world_clouds(tree, key)
-        target = normalised(gt, gt)
+        target = protocol_gt(normalised(gt, gt))  # normalised with every stored point, as the loaders
         bank = torch.cat(train[key.synset])  # (T, M, 3)
         views_bank = torch.cat(seen[key.synset])  # (T x V, M, 3)
         scores = completion_metrics(bank, target.expand(len(bank), -1, -1))
@@ -77,7 +79,8 @@ def ceilings(tree: Path, points: int, seed: int) -> dict[str, dict[str, list[tup
         for view, rot in zip(parts, rots):
             part = normalised(view[rng.choice(len(view), points, replace=len(view) < points)], gt)
             to_view = torch.from_numpy(rot.T).float()
-            preds = [("partial", partial_baseline(part, target.shape[1]), target)]
+            preds = [("partial, as stored", partial_baseline(normalised(view, gt), target.shape[1]), target),
+                     ("partial, network input", partial_baseline(part, target.shape[1]), target)]
             for name, frame, shapes in (("world frame", None, bank), ("camera frame", to_view, views_bank)):
                 # camera frame: the pair's view frame, which the network sees (a rotation of the
                 # world frame the same for the partial and the GT)

@@ -3,7 +3,7 @@ decoder's points alone and of the partial's points it copies, on a test split.
 
 Usage: python tools/fscore_parts.py --checkpoint RUN/checkpoints/last.pt --shards SHARDS_DIR [--split test]
 
-The copied points alone score what the partial-as-completion baseline scores; the decoder's
+The copied points alone score what the network-input baseline row scores; the decoder's
 points must be both precise (near the surface) and spread over the missing part to add to it.
 """
 
@@ -16,6 +16,7 @@ import torch
 
 from vipcdata.loaders import ShardStream, StreamConfig
 from vipcdata.pairs import PairConfig
+from xmfnet.evaluate import protocol_gt
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
 
@@ -40,7 +41,7 @@ def main():
             made = pred.shape[1] - cfg.keep_points  # the decoder's points come first
             for part, pts in (("output", pred), ("decoder points", pred[:, :made]),
                               ("copied partial points", pred[:, made:])):
-                m = completion_metrics(pts, batch["gt"])
+                m = completion_metrics(pts, protocol_gt(batch["gt"]))
                 for k in ("cd", "fscore", "precision", "recall"):
                     sums.setdefault(part, {}).setdefault(k, []).extend(m[k].tolist())
     print("| points | count | CD x1e3 | F-score | precision | recall |\n|---|---:|---:|---:|---:|---:|")

@@ -15,6 +15,7 @@ import torch
 
 from vipcdata.loaders import ShardStream, StreamConfig
 from vipcdata.pairs import PairConfig
+from xmfnet.evaluate import protocol_gt
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
 
@@ -39,7 +40,7 @@ def main():
             # The stream is sorted by object, so a shift by half the batch lands on another object.
             for name, img in (("own image", image), ("another pair's image", image.roll(len(image) // 2, 0)),
                               ("black image", torch.zeros_like(image))):
-                m = completion_metrics(model(batch["partial"], img), batch["gt"])
+                m = completion_metrics(model(batch["partial"], img), protocol_gt(batch["gt"]))
                 for k in ("cd", "fscore"):
                     sums.setdefault(name, {}).setdefault(k, []).extend(m[k].tolist())
     print("| image | CD x1e3 | F-score |\n|---|---:|---:|")

@@ -213,8 +213,10 @@ def _no_mixup(batch: dict, generator: torch.Generator) -> dict:
 
 
 def _loader(shards: Path, split: str, cfg: XMFnetConfig, batch: int, mode: str, seed: int,
-            category: str | None, workers: int, device: str):
-    pairs = PairConfig(points=cfg.num_points, image_size=cfg.image_size)
+            category: str | None, workers: int, device: str, stored: int = 0):
+    """``stored`` > 0: batches carry the stored partial at that count (the evaluation's first
+    baseline row)."""
+    pairs = PairConfig(points=cfg.num_points, image_size=cfg.image_size, stored_partial_points=stored)
     stream = ShardStream(str(shards / f"{split}.json"),
                          StreamConfig(batch_size=batch, mode=mode, seed=seed, pairs=pairs, shuffle=mode != "once",
                                       categories=(category,) if category else ()))
@@ -260,7 +262,7 @@ def execute(run: Run, scale: Scale, shards: Path, out: Path, device: str, worker
         (folder / "time.json").write_text(json.dumps({"train_s": spent + time.perf_counter() - t0}))
     train_s = spent + time.perf_counter() - t0
     t1 = time.perf_counter()
-    test = _loader(shards, "test", net, 32, "once", 0, synset, workers, device)
+    test = _loader(shards, "test", net, 32, "once", 0, synset, workers, device, stored=net.output_points)
     report = evaluate_model(trainer.model, test, device=device)
     report.save(folder / "eval")
     result = {"run": run.key, "ablation": ab.name, "seed": run.seed, "category": run.category,
@@ -293,18 +295,25 @@ def _pm(stat: tuple[float, float, int], digits: int = 3) -> str:
     return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
 
 
+BASELINE_LABEL = "partial only: the stored partial (all its points) as the completion"
+INPUT_LABEL = "partial only: the network's input as the completion"
+
+
 def collect(results: list[dict[str, Any]]) -> dict[str, dict[int, dict[str, Any]]]:
     """ablation -> seed -> merged per-category numbers of that (ablation, seed), whether one model
     covered every category or one model per category did."""
     merged: dict[str, dict[int, dict[str, Any]]] = {}
     for r in results:
-        slot = merged.setdefault(r["ablation"], {}).setdefault(r["seed"], {"cats": {}, "base": {}, "views": {}})
+        slot = merged.setdefault(r["ablation"], {}).setdefault(r["seed"], {"cats": {}, "base": {}, "input": {},
+                                                                         "views": {}})
         s = r["summary"]
         for cat, m in s["per_category"].items():
             slot["cats"][cat] = m
             slot["views"][cat] = s["per_view"][cat]
             if cat in s["baseline"]["per_category"]:
                 slot["base"][cat] = s["baseline"]["per_category"][cat]
+            if cat in s.get("input_baseline", {}).get("per_category", {}):
+                slot["input"][cat] = s["input_baseline"]["per_category"][cat]
     return merged
 
 
@@ -336,14 +345,19 @@ def tables(results: list[dict[str, Any]], expected: list[Run], seconds: float | 
              + (f" Wall time of this invocation: {seconds / 60:.1f} min." if seconds else ""), "",
              "### Mean over categories (CD x10^3 on squared distances, F-score@0.001; mean ± std over seeds)", "",
              "| method | seeds | CD | F-score | best view CD | worst view CD |", "|---|---:|---:|---:|---:|---:|"]
-    base_rows = [slot for b in merged.values() for slot in b.values() if all(c in slot["base"] for c in cats)]
-    if base_rows and cats:
-        slot = base_rows[0]  # fixed pairing seed and output size: the same for every run
-        bcd = float(np.mean([slot["base"][c]["cd"] for c in cats]))
-        bf = float(np.mean([slot["base"][c]["fscore"] for c in cats]))
-        lines.append(f"| partial only (the partial scored as the completion) | - | {bcd:.3f} | {bf:.3f} | | |")
-        data["baseline"] = {"cd": bcd, "fscore": bf,
-                            "per_category": {c: slot["base"][c] for c in cats}}
+    # The partial scored as the completion: as stored (every point, brought to the output's
+    # count), then as the network's input. Fixed pairing seed and output size: the same for
+    # every run.
+    base_labels = {}
+    for field, key, label in (("base", "baseline", BASELINE_LABEL), ("input", "input_baseline", INPUT_LABEL)):
+        base_rows = [slot for b in merged.values() for slot in b.values() if all(c in slot[field] for c in cats)]
+        if base_rows and cats:
+            slot = base_rows[0]
+            bcd = float(np.mean([slot[field][c]["cd"] for c in cats]))
+            bf = float(np.mean([slot[field][c]["fscore"] for c in cats]))
+            lines.append(f"| {label} | - | {bcd:.3f} | {bf:.3f} | | |")
+            data[key] = {"cd": bcd, "fscore": bf, "per_category": {c: slot[field][c] for c in cats}}
+            base_labels[key] = label
     for name in order:
         by_seed = merged[name]
         row = {k: _stats(_seed_values(by_seed, cats, f)) for k, f in
@@ -359,9 +373,9 @@ def tables(results: list[dict[str, Any]], expected: list[Run], seconds: float | 
         lines += ["", f"### {title} (mean ± std over seeds)", "",
                   "| method | " + " | ".join(cat_names[c] for c in cats) + " |",
                   "|---|" + "---:|" * len(cats)]
-        if "baseline" in data:
-            lines.append("| partial only | " + " | ".join(f"{data['baseline']['per_category'][c][key]:.3f}"
-                                                         for c in cats) + " |")
+        for base, label in base_labels.items():
+            lines.append(f"| {label} | " + " | ".join(f"{data[base]['per_category'][c][key]:.3f}"
+                                                      for c in cats) + " |")
         for name in order:
             lines.append(f"| {names[name].label} | "
                          + " | ".join(_pm(data["rows"][name]["per_category"][c][key]) for c in cats) + " |")

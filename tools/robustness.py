@@ -126,7 +126,7 @@ def table(results: list[dict], trainings: list[str], evals: list[str]) -> list[s
         return f"{statistics.mean(vals):.2f} +- {sd:.2f}" if key == "cd" else \
             f"{statistics.mean(vals):.3f} +- {sd:.3f}"
 
-    lines = ["| evaluated on | baseline (partial as completion) | "
+    lines = ["| evaluated on | baseline (the stored partial as completion) | "
              + " | ".join(f"trained {t}" for t in trainings) + " |",
              "|---|---|" + "---|" * len(trainings)]
     for eval_name in evals:

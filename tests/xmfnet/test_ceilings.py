@@ -59,6 +59,9 @@ def test_a_test_object_that_is_a_training_object_is_recalled_exactly(tool, small
     for frame in ("world frame", "camera frame"):
         assert all(f == 1.0 for _, f in rows[f"retrieval, {frame}"][twin.synset]), frame
     views = len(layout.read_rendering_metadata(layout.rendering_dir(tree, twin) / "rendering_metadata.txt"))
-    assert len(rows["partial"][twin.synset]) == views
+    assert len(rows["partial, network input"][twin.synset]) == views
+    # the stored partial (all 256 points) is scored, not the 64-point input: it covers more
+    stored, given = rows["partial, as stored"][twin.synset], rows["partial, network input"][twin.synset]
+    assert len(stored) == views and np.mean([f for _, f in stored]) > np.mean([f for _, f in given])
     every, = rows["coverage: every view's partial together"][twin.synset]
     assert 0 < every[0] <= 1 and every[0] >= max(x[0] for x in rows["coverage: one view's stored partial"][twin.synset])

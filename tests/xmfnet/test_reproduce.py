@@ -47,7 +47,9 @@ def test_quick_study_has_every_row_and_column(study):
     # every method row of the three tables, plus the partial-only row in each
     for a in tool.ABLATIONS:
         assert md.count(f"| {a.label} |") == 3, a.label
-    assert md.count("| partial only") == 3
+    assert md.count("| partial only: the stored partial (all its points)") == 3
+    assert md.count("| partial only: the network's input") == 3
+    assert data["input_baseline"]["cd"] > 0 and 0 < data["input_baseline"]["fscore"] < 1
     assert "| method | airplane | chair |" in md
     assert "Not finished" not in md
     # runs differ: seeds and ablations are really different trainings
