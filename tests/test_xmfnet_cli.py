@@ -543,3 +543,33 @@ def test_sensor_partials_from_a_clean_trees_depth_shards(tmp_path):
     assert result.exit_code == 2 and "--sensor must be one of" in result.output
     for command in ("train", "eval"):
         assert "--sensor" in CliRunner().invoke(xmf, [command, "--help"]).output
+
+
+def test_eval_scores_the_protocols_gt_of_a_release_like_tree(release_like_shards, tmp_path):
+    """3,500-point GTs: the default scores their FPS-2048 subset and says so; --gt stored
+    scores every point, named as such; the table's do-nothing rows name their points."""
+    _, shards = release_like_shards
+    ckpt = tmp_path / "ref.pth"
+    _reference_file(ckpt, "small")
+    split = "train" if (shards / "train.json").is_file() else "test"
+    out = {}
+    for gt in ("protocol", "stored"):
+        result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(ckpt), "--shards", str(shards),
+                                          "--split", split, "--workers", "0", "--pairing", "reference-aligned",
+                                          "--gt", gt, "--out", str(tmp_path / gt)])
+        assert result.exit_code == 0, result.output
+        out[gt] = (json.loads((tmp_path / gt / "metrics.json").read_text()),
+                   (tmp_path / gt / "metrics.md").read_text(), result.output)
+    (p, p_md, p_out), (s, s_md, _) = out["protocol"], out["stored"]
+    assert (p["gt"], p["gt_points"], p["gt_stored_points"]) == ("protocol", [2048], [3500])
+    assert (s["gt"], s["gt_points"]) == ("stored", [3500])
+    assert p_md.startswith("Scored against the protocol's GT: 2,048 points by farthest point sampling from index 0")
+    assert s_md.startswith("Scored against the GT as stored (3,500 points)")
+    assert "Scored against the protocol's GT" in p_out
+    assert p["mean"]["cd"] != pytest.approx(s["mean"]["cd"], rel=1e-3)
+    assert p["baseline"]["mean"]["fscore"] != pytest.approx(s["baseline"]["mean"]["fscore"], abs=1e-3)
+    # the stored partials (2,500 points) brought to the small network's 512 output points
+    assert p["baseline"]["points"] == [2500] and p["input_baseline"]["points"] == [512]
+    assert "the stored partial as completion (2,500 points" in p_md
+    rows = [json.loads(x) for x in (tmp_path / "protocol" / "samples.jsonl").read_text().splitlines()]
+    assert rows and all(r["view_partial"] == r["view_image"] for r in rows)  # reference-aligned

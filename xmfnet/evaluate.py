@@ -232,7 +232,8 @@ def evaluate_model(
         threshold: F-score threshold on squared distance.
         baseline: also score the do-nothing completions, each brought to the completion's
             count: the stored partial ("partial_stored"; ``baseline_*`` per sample, only for
-            batches that carry it) and the network's input ("partial"; ``input_*``).
+            batches that carry it) and the network's input ("partial", FPS-reduced from index 0
+            to the model's ``num_points`` when longer, as the network does; ``input_*``).
         gt: "protocol" (:func:`protocol_gt`) or "stored" (every stored GT point).
 
     Returns:
@@ -255,7 +256,11 @@ def evaluate_model(
             m = completion_metrics(pred, target, threshold)
             extra: dict[str, list] = {"cd": m["cd"].cpu().tolist(), "fscore": m["fscore"].cpu().tolist()}
             if baseline:
-                rows = [("input", partial, partial.shape[1])]
+                # What the network reads: it FPS-reduces a longer partial (the reference pairing's
+                # 3,500 padded points) to its num_points from index 0.
+                width = getattr(getattr(model, "config", None), "num_points", partial.shape[1])
+                seen = sample_farthest_points(partial, width)[0] if partial.shape[1] > width else partial
+                rows = [("input", seen, seen.shape[1])]
                 if batch.get("partial_stored") is not None:
                     counts = batch.get("partial_stored_points")
                     rows.insert(0, ("baseline", batch["partial_stored"].to(device), counts))
