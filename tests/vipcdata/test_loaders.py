@@ -456,6 +456,42 @@ def test_fps_collation_against_a_naive_reference():
         assert np.array_equal(out["partial"][b].numpy(), want), b
 
 
+def test_stored_partial_against_a_naive_reference(ours_shards):
+    """``partial_stored``: every stored point, normalised like ``partial``, FPS from index 0 to
+    K when longer, tiled when shorter; the same through the loader's worker transport."""
+    from vipcdata.streaming.pairs import normalise
+
+    rng = np.random.default_rng(6)
+    base = {"image": np.zeros((3, 2, 2), np.uint8), "image_at": (0, 0), "image_size": 2,
+            "silhouette": np.zeros((2, 2), np.uint8),
+            "K": np.eye(3), "R_world": np.eye(3), "t_world": np.zeros(3), "rotation": np.eye(3),
+            "move": np.eye(3), "gt_index": None, "category": "x", "model": "m",
+            "view_partial": 0, "view_image": 0, "where": "test", "fps_start": 7}
+    sizes = [40, 16, 10]
+    pairs = []
+    for n in sizes:
+        stored = rng.random((n, 3), dtype=np.float32)
+        pairs.append(dict(base, partial=stored[:8], partial_stored=stored,
+                          gt=rng.random((20, 3), dtype=np.float32)))
+    out = collate_pairs(pairs, PairConfig(points=8, stored_partial_points=16))
+    stored = normalise(pairs)[4]
+    assert out["partial_stored_points"].tolist() == sizes
+    for b, cloud in enumerate(stored):
+        n = len(cloud)
+        want = cloud[naive_fps(cloud, 16, 0)] if n > 16 else cloud[[i % n for i in range(16)]]
+        assert np.allclose(out["partial_stored"][b].numpy(), want, atol=1e-6), b
+    # through workers (uint8 transport, shared-memory slots): the same batch as in-process
+    cfg = StreamConfig(batch_size=4, mode="once", shuffle=False,
+                       pairs=PairConfig(points=64, stored_partial_points=300))
+    direct = batches(ShardStream(ours_shards / "train.json", cfg))[0]
+    moved = next(iter(make_loader(ShardStream(ours_shards / "train.json", cfg), num_workers=1)))
+    assert direct["partial_stored"].shape == (4, 300, 3)
+    assert torch.equal(moved["partial_stored"], direct["partial_stored"])
+    assert torch.equal(moved["partial_stored_points"], direct["partial_stored_points"])
+    assert "partial_stored" not in batches(ShardStream(ours_shards / "train.json", StreamConfig(
+        batch_size=4, mode="once", shuffle=False, pairs=PairConfig(points=64))))[0]
+
+
 def test_reference_preset_matches_the_reader_on_the_release(release_tree, release_shards):
     # 137 px images resized at shard time, as the reference resizes them at load time (Pillow's
     # bilinear filter): the same image pixels; clouds to float rounding.
