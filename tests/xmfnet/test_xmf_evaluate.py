@@ -241,3 +241,11 @@ def test_complete_from_checkpoint(tmp_path):
     torch.testing.assert_close(complete(loaded, partial, img[0]), out)
     with pytest.raises(ValueError):
         complete(loaded, partial, None)
+
+
+def test_validation_during_training_scores_the_protocols_gt(tmp_path):
+    tr = Trainer(get_config("small"), TrainConfig(), tmp_path, progress=False)
+    data = [make_batch(2, n_gt=3500, seed=4)]
+    val = tr._validate(data)
+    assert val["val_cd"] == pytest.approx(evaluate_model(tr.model, data).summary()["mean"]["cd"])
+    assert val["val_cd"] != pytest.approx(evaluate_model(tr.model, data, gt="stored").summary()["mean"]["cd"], rel=1e-3)
