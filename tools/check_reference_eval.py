@@ -23,8 +23,8 @@ sides get the same pairs and views:
 Their eval.py averages batch means over shuffled batches of 128 with the last one dropped; here
 every pair is scored on its own (their functions on one-cloud batches), so both tables are means
 over the same pairs, per category and over categories, and the per-pair scores can be compared.
-Prints both tables and the differences; exits 1 when a mean or a pair differs by more than
-``--tolerance`` (default 1e-4) in CD x 10^3 or F-score.
+Prints both tables and the differences; exits 1 when a mean differs by more than ``--tolerance``
+(default 1e-4) in CD x 10^3 or F-score, or a pair does (its CD relative to max(1, CD)).
 """
 
 from __future__ import annotations
@@ -159,7 +159,8 @@ def main() -> int:
     s_theirs = EvalReport(theirs).summary()
     key = lambda r: (r["category"], r["model"], r["view_partial"])  # noqa: E731
     by_key = {key(r): r for r in theirs}
-    pair_cd = max(abs(r["cd"] - by_key[key(r)]["cd"]) for r in ours)
+    # Per pair relative to max(1, |theirs|): a CD of 50 holds float32 rounding of ~1e-5 relative.
+    pair_cd = max(abs(r["cd"] - by_key[key(r)]["cd"]) / max(1.0, abs(by_key[key(r)]["cd"])) for r in ours)
     pair_f = max(abs(r["fscore"] - by_key[key(r)]["fscore"]) for r in ours)
     print(f"torch {torch.__version__}; {len(ours)} pairs, views {args.views}; xmfnet eval scored against "
           f"{meta['gt_selection']}")
@@ -170,7 +171,7 @@ def main() -> int:
     print("\n| difference (ours - theirs) | CD x1e3 | F-score |\n|---|---:|---:|")
     for name, (a, b) in diffs.items():
         print(f"| {name} | {a['cd'] - b['cd']:+.2e} | {a['fscore'] - b['fscore']:+.2e} |")
-    print(f"| largest per pair (absolute) | {pair_cd:.2e} | {pair_f:.2e} |")
+    print(f"| largest per pair (CD relative to max(1, CD), F absolute) | {pair_cd:.2e} | {pair_f:.2e} |")
     worst = max([pair_cd, pair_f] + [abs(a[m] - b[m]) for a, b in diffs.values() for m in ("cd", "fscore")])
     if worst > args.tolerance:
         print(f"FAIL: differences up to {worst:.2e} > {args.tolerance}")
