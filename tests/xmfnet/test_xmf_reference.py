@@ -169,6 +169,7 @@ def test_edgeconv_gradients_match_the_explicit_form():
 def test_edge_pool_equals_explicit_sort():
     g = torch.Generator().manual_seed(2)
     B, N, C, k, keep = 2, 30, 4, 5, 11
+    torch.manual_seed(0)  # the scorer's initial weights: not left to the tests that ran before
     pool = EdgePool(C, k, keep).double()
     with torch.no_grad():
         pool.score.bias.fill_(-0.2)  # over half the scores clipped to 0 by the ReLU
