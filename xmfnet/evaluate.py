@@ -183,7 +183,8 @@ def protocol_gt(gt: torch.Tensor, points: int = PROTOCOL_POINTS) -> torch.Tensor
     """The GT that the protocol scores against: a stored GT of more than ``points`` points
     reduced by farthest point sampling from index 0 (the authors' evaluation: FPS of the
     release's 3,500-point GT to 2,048, after normalising with all of them); smaller GTs as
-    they are. Scoring against all 3,500 release points instead raises F-score by ~0.03.
+    they are. A denser GT puts a GT point nearer to every predicted one, so scoring all the
+    stored points would raise the F-score above the published protocol's.
 
     Args:
         gt: (B, M, 3) float, normalised; points: the protocol's count.
@@ -246,12 +247,11 @@ def evaluate_model(
     model.eval()
     unimodal = getattr(getattr(model, "config", None), "unimodal", False)
     report = EvalReport(threshold=threshold, gt=gt)
-    policy = gt
     try:
         for batch in tqdm(data, desc="eval", disable=not progress, leave=False):
             image = None if unimodal else batch["image"].to(device)
             partial, stored_gt = batch["partial"].to(device), batch["gt"].to(device)
-            target = protocol_gt(stored_gt) if policy == "protocol" else stored_gt
+            target = protocol_gt(stored_gt) if gt == "protocol" else stored_gt
             pred = model(partial, image)
             m = completion_metrics(pred, target, threshold)
             extra: dict[str, list] = {"cd": m["cd"].cpu().tolist(), "fscore": m["fscore"].cpu().tolist()}
