@@ -132,8 +132,8 @@ def stored_partial_indices(n: int, count: int) -> np.ndarray | None:
     """How a stored partial of n points becomes ``count`` points for ``partial_stored``:
     None when n >= count (farthest point sampling from index 0, the protocol's FPS, done
     batched at collation; n == count keeps every point in order), else ``arange(count) % n``:
-    every stored point once, the first ``count - n`` twice (no point dropped, multiplicities
-    within one of each other; the reference's in-place ``np.repeat`` then first-N keeps only
+    the cloud tiled, every stored point ``count // n`` or ``count // n + 1`` times (no point
+    dropped, multiplicities within one of each other; the reference's in-place ``np.repeat`` then first-N keeps only
     the first ceil(count / r) points, r = count // n + 1, dropping the last ones of most
     partials)."""
     return None if n >= count else np.arange(count) % n
