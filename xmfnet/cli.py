@@ -297,10 +297,13 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     trainer = Trainer(model_cfg, train_cfg, out, resample=resample, mixup=mixup, device=device,
                       progress=not no_progress)
     last = trainer.checkpoint_dir / "last.pt"
-    if resume and last.exists():
+    # Rank 0 decides and reads (only it writes checkpoints; other nodes' --out may lack them).
+    if resume and trainer.checkpoint_exists(last):
         try:
             changes = trainer.load_checkpoint(last, allow_changes=allow_changes)
         except ResumeMismatch as e:
+            raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
+        except CheckpointError as e:
             raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
                    + (" (--init-from ignored)" if init_from else "")

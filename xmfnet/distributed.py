@@ -84,6 +84,17 @@ def all_reduce_mean(values: dict[str, float], ctx: DistContext) -> dict[str, flo
     return dict(zip(keys, buf.tolist()))
 
 
+def broadcast_object(obj, ctx: DistContext):
+    """Rank 0's ``obj`` (any picklable value) on every rank; ``obj`` itself when not
+    distributed. Other ranks' arguments are ignored: only rank 0 needs to compute it, which is
+    how a decision that depends on rank 0's node-local disk reaches every node."""
+    if not ctx.distributed:
+        return obj
+    box = [obj if ctx.is_main else None]
+    dist.broadcast_object_list(box, src=0, device=ctx.device if dist.get_backend() == "nccl" else None)
+    return box[0]
+
+
 def gather_lists(items: list, ctx: DistContext) -> list:
     """The concatenation over ranks of every rank's list of picklable items, in rank order,
     on every rank (the list itself when not distributed)."""

@@ -49,7 +49,7 @@ from tqdm import tqdm
 from vipcdata.cameras import scale_intrinsics
 
 from .config import TrainConfig, XMFnetConfig, _tupled
-from .distributed import DistContext, all_reduce_mean, barrier, gather_lists, init_distributed
+from .distributed import DistContext, all_reduce_mean, barrier, broadcast_object, gather_lists, init_distributed
 from .losses import (
     chamfer_l1,
     density_aware_chamfer,
@@ -479,8 +479,41 @@ class Trainer:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
         return network, options
 
+    def checkpoint_exists(self, path: str | os.PathLike) -> bool:
+        """Whether ``path`` exists on rank 0, on every rank (collective under DDP).
+
+        Only rank 0 writes checkpoints, so with ``out_dir`` on node-local disk the other
+        nodes have none: each rank looking for itself would split the ranks into resuming and
+        fresh ones (a hang in mismatched collectives). Rank 0's answer is everyone's.
+        """
+        return bool(broadcast_object(Path(path).exists() if self.ctx.is_main else None, self.ctx))
+
+    def read_resume_state(self, path: str | os.PathLike) -> dict[str, Any]:
+        """The checkpoint dict at ``path``, read by rank 0 alone and broadcast to every rank
+        (collective under DDP; other ranks never open the file, which their node may lack).
+
+        Raises:
+            CheckpointError (``xmfnet.checkpoints``) on every rank when rank 0 cannot read it.
+        """
+        from .checkpoints import CheckpointError, read_checkpoint
+
+        payload: tuple[str, Any] | None = None
+        if self.ctx.is_main:
+            try:
+                payload = ("ok", read_checkpoint(path))
+            except CheckpointError as e:
+                payload = ("error", str(e))
+        kind, value = broadcast_object(payload, self.ctx)
+        if kind == "error":
+            raise CheckpointError(value)
+        return value
+
     def load_checkpoint(self, path: str | os.PathLike, allow_changes: bool = False) -> list[str]:
         """Restore a :meth:`save_checkpoint` file (``torch.load(weights_only=True)``).
+
+        Collective under DDP: rank 0 reads the file and broadcasts its contents (model,
+        optimizer, schedule, counters, every rank's RNG states), so all ranks restore the same
+        state whether or not their node has the file, and all raise the same error if any.
 
         The network must be this trainer's. Other options (learning rate and schedule, mode,
         batch size, losses, AMP, seed, world size) must match too unless ``allow_changes``:
@@ -495,7 +528,7 @@ class Trainer:
         Raises:
             ResumeMismatch listing every difference.
         """
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = self.read_resume_state(path)
         network, options = self.resume_differences(ckpt)
         if network or (options and not allow_changes):
             what = "another network" if network else "other options"
@@ -583,13 +616,14 @@ def run_training(
 ) -> Trainer:
     """Train (or continue training) in ``out_dir``: the entry point for the CLI.
 
-    With ``resume`` and an existing ``out_dir/checkpoints/last.pt``, training continues
-    from it exactly (same batches, RNG streams, LR schedule). Returns the trainer.
+    With ``resume`` and an existing ``out_dir/checkpoints/last.pt`` on rank 0, training
+    continues from it exactly (same batches, RNG streams, LR schedule) on every rank, whether
+    or not the other nodes' ``out_dir`` has it. Returns the trainer.
     """
     trainer = Trainer(model_config, train_config, out_dir, resample=resample, mixup=mixup, device=device,
                       progress=progress)
     last = trainer.checkpoint_dir / "last.pt"
-    if resume and last.exists():
+    if resume and trainer.checkpoint_exists(last):
         trainer.load_checkpoint(last)
     trainer.fit(data, train_config.epochs, val_data=val_data)
     return trainer

@@ -38,3 +38,39 @@ def test_torchrun_two_processes_gloo_keeps_replicas_equal(tmp_path):
     assert not torch.equal(ckpt["rng"]["augment"][0], ckpt["rng"]["augment"][1])
     for name, p in r0["params"].items():
         assert torch.equal(ckpt["model"][name], p)
+
+
+def _ranks(out: Path, phase: str) -> list[dict]:
+    return [torch.load(p, weights_only=True) for p in sorted((out / "ranks").glob(f"{phase}-rank*.pt"))]
+
+
+def test_resume_on_two_nodes_when_only_rank0_has_the_checkpoint(tmp_path):
+    """Two simulated nodes, each with its own node-local --out: rank 0 stops mid-epoch and
+    writes the checkpoint on node 0 only. The resumed run must neither hang nor mix fresh and
+    resumed ranks: both ranks take rank 0's state and end bit-identical to an uninterrupted
+    2-rank run."""
+    from ddp_launch import free_port, run_nodes, torchrun_args
+
+    worker = str(HERE / "xmf_resume_worker.py")
+    node = [tmp_path / "node0", tmp_path / "node1"]
+    full = tmp_path / "full"
+    # the interrupted run (one node suffices to write node 0's checkpoint) beside the uninterrupted one
+    stop_full = run_nodes([torchrun_args(2) + [worker, str(node[0]), "stop"],
+                           torchrun_args(2) + [worker, str(full), "full"]], tmp_path, timeout=300)
+    for proc in stop_full:
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert (node[0] / "checkpoints" / "last.pt").exists() and not node[1].exists()
+
+    port = free_port()
+    procs = run_nodes([torchrun_args(1, nodes=2, node_rank=r, port=port) + [worker, str(node[r]), "resume"]
+                       for r in (0, 1)], tmp_path, timeout=240)
+    for proc in procs:
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    (r0,), (r1,) = _ranks(node[0], "resume"), _ranks(node[1], "resume")
+    reference = {r["rank"]: r for r in _ranks(full, "full")}
+    assert (r0["rank"], r1["rank"]) == (0, 1)
+    assert r0["step"] == r1["step"] == reference[0]["step"] == 4
+    for got, rank in ((r0, 0), (r1, 1)):  # parameters and each rank's own buffers
+        for name, value in reference[rank]["state"].items():
+            assert torch.equal(got["state"][name], value), (rank, name)
+    assert not (node[1] / "checkpoints").exists()  # rank 1 never writes
