@@ -545,3 +545,40 @@ def test_sensor_partials_from_a_clean_trees_depth_shards(tmp_path):
     assert result.exit_code == 2 and "--sensor must be one of" in result.output
     for command in ("train", "eval"):
         assert "--sensor" in CliRunner().invoke(xmf, [command, "--help"]).output
+
+
+def test_eval_under_torchrun_gathers_the_single_process_table(shards, tmp_path):
+    """`xmfnet eval` under torchrun with 2 processes: each scores its share, rank 0 writes the
+    one table, equal to the single process's (metrics and per-sample rows)."""
+    from ddp_launch import run, torchrun_args
+
+    run_dir = tmp_path / "run"
+    _train(shards, run_dir, "--max-steps", "2")
+    ckpt = str(run_dir / "checkpoints" / "last.pt")
+    args = ["eval", "--checkpoint", ckpt, "--shards", str(shards / "shards"), "--split", "train",
+            "--workers", "0", "--batch-size", "4", "--device", "cpu"]
+    single = CliRunner().invoke(xmf, args + ["--out", str(tmp_path / "single")])
+    assert single.exit_code == 0, single.output
+    proc = run(torchrun_args(2) + ["-m", "xmfnet.cli", *args, "--out", str(tmp_path / "ddp")], tmp_path,
+               timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for name in ("metrics.json", "samples.jsonl", "metrics.md"):
+        assert (tmp_path / "ddp" / name).read_text() == (tmp_path / "single" / name).read_text(), name
+    assert proc.stdout.count("CD x1e3") == 1  # one table, from rank 0
+
+
+def test_eval_with_world_size_but_no_launcher_is_one_line(shards, tmp_path, monkeypatch):
+    """RANK / WORLD_SIZE without torchrun's rendezvous: a one-line refusal, not 1/world of the
+    pairs scored silently."""
+    run_dir = tmp_path / "run"
+    _train(shards, run_dir, "--max-steps", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.delenv("MASTER_ADDR", raising=False)
+    monkeypatch.delenv("MASTER_PORT", raising=False)
+    result = CliRunner().invoke(xmf, ["eval", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
+                                      "--shards", str(shards / "shards"), "--workers", "0",
+                                      "--out", str(tmp_path / "e")])
+    assert result.exit_code == 2, result.output
+    assert "WORLD_SIZE=2 is set but MASTER_ADDR" in result.output
+    assert not (tmp_path / "e").exists()

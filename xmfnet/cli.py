@@ -362,26 +362,37 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, batch_size, wo
              device, realism, backgrounds_dir, sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
-    (seeded: the same perturbations for every model); --sensor on sensor partials."""
-    import torch
+    (seeded: the same perturbations for every model); --sensor on sensor partials.
 
+    Under `torchrun --nproc_per_node=N` every process scores its share of the pairs (each
+    pair once) on its own device; rank 0 gathers them and alone writes and prints the table,
+    which equals a single process's."""
     from vipcdata.loaders import make_loader
 
-    from .evaluate import evaluate_model
+    from .distributed import gather_lists, init_distributed, shutdown_distributed
+    from .evaluate import EvalReport, evaluate_model
 
     _warn_ignored_realism(realism, backgrounds_dir, cameras_used=False)
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        ctx = init_distributed(device)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+    device = ctx.device
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
                      pairs=_pairs(model.config, pairing, sensor),
                      categories=_categories(categories),
                      shuffle=False, transforms=_realism(realism, backgrounds_dir))
     report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
-                            device=device, progress=True)
-    out = out or default_eval_dir(Path(checkpoint), split)
-    paths = report.save(out)
-    click.echo(report.to_markdown())
-    click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+                            device=device, progress=ctx.is_main)
+    if ctx.distributed:
+        report = EvalReport(gather_lists(report.samples, ctx), report.threshold)
+    if ctx.is_main:
+        out = out or default_eval_dir(Path(checkpoint), split)
+        paths = report.save(out)
+        click.echo(report.to_markdown())
+        click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+    shutdown_distributed()
 
 
 def default_eval_dir(checkpoint: Path, split: str) -> Path:

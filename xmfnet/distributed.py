@@ -55,6 +55,10 @@ def init_distributed(device: str | torch.device | None = None) -> DistContext:
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
+        missing = [k for k in ("MASTER_ADDR", "MASTER_PORT") if k not in os.environ]
+        if missing:
+            raise ValueError(f"WORLD_SIZE={world} is set but {' and '.join(missing)} is not: start "
+                             "the processes with torchrun, or unset WORLD_SIZE and RANK")
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     if dist.is_initialized():
         rank, world = dist.get_rank(), dist.get_world_size()
