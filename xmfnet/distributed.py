@@ -99,6 +99,18 @@ def broadcast_object(obj, ctx: DistContext):
     return box[0]
 
 
+def broadcast_buffers(module: torch.nn.Module, ctx: DistContext) -> None:
+    """Copy rank 0's buffers (BatchNorm running statistics) into every rank's ``module``.
+
+    DDP broadcasts buffers only at the start of each training forward, so after the last step
+    of an epoch every rank holds the statistics of its own batches; evaluating with them
+    would not be evaluating rank 0's model, the one checkpoints save.
+    """
+    if ctx.distributed:
+        for buf in module.buffers():
+            dist.broadcast(buf, src=0)
+
+
 def gather_lists(items: list, ctx: DistContext) -> list:
     """The concatenation over ranks of every rank's list of picklable items, in rank order,
     on every rank (the list itself when not distributed)."""

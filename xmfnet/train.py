@@ -49,7 +49,15 @@ from tqdm import tqdm
 from vipcdata.cameras import scale_intrinsics
 
 from .config import TrainConfig, XMFnetConfig, _tupled
-from .distributed import DistContext, all_reduce_mean, barrier, broadcast_object, gather_lists, init_distributed
+from .distributed import (
+    DistContext,
+    all_reduce_mean,
+    barrier,
+    broadcast_buffers,
+    broadcast_object,
+    gather_lists,
+    init_distributed,
+)
 from .losses import (
     chamfer_l1,
     density_aware_chamfer,
@@ -394,10 +402,12 @@ class Trainer:
 
     def _validate(self, val_data: DataSource) -> dict[str, float]:
         """Every rank scores its share of the validation data (a ``once`` stream gives each
-        pair to exactly one rank); the per-pair results are gathered and summarised together."""
+        pair to exactly one rank) with rank 0's BatchNorm statistics, so the result is that of
+        the checkpoint saved next; the per-pair results are gathered and summarised together."""
         from .evaluate import EvalReport, evaluate_model
 
         data = val_data(self.epoch) if callable(val_data) else val_data
+        broadcast_buffers(self.model, self.ctx)  # every rank evaluates rank 0's (saved) model
         # The baseline is the same every epoch, and the curves do not show it.
         report = evaluate_model(self.model, data, device=self.device, baseline=False)
         samples = gather_lists(report.samples, self.ctx)

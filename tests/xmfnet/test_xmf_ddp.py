@@ -39,6 +39,24 @@ def test_torchrun_two_processes_gloo_keeps_replicas_equal(tmp_path):
     for name, p in r0["params"].items():
         assert torch.equal(ckpt["model"][name], p)
 
+    # the validation numbers of the last epoch are those of the saved checkpoint, evaluated in
+    # one process (not of a mix of each rank's own BatchNorm statistics)
+    from xmf_ddp_worker import val_batches
+
+    from xmfnet.evaluate import evaluate_model
+    from xmfnet.inference import load_model
+
+    model = load_model(tmp_path / "checkpoints" / "last.pt", "cpu")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers' count: same kernels, same bits
+    try:
+        summary = evaluate_model(model, val_batches(), baseline=False).summary()
+    finally:
+        torch.set_num_threads(threads)
+    last = [r for r in records if r["kind"] == "epoch"][-1]
+    assert last["val_pairs"] == 8
+    assert (last["val_cd"], last["val_fscore"]) == (summary["mean"]["cd"], summary["mean"]["fscore"])
+
 
 def _ranks(out: Path, phase: str) -> list[dict]:
     return [torch.load(p, weights_only=True) for p in sorted((out / "ranks").glob(f"{phase}-rank*.pt"))]
