@@ -276,6 +276,12 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         resample = (RangeImageResample(points=model_cfg.num_points) if chosen.resample == "range-image"
                     else Resample())
         mixup = Mixup(**chosen.mixup_config())
+    from .distributed import init_distributed, shutdown_distributed
+
+    try:  # the process's device, known before the loaders: they convert batches there
+        device = init_distributed(device).device
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch,
                      transforms=_realism(realism, backgrounds_dir, silhouette_source))
@@ -336,6 +342,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     if trainer.ctx.is_main:
         click.echo(f"done: epoch {trainer.epoch}, step {trainer.step}; {out}/checkpoints, "
                    f"{out}/metrics.jsonl, {out}/curves.png", err=True)
+    shutdown_distributed()
 
 
 @main.command("eval")

@@ -1,8 +1,8 @@
 """Process-group setup for single-process and ``torchrun`` runs.
 
 Under torchrun (``WORLD_SIZE`` > 1 in the environment) the process group is created
-with NCCL when CUDA is available and gloo otherwise; each rank uses
-``cuda:LOCAL_RANK`` or the CPU. Without torchrun everything degrades to one process.
+with NCCL when CUDA is available and gloo otherwise; each rank uses one GPU
+(``cuda:LOCAL_RANK``, or its only visible one) or the CPU. Without torchrun everything degrades to one process.
 """
 
 from __future__ import annotations
@@ -33,26 +33,61 @@ class DistContext:
         return self.world_size > 1
 
 
+def cuda_index(requested: int | None, local_rank: int, world_size: int, visible: int) -> int:
+    """The CUDA ordinal this process trains on.
+
+    Args:
+        requested: the index of ``--device cuda:N`` (None for a bare "cuda" or the default).
+        local_rank, world_size: torchrun's LOCAL_RANK and WORLD_SIZE.
+        visible: ``torch.cuda.device_count()`` (what CUDA_VISIBLE_DEVICES leaves this process).
+
+    One GPU per process under torchrun: ``LOCAL_RANK`` among the visible devices, or the only
+    visible one when the launcher gives each process its own CUDA_VISIBLE_DEVICES (where
+    ``cuda:LOCAL_RANK`` does not exist). An explicit index would put every rank on one GPU,
+    so it is refused there.
+
+    Raises:
+        ValueError with one line saying what to do.
+    """
+    if world_size > 1 and requested is not None:
+        raise ValueError(f"--device cuda:{requested} under torchrun would put every process on one "
+                         "GPU: give --device cuda (each process takes cuda:LOCAL_RANK) and choose "
+                         "the GPUs with CUDA_VISIBLE_DEVICES")
+    if visible == 0:
+        raise ValueError("CUDA was asked for, but no CUDA device is available here")
+    if requested is not None:
+        if requested >= visible:
+            raise ValueError(f"--device cuda:{requested}: only {visible} CUDA device(s) visible")
+        return requested
+    if local_rank < visible:
+        return local_rank
+    if visible == 1:
+        return 0
+    raise ValueError(f"LOCAL_RANK {local_rank} but {visible} CUDA device(s) visible: give each process "
+                     "one GPU (CUDA_VISIBLE_DEVICES) or start at most that many processes per node")
+
+
 def init_distributed(device: str | torch.device | None = None) -> DistContext:
     """Read the torchrun environment and create the process group if needed.
 
     Args:
-        device: force a device ("cpu", "cuda", "cuda:1"); default: ``cuda:LOCAL_RANK``
-            if CUDA is available, else CPU. A bare "cuda" also means ``cuda:LOCAL_RANK``.
+        device: force a device ("cpu", "cuda", "cuda:1"); default: CUDA if available, else
+            CPU. CUDA means one GPU per process (:func:`cuda_index`).
 
     Returns:
         :class:`DistContext`. Safe to call again once the group exists.
+    Raises:
+        ValueError (one line) for a device this process cannot use, or WORLD_SIZE > 1
+        without a launcher's rendezvous address.
     """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    if device is None:
-        dev = torch.device(f"cuda:{local}") if torch.cuda.is_available() else torch.device("cpu")
-    else:
-        dev = torch.device(device)
-        if dev.type == "cuda" and dev.index is None:
-            dev = torch.device(f"cuda:{local}")
+    dev = torch.device(device) if device is not None else torch.device(
+        "cuda" if torch.cuda.is_available() else "cpu")
     if dev.type == "cuda":
+        visible = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        dev = torch.device("cuda", cuda_index(dev.index, local, world, visible))
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
         missing = [k for k in ("MASTER_ADDR", "MASTER_PORT") if k not in os.environ]

@@ -1,5 +1,6 @@
 import json
 import math
+import re
 
 import cv2
 import numpy as np
@@ -360,3 +361,28 @@ def test_train_config_refuses_values_that_would_train_nothing(field, value):
     with pytest.raises(ValueError, match=f"^{field} must be"):
         TrainConfig(**{field: value})
     TrainConfig(**{field: 1 if field != "lr" else 1e-3})  # the smallest sensible value is fine
+
+
+def test_cuda_index_is_one_gpu_per_process():
+    """cuda:LOCAL_RANK among the visible GPUs, the only one where each process sees one, and
+    one-line refusals where a choice would put ranks on one GPU or on a GPU that is not there."""
+    from xmfnet.distributed import cuda_index
+
+    assert cuda_index(None, 3, 8, 8) == 3  # torchrun --nproc_per_node 8, all GPUs visible
+    assert cuda_index(None, 3, 8, 1) == 0  # per-rank CUDA_VISIBLE_DEVICES: cuda:3 does not exist
+    assert cuda_index(1, 0, 1, 2) == 1  # one process may pick its GPU
+    for args, text in [((1, 0, 2, 8), "would put every process on one GPU"),
+                       ((None, 3, 8, 2), "LOCAL_RANK 3 but 2 CUDA device(s) visible"),
+                       ((2, 0, 1, 2), "only 2 CUDA device(s) visible"),
+                       ((None, 0, 1, 0), "no CUDA device is available")]:
+        with pytest.raises(ValueError, match=re.escape(text)):
+            cuda_index(*args)
+
+
+def test_device_index_under_torchrun_is_refused_in_one_line(tmp_path, monkeypatch):
+    from xmfnet.distributed import init_distributed
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    with pytest.raises(ValueError, match="cuda:0 under torchrun would put every process on one GPU"):
+        init_distributed("cuda:0")
