@@ -209,7 +209,8 @@ def main():
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present).")
 @click.option("--amp", default="auto", show_default=True,
               type=click.Choice(["auto", "none", "bf16", "fp16"]),
-              help="Mixed precision: auto = bf16 on CUDA, none on CPU.")
+              help="Mixed precision: auto = bf16 on GPUs that have it natively (compute "
+                   "capability 8.0+: A100, H100), none elsewhere (CPU, V100, T4: try fp16).")
 @click.option("--image-weights", type=click.Path(exists=True, dir_okay=False),
               help="A torchvision resnet18 state dict for the image encoder.")
 @click.option("--seed", default=0, show_default=True, type=int)

@@ -106,10 +106,19 @@ def _slice_batch(batch: Batch, sl: slice) -> Batch:
     return {k: (v[sl] if isinstance(v, (torch.Tensor, list, tuple)) else v) for k, v in batch.items()}
 
 
-def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision)."""
+def amp_dtype(amp: str, device: torch.device, capability: tuple[int, int] | None = None) -> torch.dtype | None:
+    """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision).
+
+    ``"auto"`` is bf16 on CUDA devices that compute in it natively (compute capability 8.0 and
+    later: A100, H100, RTX 30xx on), and full precision elsewhere: on a V100 or T4 bf16 is
+    emulated, slower than fp32; pass "fp16" there for their tensor cores. ``capability`` is the
+    device's ``(major, minor)`` (default: asked from CUDA).
+    """
     if amp == "auto":
-        return torch.bfloat16 if device.type == "cuda" else None
+        if device.type != "cuda":
+            return None
+        major, _ = capability if capability is not None else torch.cuda.get_device_capability(device)
+        return torch.bfloat16 if major >= 8 else None
     return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
 
 

@@ -225,6 +225,18 @@ def test_amp_auto_is_off_on_cpu():
         TrainConfig(amp="fp8")
 
 
+def test_amp_auto_is_bf16_only_where_cuda_has_it_natively():
+    from xmfnet.train import amp_dtype
+
+    cuda = torch.device("cuda", 0)
+    assert amp_dtype("auto", cuda, capability=(8, 0)) == torch.bfloat16  # A100
+    assert amp_dtype("auto", cuda, capability=(9, 0)) == torch.bfloat16  # H100
+    assert amp_dtype("auto", cuda, capability=(7, 0)) is None  # V100: bf16 emulated
+    assert amp_dtype("auto", cuda, capability=(7, 5)) is None  # T4
+    assert amp_dtype("bf16", cuda, capability=(7, 0)) == torch.bfloat16  # asked for: given
+    assert amp_dtype("fp16", cuda, capability=(7, 0)) == torch.float16
+
+
 @pytest.mark.parametrize("mode,amp", [("supervised", "bf16"), ("weak", "bf16"),
                                       ("supervised", "fp16")])
 def test_mixed_precision_training(mode, amp, tmp_path):
