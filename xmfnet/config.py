@@ -143,7 +143,8 @@ class TrainConfig(_DictMixin):
         milestone epoch (MultiStepLR stepped once per epoch).
     batch_size: per-process batch the loaders are asked for (informational for the trainer).
     weight_decay, grad_clip: Adam weight decay; optional max gradient norm.
-    amp: mixed precision: "auto" (bf16 autocast on CUDA, none elsewhere), "none", or
+    amp: mixed precision: "auto" (bf16 autocast on CUDA of compute capability 8.0+, none elsewhere),
+        "none", or
         "bf16" / "fp16" autocast on any device (fp16 with loss scaling; on CPUs without
         native half-precision units both run slower than float32).
     recipe: the name of the recipe these values came from (``RECIPES``; informational).

@@ -131,3 +131,27 @@ def test_too_small_dev_shm_is_detected_before_the_workers_start(ours_shards, mon
     assert_same(list(loader), want)
     monkeypatch.setattr(loaders, "shared_memory_free", lambda path="/dev/shm": need)
     assert make_loader(stream, num_workers=2).loader.dataset.arena is not None
+
+
+def test_dev_shm_budget_counts_every_loader_and_every_local_rank(ours_shards, monkeypatch, capsys):  # noqa: F811
+    """A simulated /dev/shm with room for three arenas: one process gets both its train and
+    validation arenas; with two processes on the node (LOCAL_WORLD_SIZE=2, as torchrun sets it)
+    the first loader's two arenas fit, the second loader's would make four and falls back."""
+    import vipcdata.streaming.loaders as loaders
+
+    stream = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=3, pairs=PAIRS),
+                         rank=0, world_size=1)
+    one = transport_arena(stream.config, 1, allocate=False).total_bytes
+    monkeypatch.setattr(loaders, "shared_memory_free", lambda path="/dev/shm": 3 * one)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    train, val = make_loader(stream, num_workers=1), make_loader(stream, num_workers=1)
+    assert train.loader.dataset.arena is not None and val.loader.dataset.arena is not None
+    del train, val
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    capsys.readouterr()
+    train, val = make_loader(stream, num_workers=1), make_loader(stream, num_workers=1)
+    assert train.loader.dataset.arena is not None
+    assert val.loader.dataset.arena is None
+    err = capsys.readouterr().err
+    assert "of the 2 processes on this node need" in err and f"need {4 * one / 2**20:.0f} MB" in err
+    assert len(list(val)) == len(list(stream))  # the fallback still delivers

@@ -39,9 +39,11 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import gc
 import json
 import os
 import sys
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urljoin
@@ -568,6 +570,30 @@ def shared_memory_free(path: str = "/dev/shm") -> int | None:
     return st.f_bavail * st.f_frsize
 
 
+# The slot arenas this process has made and still holds (train and validation loaders alike):
+# the shared memory budget counts them all.
+_ARENAS: weakref.WeakSet = weakref.WeakSet()
+
+
+def local_processes() -> int:
+    """Processes of this job on this node (torchrun's LOCAL_WORLD_SIZE; 1 without it)."""
+    return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+
+
+def shared_memory_budget(new_bytes: int) -> tuple[int, int]:
+    """(bytes this node needs, bytes this process's share of it) once a new arena of
+    ``new_bytes`` is added: every arena this process holds plus the new one, times the local
+    processes, which all make the same loaders.
+
+    The slots' pages are taken as workers first write them, so each process comparing only its
+    own arena with the free space at the same moment passes on every rank, and together they
+    overfill /dev/shm later (a worker dies with SIGBUS).
+    """
+    gc.collect()  # loaders already dropped give their arenas back
+    mine = sum(a.total_bytes for a in _ARENAS) + new_bytes
+    return mine * local_processes(), mine
+
+
 def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bool = True,
                 seed: int = 0, drop_last: bool = True, device=None, shared_slots: bool = True,
                 **kwargs) -> PairLoader:
@@ -580,8 +606,10 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
     :class:`PairLoader` converts them (on ``device`` when given, e.g. ``"cuda"``). Workers are
     persistent by default. With ``shared_slots`` (and persistent workers), a stream's workers
     write their batches into shared memory slots made here (:func:`transport_arena`:
-    (prefetch_factor + 2) x num_workers batches, ~6.6 MB each at batch 32 with 224 px images);
-    False: torch's per-tensor shared memory (slower, allocated as batches go). ``batch_size``,
+    (prefetch_factor + 2) x num_workers batches, ~6.6 MB each at batch 32 with 224 px images),
+    when /dev/shm holds those of every loader of this process times the processes on this node
+    (:func:`shared_memory_budget`); else, or with False: torch's per-tensor shared memory
+    (slower, allocated as batches go). ``batch_size``,
     ``shuffle``, ``seed``, ``drop_last`` apply to HDF5Pairs only; ``kwargs`` go to DataLoader
     (e.g. ``pin_memory``, ``prefetch_factor``).
     """
@@ -595,14 +623,18 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
                 arena = transport_arena(stream.config, num_workers, kwargs.get("prefetch_factor") or 2,
                                         allocate=False)
                 free = shared_memory_free()
-                if free is not None and arena.total_bytes > free:
+                need, _ = shared_memory_budget(arena.total_bytes)
+                if free is not None and need > free:
                     # Writing past a full /dev/shm kills a worker with SIGBUS: fall back before
                     # any worker starts (Docker gives 64 MB by default; --shm-size raises it).
-                    _warn(f"/dev/shm has {free / 2**20:.0f} MB free, the batch slots need "
-                          f"{arena.total_bytes / 2**20:.0f} MB: using per-tensor shared memory "
+                    ranks = local_processes()
+                    whose = f" of the {ranks} processes on this node" if ranks > 1 else ""
+                    _warn(f"/dev/shm has {free / 2**20:.0f} MB free, the batch slots{whose} need "
+                          f"{need / 2**20:.0f} MB: using per-tensor shared memory "
                           "instead (slower; raise /dev/shm, e.g. docker run --shm-size=1g)")
                 else:
                     stream.arena = arena.allocate()
+                    _ARENAS.add(stream.arena)
         return PairLoader(DataLoader(stream, batch_size=None, num_workers=num_workers,
                                      **kwargs), dataset, device)
     rank, world = dist_info()
