@@ -175,10 +175,12 @@ def evaluate_model(
             if baseline:
                 base = completion_metrics(partial_baseline(partial, pred.shape[1]), gt, threshold)
                 bcd, bfs = base["cd"].cpu().tolist(), base["fscore"].cpu().tolist()
+            # one read of each per-sample tensor per batch, not one sync per sample
+            views_p, views_i = (torch.as_tensor(batch[k]).tolist() for k in ("view_partial", "view_image"))
             for i in range(len(cd)):
                 row = {"category": str(batch["category"][i]), "model": str(batch["model"][i]),
-                       "view_partial": int(batch["view_partial"][i]),
-                       "view_image": int(batch["view_image"][i]), "cd": cd[i], "fscore": fs[i]}
+                       "view_partial": int(views_p[i]), "view_image": int(views_i[i]),
+                       "cd": cd[i], "fscore": fs[i]}
                 if baseline:
                     row.update(baseline_cd=bcd[i], baseline_fscore=bfs[i])
                 report.samples.append(row)

@@ -82,7 +82,9 @@ class _EdgeMoments(torch.autograd.Function):
         C = centre.shape[-1]
         E = B * N * k
         flat = (idx + torch.arange(B, device=idx.device).view(B, 1, 1) * N).reshape(-1)
-        deg = torch.bincount(flat, minlength=B * N).view(B, N, 1).to(mean.dtype)
+        # A scatter, not torch.bincount: bincount reads its input's maximum on the host.
+        deg = torch.zeros(B * N, dtype=mean.dtype, device=idx.device).index_add_(
+            0, flat, torch.ones_like(flat, dtype=mean.dtype)).view(B, N, 1)
         into = centre.to(mean.dtype).reshape(B * N, 1, C).expand(-1, k, -1).reshape(E, C)
         t = torch.zeros(B * N, C, dtype=mean.dtype, device=centre.device).index_add_(0, flat, into).view(B, N, C)
         a, b = g_mean / E, 2 * g_var / E

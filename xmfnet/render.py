@@ -28,6 +28,7 @@ for ``points_per_pixel``).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -65,6 +66,7 @@ def project_points(
     return pix[..., :2] / safe.unsqueeze(-1), depth
 
 
+@functools.lru_cache(maxsize=64)
 def _window_offsets(r_px: float, device: torch.device) -> torch.Tensor:
     """Integer pixel offsets that can lie within r_px of a point whose nearest pixel centre is the origin.
 
@@ -75,11 +77,13 @@ def _window_offsets(r_px: float, device: torch.device) -> torch.Tensor:
         (P, 2) int64 (du, dv).
     """
     w = int(math.ceil(r_px + 0.5))
-    r = torch.arange(-w, w + 1, device=device)
+    r = torch.arange(-w, w + 1)
     du, dv = torch.meshgrid(r, r, indexing="xy")
     off = torch.stack([du.reshape(-1), dv.reshape(-1)], dim=1)
     keep = (off * off).sum(1) <= (r_px + math.sqrt(0.5)) ** 2
-    return off[keep]
+    # Made on the host (a boolean mask's size is read there) once per radius and device, and
+    # cached: the training step then neither syncs nor copies for it. Callers must not modify it.
+    return off[keep].to(device)
 
 
 def render_silhouette(

@@ -208,18 +208,21 @@ class Trainer:
 
     # ------------------------------------------------------------------ losses
 
-    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    # The losses return their terms as detached 0-d tensors on the device: reading them
+    # (.item()) waits for the GPU, which fit does on logging steps only.
+
+    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         pred = self._predict(batch["partial"], batch.get("image"))
         gt = self._to(batch["gt"])
         cfg = self.config
         nn = nearest_neighbours(pred, gt)  # one sweep for every term
         cd = chamfer_l1(pred, gt, nn=nn)
         if not cfg.supervised_dcd:
-            return cd, {"cd_l1": cd.item()}
+            return cd, {"cd_l1": cd.detach()}
         dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
                                     cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
         loss = cd + cfg.supervised_dcd * dcd
-        return loss, {"cd_l1": cd.item(), "dcd": dcd.item()}
+        return loss, {"cd_l1": cd.detach(), "dcd": dcd.detach()}
 
     def _weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
         """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original
@@ -242,7 +245,7 @@ class Trainer:
             image = torch.cat([mixed["image"], image[rest]])
         return inp, pseudo, image, h
 
-    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_PC: weighted Chamfer to the pseudo-GT with resampling and mixup: on the whole batch
         mixed (``weak_batch="half"``) or on [mixed batch; original batch] ("doubled")."""
         cfg = self.config
@@ -254,9 +257,9 @@ class Trainer:
             inp, pseudo, image = mixed["partial"], mixed["gt"], mixed.get("image")
         pred = self._predict(inp, image)
         loss = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
-        return loss, {"wcd": loss.item()}
+        return loss, {"wcd": loss.detach()}
 
-    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_I: DCD on the whole step's batch plus lambda * the rendering loss of the original
         samples' predictions against their own silhouettes and cameras (see _weak_inputs)."""
         cfg = self.config
@@ -283,7 +286,7 @@ class Trainer:
         else:
             render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
         loss = dcd + cfg.render_lambda * render
-        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.item(), "render": render.item()}
+        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.detach(), "render": render.detach()}
 
     # ------------------------------------------------------------------ steps
 
@@ -311,6 +314,12 @@ class Trainer:
 
     def train_step(self, batch: Batch) -> dict[str, float]:
         """One optimizer step on one batch; returns the scalar losses (this rank's)."""
+        return {k: v.item() for k, v in self.train_step_tensors(batch).items()}
+
+    def train_step_tensors(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One optimizer step on one batch; the losses (this rank's) as detached 0-d tensors
+        on the device. Nothing in it waits for the device (no host sync) except fp16's loss
+        scaler, which checks the gradients for infinities."""
         self.net.train()
         phase = self.phase()
         loss_fn = {"supervised": self._supervised_loss, "pc": self._pc_loss, "image": self._image_loss}[phase]
@@ -323,7 +332,7 @@ class Trainer:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.step += 1
-        logs["loss"] = loss.item()
+        logs["loss"] = loss.detach()
         return logs
 
     def fit(
@@ -354,7 +363,7 @@ class Trainer:
         if max_steps is not None and self.step >= max_steps:
             return summary
         while self.epoch < epochs:
-            sums: dict[str, float] = defaultdict(float)
+            sums: dict[str, Any] = defaultdict(float)  # 0-d device tensors once a step adds to them
             counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
             t_epoch = time.perf_counter()
             while self.pass_in_epoch < self.passes_per_epoch:
@@ -369,20 +378,22 @@ class Trainer:
                 for i, batch in enumerate(batches, start=getattr(batches, "start_step", 0)):
                     if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
                         continue
-                    logs = self.train_step(batch)
+                    logs = self.train_step_tensors(batch)
                     now = time.perf_counter()
                     # throughput over all ranks, data loading included
                     rate = batch["partial"].shape[0] * self.ctx.world_size / max(now - t_prev, 1e-9)
                     t_prev = now
                     self.batch_in_epoch = i + 1
-                    for k, v in logs.items():
-                        sums[k] += v
+                    for k, v in logs.items():  # summed on the device: no sync per step
+                        sums[k] = sums[k] + v.double()
                         counts[k] += 1
                     bar.update(1)
-                    bar.set_postfix(loss=f"{logs['loss']:.4f}", samples_s=f"{rate:.1f}")
-                    if self.step % self.config.log_every == 0:
+                    if self.step % self.config.log_every == 0:  # the only steps that read losses
+                        values = {k: v.item() for k, v in logs.items()}
+                        bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{rate:.1f}")
                         self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step,
-                                   "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate, **logs})
+                                   "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate,
+                                   **values})
                     if max_steps is not None and self.step >= max_steps:
                         bar.close()
                         self.save_checkpoint()
@@ -397,7 +408,7 @@ class Trainer:
                 warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
                 self.scheduler.step()
             self.epoch += 1
-            means = all_reduce_mean({k: v / counts[k] for k, v in sums.items()}, self.ctx)
+            means = all_reduce_mean({k: float(v) / counts[k] for k, v in sums.items()}, self.ctx)
             summary = means
             record = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "lr": self.lr,
                       "epoch_time_s": time.perf_counter() - t_epoch, **means}

@@ -398,3 +398,80 @@ def test_device_index_under_torchrun_is_refused_in_one_line(tmp_path, monkeypatc
     monkeypatch.setenv("LOCAL_RANK", "1")
     with pytest.raises(ValueError, match="cuda:0 under torchrun would put every process on one GPU"):
         init_distributed("cuda:0")
+
+
+class SyncCounter:
+    """Counts the calls that make a CUDA host wait for the device (reading a tensor's value
+    on the host), patched onto torch for the duration of a ``with`` block; on the CPU they are
+    free but the same calls sync on a GPU."""
+
+    # (not .numpy(): the CPU kernels' own bridge; on a CUDA tensor it raises instead of syncing)
+    TENSOR = ("item", "tolist", "__bool__", "__int__", "__float__", "__index__", "nonzero", "cpu")
+    TORCH = ("nonzero", "bincount", "unique", "masked_select", "argwhere")
+
+    def __init__(self, monkeypatch, host_tensors=()):
+        # host_tensors: tensors that live on the host on a GPU too (Adam's step counts are CPU
+        # tensors whatever the parameters' device): reading them waits for nothing.
+        self.monkeypatch, self.calls, self.host = monkeypatch, [], {id(t) for t in host_tensors}
+
+    paused = False
+
+    def host_side(self, fn):
+        """``fn`` with counting off: for the weak mode's augmentations, which by contract draw
+        their random numbers from the trainer's CPU generator (test stand-ins read them)."""
+        def run(*args):
+            was, self.paused = self.paused, True
+            try:
+                return fn(*args)
+            finally:
+                self.paused = was
+        return run
+
+    def _wrap(self, name, fn):
+        def counted(*args, **kwargs):
+            if not self.paused and not (args and id(args[0]) in self.host):
+                self.calls.append(name)
+            return fn(*args, **kwargs)
+        return counted
+
+    def __enter__(self):
+        for name in self.TENSOR:
+            self.monkeypatch.setattr(torch.Tensor, name, self._wrap(f"Tensor.{name}", getattr(torch.Tensor, name)))
+        for name in self.TORCH:
+            self.monkeypatch.setattr(torch, name, self._wrap(f"torch.{name}", getattr(torch, name)))
+        getitem = torch.Tensor.__getitem__
+
+        def index(t, key):  # a boolean mask's result size is read on the host
+            keys = key if isinstance(key, tuple) else (key,)
+            if not self.paused and any(isinstance(k, torch.Tensor) and k.dtype == torch.bool for k in keys):
+                self.calls.append("boolean mask")
+            return getitem(t, key)
+        self.monkeypatch.setattr(torch.Tensor, "__getitem__", index)
+        return self
+
+    def __exit__(self, *exc):
+        self.monkeypatch.undo()
+
+
+@pytest.mark.parametrize("mode", ["supervised", "supervised-dcd", "weak"])
+def test_training_step_makes_no_host_sync(mode, monkeypatch):
+    """The optimizer step (losses, backward, clipping, Adam) reads no tensor value on the host;
+    fit reads the losses on logging steps only."""
+    batch = make_batch(2, seed=5)
+    counter = SyncCounter(monkeypatch)
+    if mode == "weak":
+        tr = Trainer(SMALL_WEAK, weak_config(grad_clip=1.0), resample=counter.host_side(simple_resample),
+                     mixup=counter.host_side(simple_mixup), progress=False)
+    else:
+        tr = Trainer(SMALL, TrainConfig(grad_clip=1.0, supervised_dcd=2.0 if mode == "supervised-dcd" else 0.0),
+                     progress=False)
+    for _ in range(2):  # first steps (of each phase): one-time set-ups (Adam state, caches)
+        tr.train_step(batch)
+    for _ in range(2):  # weak: an L_PC and an L_I step
+        steps = [state["step"] for state in tr.optimizer.state.values()]
+        assert all(t.device.type == "cpu" for t in steps)
+        counter.calls, counter.host = [], {id(t) for t in steps}
+        with counter:
+            logs = tr.train_step_tensors(batch)
+        assert counter.calls == [], (tr.phase(tr.step - 1), counter.calls)
+        assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for v in logs.values())
