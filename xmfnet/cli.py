@@ -133,7 +133,7 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
 # TrainConfig fields set by an option of `xmfnet train`: a ValueError of the config that names
 # one of them becomes a usage error naming the option.
 CONFIG_OPTIONS = {"epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr",
-                  "save_every": "--save-every", "milestones": "--milestones",
+                  "save_every": "--save-every", "checkpoint_every": "--checkpoint-every", "milestones": "--milestones",
                   "supervised_dcd": "--dcd-weight", "amp": "--amp", "init": "--init"}
 
 
@@ -215,6 +215,9 @@ def main():
               help="A torchvision resnet18 state dict for the image encoder.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--save-every", default=10, show_default=True, type=int)
+@click.option("--checkpoint-every", default=0, show_default=True, type=int,
+              help="Also write checkpoints/last.pt every N optimizer steps, mid-epoch too (0: at "
+                   "epoch ends only); a preempted or restarted run resumes exactly from it.")
 @click.option("--no-progress", is_flag=True)
 @realism_options
 @click.option("--silhouette-source", default="render", show_default=True,
@@ -231,7 +234,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
           categories, recipe, epochs, batch_size, lr, milestones, dcd_weight, init, pairing, workers,
           steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
-          no_progress, realism, backgrounds_dir, silhouette_source, sensor, sensor_noise):
+          checkpoint_every, no_progress, realism, backgrounds_dir, silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -253,7 +256,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         train_cfg = chosen.train_config(
             "weak" if mode == "weakly" else "supervised", epochs=epochs, batch_size=batch_size, lr=lr,
             milestones=None if milestones is None else _ints(milestones, "--milestones"), amp=amp,
-            seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None)
+            seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None,
+            checkpoint_every=checkpoint_every)
     except ValueError as e:
         raise _config_error(e) from None
     if image_weights and init_from:

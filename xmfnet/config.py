@@ -186,6 +186,9 @@ class TrainConfig(_DictMixin):
     seed: seeds model initialisation and the augmentation generator (offset by rank).
     log_every: steps between JSONL records; save_every: epochs between numbered
         checkpoints (``last.pt`` is written every epoch).
+    checkpoint_every: also write ``last.pt`` every this many optimizer steps, mid-epoch too
+        (0: at epoch ends only). An epoch of the full release at the paper's batch is thousands
+        of steps; a preempted run resumes exactly from the last of these.
     """
 
     mode: str = "supervised"
@@ -227,6 +230,7 @@ class TrainConfig(_DictMixin):
     seed: int = 0
     log_every: int = 1
     save_every: int = 10
+    checkpoint_every: int = 0
 
     def __post_init__(self) -> None:
         # Values that would make a run "finish" without training, or fail after it started
@@ -234,6 +238,8 @@ class TrainConfig(_DictMixin):
         for name in ("epochs", "batch_size", "save_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.mode not in ("supervised", "weak"):

@@ -67,6 +67,21 @@ def cuda_index(requested: int | None, local_rank: int, world_size: int, visible:
                      "one GPU (CUDA_VISIBLE_DEVICES) or start at most that many processes per node")
 
 
+def _attempt_store(world: int) -> tuple[dist.Store, int, int]:
+    """torchrun's store with a prefix of its own for this attempt of the job: (store, rank,
+    world size).
+
+    After a restart (``--max-restarts``) the workers reuse the agent's store, whose keys still
+    hold the addresses the killed attempt's processes published; gloo may read those and fail
+    to connect ("Connection refused"). Every process counts itself in once; the count tells
+    which attempt it belongs to, so each attempt's keys are new. (This assumes every process
+    of an earlier attempt got this far, as all do that trained.)
+    """
+    store, rank, world = next(dist.rendezvous("env://"))
+    attempt = (store.add("xmfnet/processes", 1) - 1) // world
+    return dist.PrefixStore(f"xmfnet/attempt{attempt}", store), rank, world
+
+
 def init_distributed(device: str | torch.device | None = None) -> DistContext:
     """Read the torchrun environment and create the process group if needed.
 
@@ -94,7 +109,12 @@ def init_distributed(device: str | torch.device | None = None) -> DistContext:
         if missing:
             raise ValueError(f"WORLD_SIZE={world} is set but {' and '.join(missing)} is not: start "
                              "the processes with torchrun, or unset WORLD_SIZE and RANK")
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        backend = "nccl" if dev.type == "cuda" else "gloo"
+        if os.environ.get("TORCHELASTIC_USE_AGENT_STORE", "").lower() == "true":
+            store, rank, world = _attempt_store(world)
+            dist.init_process_group(backend, store=store, rank=rank, world_size=world)
+        else:
+            dist.init_process_group(backend)
     if dist.is_initialized():
         rank, world = dist.get_rank(), dist.get_world_size()
     return DistContext(rank=rank, world_size=world, local_rank=local, device=dev)

@@ -398,6 +398,8 @@ class Trainer:
                         bar.close()
                         self.save_checkpoint()
                         return summary
+                    if self.config.checkpoint_every and self.step % self.config.checkpoint_every == 0:
+                        self.save_checkpoint()  # every rank reaches the same step: collective
                 bar.close()
                 self.pass_in_epoch += 1
                 self.batch_in_epoch = 0
@@ -504,7 +506,7 @@ class Trainer:
         logging / saving cadence are not compared."""
         network = config_differences(ckpt["model_config"], self.model_config.to_dict())
         options = config_differences(ckpt["train_config"], self.config.to_dict(),
-                                     skip=("epochs", "log_every", "save_every"))
+                                     skip=("epochs", "log_every", "save_every", "checkpoint_every"))
         if ckpt.get("world_size", 1) != self.ctx.world_size:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
         return network, options

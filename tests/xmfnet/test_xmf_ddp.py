@@ -87,8 +87,32 @@ def test_resume_on_two_nodes_when_only_rank0_has_the_checkpoint(tmp_path):
     (r0,), (r1,) = _ranks(node[0], "resume"), _ranks(node[1], "resume")
     reference = {r["rank"]: r for r in _ranks(full, "full")}
     assert (r0["rank"], r1["rank"]) == (0, 1)
-    assert r0["step"] == r1["step"] == reference[0]["step"] == 4
+    assert r0["step"] == r1["step"] == reference[0]["step"] == 6
     for got, rank in ((r0, 0), (r1, 1)):  # parameters and each rank's own buffers
         for name, value in reference[rank]["state"].items():
             assert torch.equal(got["state"][name], value), (rank, name)
     assert not (node[1] / "checkpoints").exists()  # rank 1 never writes
+
+
+def test_rank_killed_mid_epoch_resumes_from_the_step_checkpoint_bit_identical(tmp_path):
+    """--checkpoint-every 2 under torchrun --max-restarts 1: rank 1 is SIGKILLed after step 5
+    (mid-epoch 2, one step after the step-4 checkpoint); torchrun restarts both ranks, which
+    resume from step 4 and end with the weights of an uninterrupted run."""
+    from ddp_launch import run_nodes, torchrun_args
+
+    worker = str(HERE / "xmf_resume_worker.py")
+    kill, full = tmp_path / "kill", tmp_path / "full"
+    procs = run_nodes([torchrun_args(2, extra=("--max-restarts=1",)) + [worker, str(kill), "kill"],
+                       torchrun_args(2) + [worker, str(full), "full"]], tmp_path, timeout=400)
+    for proc in procs:
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "exitcode: -9" in procs[0].stderr  # rank 1 was killed, and the restart finished
+    got = {r["rank"]: r for r in _ranks(kill, "kill")}
+    reference = {r["rank"]: r for r in _ranks(full, "full")}
+    records = [json.loads(line) for line in (kill / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "step"] == [1, 2, 3, 4, 5, 6]  # 5 redone once
+    assert got[0]["resumed_at"] == 4  # the mid-epoch step checkpoint, not epoch 1's (step 3)
+    for rank in (0, 1):
+        assert got[rank]["step"] == 6
+        for name, value in reference[rank]["state"].items():
+            assert torch.equal(got[rank]["state"][name], value), (rank, name)
