@@ -4,6 +4,8 @@ others' results): ``python tools/gpu_check.py STAGE --out DIR`` writes DIR/STAGE
 
 Stages (CUDA only, on ``cuda:0``):
     device      the GPU, its compute capability and what ``--amp auto`` picks on it.
+    fps         farthest point sampling on CUDA (a replayed graph) gives the indices of the
+                loop and of the CPU kernel; the time of graph and loop.
     steps       supervised and weak training steps of the small presets in bf16 and in fp16
                 with GradScaler: losses finite, the host syncs CUDA reports for a
                 non-logging step (``torch.cuda.set_sync_debug_mode``), step time.
@@ -123,6 +125,37 @@ def stage_paper() -> dict:
     return out
 
 
+def stage_fps() -> dict:
+    """FPS on CUDA (captured graph) against the plain loop on CUDA and the CPU kernel: the same
+    indices; and the time of each on the paper's sizes (B=32, 3,500 -> 2,048 points)."""
+    from xmfnet import ops
+
+    dev = _device()
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(32, 3500, 3, generator=g)
+    cpu_idx = ops.sample_farthest_points(pts, 2048)[1]
+    p = pts.to(dev)
+    graph_idx = ops.sample_farthest_points(p, 2048)[1]
+    loop_idx = torch.empty_like(graph_idx)
+    ops._farthest_point_loop(p, torch.zeros(32, dtype=torch.long, device=dev), loop_idx)
+    times = {}
+    for name, fn in (("graph", lambda: ops.sample_farthest_points(p, 2048)),
+                     ("loop", lambda: ops._farthest_point_loop(p, torch.zeros(32, dtype=torch.long, device=dev),
+                                                               torch.empty_like(loop_idx)))):
+        fn()
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(5):
+            fn()
+        torch.cuda.synchronize()
+        times[name] = (time.perf_counter() - t0) / 5
+    same = torch.equal(graph_idx.cpu(), loop_idx.cpu()) and torch.equal(graph_idx.cpu(), cpu_idx)
+    return {"indices": {"ok": same, "graph_vs_loop": torch.equal(graph_idx.cpu(), loop_idx.cpu()),
+                        "graph_vs_cpu": torch.equal(graph_idx.cpu(), cpu_idx),
+                        "graph_s": times["graph"], "loop_s": times["loop"],
+                        "graphs_failed": len(ops._FPS_GRAPH_FAILED)}}
+
+
 def summary(out: Path) -> dict:
     result = {}
     for f in sorted(out.glob("*.json")):
@@ -139,7 +172,7 @@ def summary(out: Path) -> dict:
     (out / "summary.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     lines = ["# GPU check", "", "| stage | exit code |", "|---|---:|"]
     lines += [f"| {k} | {v} |" for k, v in status.items()]
-    for name in ("device", "steps", "paper"):
+    for name in ("device", "fps", "steps", "paper"):
         if name in result:
             lines += ["", f"## {name}", "", "```json", json.dumps(
                 {k: ({kk: vv for kk, vv in v.items() if kk != "trace"} if isinstance(v, dict) else v)
@@ -148,7 +181,7 @@ def summary(out: Path) -> dict:
     return result
 
 
-STAGES = {"device": stage_device, "steps": stage_steps, "paper": stage_paper}
+STAGES = {"device": stage_device, "fps": stage_fps, "steps": stage_steps, "paper": stage_paper}
 
 
 def main() -> None:

@@ -25,6 +25,7 @@ stage() {  # stage NAME SECONDS COMMAND...: run, log, record the exit code, go o
 # CUDA: device, training steps (supervised / weak x bf16 / fp16 with GradScaler, host syncs),
 # the paper preset at B=32 and B=128 (step time, peak memory, host->device bytes)
 stage device 60 $PY tools/gpu_check.py device --out "$OUT"
+stage fps 90 $PY tools/gpu_check.py fps --out "$OUT"
 stage steps 150 $PY tools/gpu_check.py steps --out "$OUT"
 stage paper 150 $PY tools/gpu_check.py paper --out "$OUT"
 # The training benchmark on CUDA only (the CPU columns are not the device's business)

@@ -13,6 +13,8 @@ returned are recomputed from the gathered neighbours, so gradients flow through
 
 from __future__ import annotations
 
+import collections
+import warnings
 from typing import NamedTuple
 
 import torch
@@ -239,7 +241,9 @@ def sample_farthest_points(
     """Batched farthest point sampling (no autograd through the selection).
 
     The greedy choice is sequential by nature, so the loop runs over the K selected
-    samples; each iteration is vectorised over the batch and all N points. The result
+    samples; each iteration is vectorised over the batch and all N points. On the CPU a
+    compiled kernel runs it; on CUDA a captured CUDA graph of the loop, replayed (no Python
+    iteration per point), with the loop's own indices. The result
     is a prefix-stable ordering: the first k indices of a K-sample run equal a k-sample
     run with the same start.
 
@@ -273,9 +277,56 @@ def sample_farthest_points(
             from .cpu_kernels import farthest_point_indices
 
             farthest_point_indices(p.contiguous().numpy(), K, cur.numpy(), idx.numpy())
+        elif device.type == "cuda":
+            _farthest_point_cuda(p, cur, idx)
         else:
             _farthest_point_loop(p, cur, idx)
     return gather_points(points, idx), idx
+
+
+# CUDA graphs of _farthest_point_loop, one per (shape, K, dtype, device): a replay launches the K
+# steps' kernels at once instead of K Python iterations of a few kernels each, every forward.
+_FPS_GRAPHS: collections.OrderedDict = collections.OrderedDict()
+_FPS_GRAPHS_MAX = 8
+_FPS_GRAPH_FAILED: set = set()
+
+
+def _farthest_point_cuda(p: torch.Tensor, cur: torch.Tensor, idx: torch.Tensor) -> None:
+    """:func:`_farthest_point_loop` on CUDA as a replay of a captured graph (the same kernels in
+    the same order, so the same indices), captured on the first call for each shape; where
+    capture fails (e.g. inside another capture) the loop runs as is."""
+    key = (tuple(p.shape), idx.shape[1], p.dtype, p.device)
+    if key in _FPS_GRAPH_FAILED or torch.cuda.is_current_stream_capturing():
+        _farthest_point_loop(p, cur, idx)
+        return
+    entry = _FPS_GRAPHS.get(key)
+    if entry is None:
+        try:
+            static_p, static_cur, static_idx = p.clone(), cur.clone(), torch.empty_like(idx)
+            side = torch.cuda.Stream(p.device)
+            side.wait_stream(torch.cuda.current_stream(p.device))
+            with torch.cuda.stream(side):  # warm-up outside the capture, as CUDA graphs ask
+                _farthest_point_loop(static_p, static_cur.clone(), static_idx)
+            torch.cuda.current_stream(p.device).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                _farthest_point_loop(static_p, static_cur, static_idx)
+        except RuntimeError as e:
+            _FPS_GRAPH_FAILED.add(key)
+            warnings.warn(f"farthest point sampling: CUDA graph capture failed ({e}); using the loop",
+                          stacklevel=3)
+            _farthest_point_loop(p, cur, idx)
+            return
+        entry = (graph, static_p, static_cur, static_idx)
+        _FPS_GRAPHS[key] = entry
+        if len(_FPS_GRAPHS) > _FPS_GRAPHS_MAX:
+            _FPS_GRAPHS.popitem(last=False)
+    _FPS_GRAPHS.move_to_end(key)
+    graph, static_p, static_cur, static_idx = entry
+    static_p.copy_(p)
+    static_cur.copy_(cur)
+    graph.replay()
+    idx.copy_(static_idx)
 
 
 def _farthest_point_loop(p: torch.Tensor, cur: torch.Tensor, idx: torch.Tensor) -> None:
