@@ -12,12 +12,15 @@ Stages (CUDA only, on ``cuda:0``):
     paper       the paper preset's supervised step time and peak memory at B=32 and B=128
                 (bf16), and the bytes a batch sends host -> device in the loaders' uint8
                 transport form beside the float contract form.
+    loader      (with --shards) the loaders converting on the GPU from pinned copies give the
+                batches of converting on the CPU.
 Data stages (train, eval, EGL rendering) run from the shell script itself.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -156,6 +159,31 @@ def stage_fps() -> dict:
                         "graphs_failed": len(ops._FPS_GRAPH_FAILED)}}
 
 
+def stage_loader(shards: Path) -> dict:
+    """The loaders converting on the GPU (pinned copies out of the slots, asynchronous copies):
+    the same batches as converting on the CPU, and the time per batch of each."""
+    from vipcdata.loaders import ShardStream, StreamConfig, make_loader
+    from vipcdata.pairs import PairConfig
+
+    dev = _device()
+    stream = ShardStream(str(shards / "train.json"), StreamConfig(batch_size=8, pairs=PairConfig(points=2048)),
+                         rank=0, world_size=1)
+    result = {}
+    batches = {}
+    for name, device in (("cpu_convert", None), ("gpu_convert", dev)):
+        loader = make_loader(stream, num_workers=2, device=device)
+        t0 = time.perf_counter()
+        got = [{k: v.to(dev) for k, v in b.items() if isinstance(v, torch.Tensor)}
+               for b in itertools.islice(loader, 50)]
+        torch.cuda.synchronize()
+        result[f"{name}_s_per_batch"] = (time.perf_counter() - t0) / max(len(got), 1)
+        batches[name] = got
+    a, b = batches["cpu_convert"], batches["gpu_convert"]
+    same = len(a) == len(b) > 0 and all(x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
+                                        for x, y in zip(a, b))
+    return {"batches": {"ok": same, "count": len(a), **result}}
+
+
 def summary(out: Path) -> dict:
     result = {}
     for f in sorted(out.glob("*.json")):
@@ -172,7 +200,7 @@ def summary(out: Path) -> dict:
     (out / "summary.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     lines = ["# GPU check", "", "| stage | exit code |", "|---|---:|"]
     lines += [f"| {k} | {v} |" for k, v in status.items()]
-    for name in ("device", "fps", "steps", "paper"):
+    for name in ("device", "fps", "steps", "paper", "loader"):
         if name in result:
             lines += ["", f"## {name}", "", "```json", json.dumps(
                 {k: ({kk: vv for kk, vv in v.items() if kk != "trace"} if isinstance(v, dict) else v)
@@ -186,14 +214,15 @@ STAGES = {"device": stage_device, "fps": stage_fps, "steps": stage_steps, "paper
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("stage", choices=[*STAGES, "summary"])
+    ap.add_argument("stage", choices=[*STAGES, "loader", "summary"])
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--shards", type=Path, help="loader: a folder with train.json")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.stage == "summary":
         summary(args.out)
         return
-    result = STAGES[args.stage]()
+    result = stage_loader(args.shards) if args.stage == "loader" else STAGES[args.stage]()
     (args.out / f"{args.stage}.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     print(json.dumps(result, indent=1)[:4000])
     bad = [k for k, v in result.items() if isinstance(v, dict) and v.get("ok") is False]

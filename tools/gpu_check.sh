@@ -33,6 +33,7 @@ stage bench_train 120 $PY tools/bench_train.py --repeats 3 --devices cuda --json
 # Data for the CLI stages: small, made on the CPU
 stage data 120 bash -c "$PY -m vipcdata.cli generate --procedural all:2 --out '$OUT/data' --workers 4 --no-progress &&
   $PY -m vipcdata.cli shard --src '$OUT/data' --out '$OUT/shards' --workers 4 --no-progress"
+stage loader 90 $PY tools/gpu_check.py loader --shards "$OUT/shards" --out "$OUT"
 # The CLI on CUDA under torchrun (one process: its environment, the device choice, the step
 # checkpoints; NCCL between ranks needs a second GPU), then the evaluation of what it wrote
 stage train_torchrun 150 $PY -m torch.distributed.run --standalone --nproc_per_node 1 -m xmfnet.cli train \

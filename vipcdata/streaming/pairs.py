@@ -498,21 +498,39 @@ def to_float(batch: dict, device=None, non_blocking: bool = False, arena=None) -
     ref, small = batch.pop("_slot", None), batch.pop("_small", None)
     if ref is not None and arena is None:
         raise ValueError("this batch is in a SlotArena slot: pass the arena to to_float")
+    cuda = device is not None and torch.device(device).type == "cuda"
+    pinned = True
     try:
         if ref is not None:
             for k, a in arena.arrays(ref).items():
                 # uint8 fields become new tensors below; the rest is copied out (by numpy:
-                # torch's threaded copy spins against the busy workers).
+                # torch's threaded copy spins against the busy workers), for a GPU into pinned
+                # memory, whence the copy to the device is asynchronous.
                 keep = a.dtype == np.uint8 and device is None
-                batch[k] = torch.from_numpy(a if keep else a.copy())
+                if cuda:
+                    batch[k] = _pinned_copy(a)
+                    pinned = pinned and batch[k].is_pinned()
+                else:
+                    batch[k] = torch.from_numpy(a if keep else a.copy())
         if small is not None:  # the transport form of a DataLoader worker (collate_pairs)
             batch.update({k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
                           for k, v in small.arrays.items()})
-        # A slot is reused once freed: no asynchronous copies out of it.
-        return _to_contract(batch, device, non_blocking and ref is None)
+        # A slot is reused once freed: no asynchronous copies out of it (only out of the
+        # pinned copies, which the caching host allocator keeps until their copies are done).
+        return _to_contract(batch, device, non_blocking and (ref is None or (cuda and pinned)))
     finally:
         if ref is not None:
             arena.release(ref)
+
+
+def _pinned_copy(a: np.ndarray) -> torch.Tensor:
+    """A copy of ``a`` in page-locked host memory (a plain copy where none can be had)."""
+    try:
+        t = torch.empty(a.shape, dtype=torch.from_numpy(np.empty(0, a.dtype)).dtype, pin_memory=True)
+    except RuntimeError:
+        return torch.from_numpy(a.copy())
+    t.numpy()[...] = a
+    return t
 
 
 def _to_contract(batch: dict, device, non_blocking: bool) -> dict:
