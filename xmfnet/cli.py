@@ -133,7 +133,8 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
 # TrainConfig fields set by an option of `xmfnet train`: a ValueError of the config that names
 # one of them becomes a usage error naming the option.
 CONFIG_OPTIONS = {"epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr",
-                  "save_every": "--save-every", "checkpoint_every": "--checkpoint-every", "milestones": "--milestones",
+                  "save_every": "--save-every", "checkpoint_every": "--checkpoint-every",
+                  "milestones": "--milestones",
                   "supervised_dcd": "--dcd-weight", "amp": "--amp", "init": "--init"}
 
 
@@ -312,9 +313,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     if resume and trainer.checkpoint_exists(last):
         try:
             changes = trainer.load_checkpoint(last, allow_changes=allow_changes)
-        except ResumeMismatch as e:
-            raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
-        except CheckpointError as e:
+        except (ResumeMismatch, CheckpointError) as e:
             raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
                    + (" (--init-from ignored)" if init_from else "")
