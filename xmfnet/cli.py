@@ -181,7 +181,8 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
 # TrainConfig fields set by an option of `xmfnet train`: a ValueError of the config that names
 # one of them becomes a usage error naming the option.
 CONFIG_OPTIONS = {"epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr",
-                  "save_every": "--save-every", "milestones": "--milestones",
+                  "save_every": "--save-every", "checkpoint_every": "--checkpoint-every",
+                  "milestones": "--milestones",
                   "supervised_dcd": "--dcd-weight", "amp": "--amp", "init": "--init"}
 
 
@@ -256,11 +257,15 @@ def main():
 @click.option("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present).")
 @click.option("--amp", default="auto", show_default=True,
               type=click.Choice(["auto", "none", "bf16", "fp16"]),
-              help="Mixed precision: auto = bf16 on CUDA, none on CPU.")
+              help="Mixed precision: auto = bf16 on GPUs that have it natively (compute "
+                   "capability 8.0+: A100, H100), none elsewhere (CPU, V100, T4: try fp16).")
 @click.option("--image-weights", type=click.Path(exists=True, dir_okay=False),
               help="A torchvision resnet18 state dict for the image encoder.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--save-every", default=10, show_default=True, type=int)
+@click.option("--checkpoint-every", default=0, show_default=True, type=int,
+              help="Also write checkpoints/last.pt every N optimizer steps, mid-epoch too (0: at "
+                   "epoch ends only); a preempted or restarted run resumes exactly from it.")
 @click.option("--no-progress", is_flag=True)
 @realism_options
 @reading_options
@@ -278,7 +283,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
           categories, recipe, epochs, batch_size, lr, milestones, dcd_weight, init, pairing, workers,
           steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
-          no_progress, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size,
+          checkpoint_every, no_progress, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size,
           silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
@@ -289,6 +294,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 
     from .checkpoints import CheckpointError
     from .config import RECIPES, get_config, weak_preset
+    from .distributed import init_distributed, shutdown_distributed
     from .nn import load_resnet18_weights
     from .train import ResumeMismatch, Trainer
 
@@ -301,7 +307,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
         train_cfg = chosen.train_config(
             "weak" if mode == "weakly" else "supervised", epochs=epochs, batch_size=batch_size, lr=lr,
             milestones=None if milestones is None else _ints(milestones, "--milestones"), amp=amp,
-            seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None)
+            seed=seed, save_every=save_every, init=init, supervised_dcd=dcd_weight or None,
+            checkpoint_every=checkpoint_every)
     except ValueError as e:
         raise _config_error(e) from None
     if image_weights and init_from:
@@ -326,6 +333,10 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                     else Resample())
         mixup = Mixup(**chosen.mixup_config())
     read = _read_config(cache_dir, cache_size)
+    try:  # the process's device, known before the loaders: they convert batches there
+        device = init_distributed(device).device
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
     stream = _stream(shards, split, batch_size=batch_size, mode="exact", seed=seed, pairs=pairs,
                      categories=cats, epoch_batches=steps_per_epoch,
                      transforms=_realism(realism, backgrounds_dir, silhouette_source),
@@ -349,10 +360,11 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     trainer = Trainer(model_cfg, train_cfg, out, resample=resample, mixup=mixup, device=device,
                       progress=not no_progress)
     last = trainer.checkpoint_dir / "last.pt"
-    if resume and last.exists():
+    # Rank 0 decides and reads (only it writes checkpoints; other nodes' --out may lack them).
+    if resume and trainer.checkpoint_exists(last):
         try:
             changes = trainer.load_checkpoint(last, allow_changes=allow_changes)
-        except ResumeMismatch as e:
+        except (ResumeMismatch, CheckpointError) as e:
             raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
         click.echo(f"resumed from {last} at epoch {trainer.epoch}, step {trainer.step}"
                    + (" (--init-from ignored)" if init_from else "")
@@ -386,6 +398,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
     if trainer.ctx.is_main:
         click.echo(f"done: epoch {trainer.epoch}, step {trainer.step}; {out}/checkpoints, "
                    f"{out}/metrics.jsonl, {out}/curves.png", err=True)
+    shutdown_distributed()
 
 
 @main.command("eval")
@@ -417,15 +430,22 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size
              device, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size, sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
-    (seeded: the same perturbations for every model); --sensor on sensor partials."""
-    import torch
+    (seeded: the same perturbations for every model); --sensor on sensor partials.
 
+    Under `torchrun --nproc_per_node=N` every process scores its share of the pairs (each
+    pair once) on its own device; rank 0 gathers them and alone writes and prints the table,
+    which equals a single process's."""
     from vipcdata.loaders import make_loader
 
-    from .evaluate import evaluate_model
+    from .distributed import gather_lists, init_distributed, shutdown_distributed
+    from .evaluate import EvalReport, evaluate_model
 
     _warn_ignored_realism(realism, backgrounds_dir, cameras_used=False)
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        ctx = init_distributed(device)
+    except ValueError as e:
+        raise click.UsageError(str(e)) from None
+    device = ctx.device
     model = _load_model(checkpoint, device)
     stream = _stream(shards, split, batch_size=batch_size, mode="once", seed=seed,
                      pairs=_pairs(model.config, pairing, sensor,
@@ -435,11 +455,15 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size
                      on_corrupt=on_corrupt, read=_read_config(cache_dir, cache_size))
     with _data_errors(on_corrupt):
         report = evaluate_model(model, make_loader(stream, num_workers=workers, device=device),
-                                device=device, progress=True, gt=gt)
-    out = out or default_eval_dir(checkpoint, split)
-    paths = report.save(out)
-    click.echo(report.to_markdown())
-    click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+                                device=device, progress=ctx.is_main, gt=gt)
+    if ctx.distributed:
+        report = EvalReport(gather_lists(report.samples, ctx), report.threshold, gt=report.gt)
+    if ctx.is_main:
+        out = out or default_eval_dir(checkpoint, split)
+        paths = report.save(out)
+        click.echo(report.to_markdown())
+        click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
+    shutdown_distributed()
 
 
 def default_eval_dir(checkpoint: str, split: str) -> Path:

@@ -269,10 +269,11 @@ def evaluate_model(
                     extra[f"{prefix}_cd"], extra[f"{prefix}_fscore"] = b["cd"].cpu().tolist(), b["fscore"].cpu().tolist()
                     extra[f"{prefix}_points"] = (count.tolist() if isinstance(count, torch.Tensor)
                                                  else [count if count is not None else cloud.shape[1]] * len(pred))
+            # one read of each per-sample tensor per batch, not one sync per sample
+            views_p, views_i = (torch.as_tensor(batch[k]).tolist() for k in ("view_partial", "view_image"))
             for i in range(len(pred)):
                 row = {"category": str(batch["category"][i]), "model": str(batch["model"][i]),
-                       "view_partial": int(batch["view_partial"][i]),
-                       "view_image": int(batch["view_image"][i]),
+                       "view_partial": int(views_p[i]), "view_image": int(views_i[i]),
                        "gt_points": int(target.shape[1]), "gt_stored_points": int(stored_gt.shape[1])}
                 row.update({k: v[i] for k, v in extra.items()})
                 report.samples.append(row)

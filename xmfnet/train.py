@@ -49,7 +49,15 @@ from tqdm import tqdm
 from vipcdata.cameras import scale_intrinsics
 
 from .config import TrainConfig, XMFnetConfig, _tupled
-from .distributed import DistContext, all_reduce_mean, barrier, gather_lists, init_distributed
+from .distributed import (
+    DistContext,
+    all_reduce_mean,
+    barrier,
+    broadcast_buffers,
+    broadcast_object,
+    gather_lists,
+    init_distributed,
+)
 from .losses import (
     chamfer_l1,
     density_aware_chamfer,
@@ -98,10 +106,19 @@ def _slice_batch(batch: Batch, sl: slice) -> Batch:
     return {k: (v[sl] if isinstance(v, (torch.Tensor, list, tuple)) else v) for k, v in batch.items()}
 
 
-def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision)."""
+def amp_dtype(amp: str, device: torch.device, capability: tuple[int, int] | None = None) -> torch.dtype | None:
+    """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision).
+
+    ``"auto"`` is bf16 on CUDA devices that compute in it natively (compute capability 8.0 and
+    later: A100, H100, RTX 30xx on), and full precision elsewhere: on a V100 or T4 bf16 is
+    emulated, slower than fp32; pass "fp16" there for their tensor cores. ``capability`` is the
+    device's ``(major, minor)`` (default: asked from CUDA).
+    """
     if amp == "auto":
-        return torch.bfloat16 if device.type == "cuda" else None
+        if device.type != "cuda":
+            return None
+        major, _ = capability if capability is not None else torch.cuda.get_device_capability(device)
+        return torch.bfloat16 if major >= 8 else None
     return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
 
 
@@ -191,18 +208,21 @@ class Trainer:
 
     # ------------------------------------------------------------------ losses
 
-    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    # The losses return their terms as detached 0-d tensors on the device: reading them
+    # (.item()) waits for the GPU, which fit does on logging steps only.
+
+    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         pred = self._predict(batch["partial"], batch.get("image"))
         gt = self._to(batch["gt"])
         cfg = self.config
         nn = nearest_neighbours(pred, gt)  # one sweep for every term
         cd = chamfer_l1(pred, gt, nn=nn)
         if not cfg.supervised_dcd:
-            return cd, {"cd_l1": cd.item()}
+            return cd, {"cd_l1": cd.detach()}
         dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
                                     cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
         loss = cd + cfg.supervised_dcd * dcd
-        return loss, {"cd_l1": cd.item(), "dcd": dcd.item()}
+        return loss, {"cd_l1": cd.detach(), "dcd": dcd.detach()}
 
     def _weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
         """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original
@@ -225,7 +245,7 @@ class Trainer:
             image = torch.cat([mixed["image"], image[rest]])
         return inp, pseudo, image, h
 
-    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_PC: weighted Chamfer to the pseudo-GT with resampling and mixup: on the whole batch
         mixed (``weak_batch="half"``) or on [mixed batch; original batch] ("doubled")."""
         cfg = self.config
@@ -237,9 +257,9 @@ class Trainer:
             inp, pseudo, image = mixed["partial"], mixed["gt"], mixed.get("image")
         pred = self._predict(inp, image)
         loss = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
-        return loss, {"wcd": loss.item()}
+        return loss, {"wcd": loss.detach()}
 
-    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_I: DCD on the whole step's batch plus lambda * the rendering loss of the original
         samples' predictions against their own silhouettes and cameras (see _weak_inputs)."""
         cfg = self.config
@@ -266,7 +286,7 @@ class Trainer:
         else:
             render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
         loss = dcd + cfg.render_lambda * render
-        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.item(), "render": render.item()}
+        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.detach(), "render": render.detach()}
 
     # ------------------------------------------------------------------ steps
 
@@ -294,6 +314,12 @@ class Trainer:
 
     def train_step(self, batch: Batch) -> dict[str, float]:
         """One optimizer step on one batch; returns the scalar losses (this rank's)."""
+        return {k: v.item() for k, v in self.train_step_tensors(batch).items()}
+
+    def train_step_tensors(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One optimizer step on one batch; the losses (this rank's) as detached 0-d tensors
+        on the device. Nothing in it waits for the device (no host sync) except fp16's loss
+        scaler, which checks the gradients for infinities."""
         self.net.train()
         phase = self.phase()
         loss_fn = {"supervised": self._supervised_loss, "pc": self._pc_loss, "image": self._image_loss}[phase]
@@ -306,7 +332,7 @@ class Trainer:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.step += 1
-        logs["loss"] = loss.item()
+        logs["loss"] = loss.detach()
         return logs
 
     def fit(
@@ -337,7 +363,7 @@ class Trainer:
         if max_steps is not None and self.step >= max_steps:
             return summary
         while self.epoch < epochs:
-            sums: dict[str, float] = defaultdict(float)
+            sums: dict[str, Any] = defaultdict(float)  # 0-d device tensors once a step adds to them
             counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
             t_epoch = time.perf_counter()
             while self.pass_in_epoch < self.passes_per_epoch:
@@ -352,24 +378,28 @@ class Trainer:
                 for i, batch in enumerate(batches, start=getattr(batches, "start_step", 0)):
                     if i < self.batch_in_epoch:  # resuming mid-epoch: skip what was consumed
                         continue
-                    logs = self.train_step(batch)
+                    logs = self.train_step_tensors(batch)
                     now = time.perf_counter()
                     # throughput over all ranks, data loading included
                     rate = batch["partial"].shape[0] * self.ctx.world_size / max(now - t_prev, 1e-9)
                     t_prev = now
                     self.batch_in_epoch = i + 1
-                    for k, v in logs.items():
-                        sums[k] += v
+                    for k, v in logs.items():  # summed on the device: no sync per step
+                        sums[k] = sums[k] + v.double()
                         counts[k] += 1
                     bar.update(1)
-                    bar.set_postfix(loss=f"{logs['loss']:.4f}", samples_s=f"{rate:.1f}")
-                    if self.step % self.config.log_every == 0:
+                    if self.step % self.config.log_every == 0:  # the only steps that read losses
+                        values = {k: v.item() for k, v in logs.items()}
+                        bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{rate:.1f}")
                         self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step,
-                                   "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate, **logs})
+                                   "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate,
+                                   **values})
                     if max_steps is not None and self.step >= max_steps:
                         bar.close()
                         self.save_checkpoint()
                         return summary
+                    if self.config.checkpoint_every and self.step % self.config.checkpoint_every == 0:
+                        self.save_checkpoint()  # every rank reaches the same step: collective
                 bar.close()
                 self._log_skipped(batches)
                 self.pass_in_epoch += 1
@@ -381,7 +411,7 @@ class Trainer:
                 warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
                 self.scheduler.step()
             self.epoch += 1
-            means = all_reduce_mean({k: v / counts[k] for k, v in sums.items()}, self.ctx)
+            means = all_reduce_mean({k: float(v) / counts[k] for k, v in sums.items()}, self.ctx)
             summary = means
             record = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "lr": self.lr,
                       "epoch_time_s": time.perf_counter() - t_epoch, **means}
@@ -395,10 +425,12 @@ class Trainer:
 
     def _validate(self, val_data: DataSource) -> dict[str, float]:
         """Every rank scores its share of the validation data (a ``once`` stream gives each
-        pair to exactly one rank); the per-pair results are gathered and summarised together."""
+        pair to exactly one rank) with rank 0's BatchNorm statistics, so the result is that of
+        the checkpoint saved next; the per-pair results are gathered and summarised together."""
         from .evaluate import EvalReport, evaluate_model
 
         data = val_data(self.epoch) if callable(val_data) else val_data
+        broadcast_buffers(self.model, self.ctx)  # every rank evaluates rank 0's (saved) model
         # The baseline is the same every epoch, and the curves do not show it.
         report = evaluate_model(self.model, data, device=self.device, baseline=False)
         self._log_skipped(data, "val", self.epoch)
@@ -490,13 +522,46 @@ class Trainer:
         network = config_differences({**XMFnetConfig().to_dict(), **ckpt["model_config"]},
                                      self.model_config.to_dict())
         options = config_differences({**TrainConfig().to_dict(), **ckpt["train_config"]}, self.config.to_dict(),
-                                     skip=("epochs", "log_every", "save_every"))
+                                     skip=("epochs", "log_every", "save_every", "checkpoint_every"))
         if ckpt.get("world_size", 1) != self.ctx.world_size:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
         return network, options
 
+    def checkpoint_exists(self, path: str | os.PathLike) -> bool:
+        """Whether ``path`` exists on rank 0, on every rank (collective under DDP).
+
+        Only rank 0 writes checkpoints, so with ``out_dir`` on node-local disk the other
+        nodes have none: each rank looking for itself would split the ranks into resuming and
+        fresh ones (a hang in mismatched collectives). Rank 0's answer is everyone's.
+        """
+        return bool(broadcast_object(Path(path).exists() if self.ctx.is_main else None, self.ctx))
+
+    def read_resume_state(self, path: str | os.PathLike) -> dict[str, Any]:
+        """The checkpoint dict at ``path``, read by rank 0 alone and broadcast to every rank
+        (collective under DDP; other ranks never open the file, which their node may lack).
+
+        Raises:
+            CheckpointError (``xmfnet.checkpoints``) on every rank when rank 0 cannot read it.
+        """
+        from .checkpoints import CheckpointError, read_checkpoint
+
+        payload: tuple[str, Any] | None = None
+        if self.ctx.is_main:
+            try:
+                payload = ("ok", read_checkpoint(path))
+            except CheckpointError as e:
+                payload = ("error", str(e))
+        kind, value = broadcast_object(payload, self.ctx)
+        if kind == "error":
+            raise CheckpointError(value)
+        return value
+
     def load_checkpoint(self, path: str | os.PathLike, allow_changes: bool = False) -> list[str]:
         """Restore a :meth:`save_checkpoint` file (``torch.load(weights_only=True)``).
+
+        Collective under DDP: rank 0 reads the file and broadcasts its contents (model,
+        optimizer, schedule, counters, every rank's RNG states), so all ranks restore the same
+        state whether or not their node has the file, and all raise the same error if any.
 
         The network must be this trainer's. Other options (learning rate and schedule, mode,
         batch size, losses, AMP, seed, world size) must match too unless ``allow_changes``:
@@ -511,7 +576,7 @@ class Trainer:
         Raises:
             ResumeMismatch listing every difference.
         """
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = self.read_resume_state(path)
         network, options = self.resume_differences(ckpt)
         if network or (options and not allow_changes):
             what = "another network" if network else "other options"
@@ -599,13 +664,14 @@ def run_training(
 ) -> Trainer:
     """Train (or continue training) in ``out_dir``: the entry point for the CLI.
 
-    With ``resume`` and an existing ``out_dir/checkpoints/last.pt``, training continues
-    from it exactly (same batches, RNG streams, LR schedule). Returns the trainer.
+    With ``resume`` and an existing ``out_dir/checkpoints/last.pt`` on rank 0, training
+    continues from it exactly (same batches, RNG streams, LR schedule) on every rank, whether
+    or not the other nodes' ``out_dir`` has it. Returns the trainer.
     """
     trainer = Trainer(model_config, train_config, out_dir, resample=resample, mixup=mixup, device=device,
                       progress=progress)
     last = trainer.checkpoint_dir / "last.pt"
-    if resume and last.exists():
+    if resume and trainer.checkpoint_exists(last):
         trainer.load_checkpoint(last)
     trainer.fit(data, train_config.epochs, val_data=val_data)
     return trainer
