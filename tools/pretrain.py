@@ -67,7 +67,8 @@ class PretrainSpec:
         return ["train", "--shards", str(shards), "--val-shards", str(val), "--out", str(out),
                 "--mode", self.mode, "--preset", self.preset, "--epochs", str(self.epochs),
                 "--milestones", self.milestones, "--batch-size", str(self.batch_size),
-                "--workers", str(workers), "--save-every", "1", "--no-progress", *self.extra]
+                "--workers", str(workers), "--save-every", "1", "--checkpoint-every", "100",
+                "--no-progress", *self.extra]
 
 
 MODELS = {
@@ -160,6 +161,12 @@ def main() -> None:
             run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split", "test",
                  "--workers", str(args.workers), "--out", str(run_dir / f"eval-{split_name}")],
                 env, log)
+        # the same evaluation as the curve's: a point at last.pt's step when training stopped between two
+        import torch
+
+        point = run_dir / "curve" / f"step-{torch.load(last, weights_only=True)['step']:06d}"
+        if not point.exists():
+            shutil.copytree(run_dir / "eval-demo-test", point)
         return
     bundle(spec, run_dir, last)
 
@@ -252,6 +259,16 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
     return png
 
 
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     """Weights and model card into the package (``xmfnet/pretrained``)."""
     import numpy as np
@@ -275,7 +292,9 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     for split_name in ("demo-test", "untuned-test"):
         path = run_dir / f"eval-{split_name}" / "metrics.json"
         if path.is_file():
-            evals[split_name] = json.loads(path.read_text())
+            summary = json.loads(path.read_text())
+            evals[split_name] = {k: summary[k] for k in ("mean", "overall", "baseline", "input_baseline",
+                                                         "per_category", "gt_selection") if k in summary}
     card = {
         "name": spec.name, "preset": spec.preset, "mode": spec.mode,
         "data": {"pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
@@ -285,7 +304,9 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
         "epoch": ckpt["epoch"], "step": ckpt["step"],
         "wall_seconds": round(sum(w["seconds"] for w in walls), 1), "wall_sessions": walls,
-        "torch": torch.__version__,
+        "cpu": cpu_name(), "torch": torch.__version__,
+        "note": "wall time on a 2-core VM shared with other work (load average 6-9 for most of it): "
+                "not the cost of a step; tools/step_cost.py measures that",
         "eval": evals,
         "sha256": sha256(weights),
     }

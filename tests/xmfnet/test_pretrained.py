@@ -7,6 +7,7 @@ import hashlib
 import json
 import importlib.util
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,9 @@ BUNDLED = pretrained.names()
 
 
 def _pretrain_tool():
-    spec = importlib.util.spec_from_file_location("pretrain", ROOT / "tools" / "pretrain.py")
+    spec = importlib.util.spec_from_file_location("pretrain_tool", ROOT / "tools" / "pretrain.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
