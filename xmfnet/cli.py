@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from . import pretrained
 from .config import PRESETS
 from .evaluate import GT_CHOICES
 
@@ -116,7 +117,7 @@ def _pairs(model_config, pairing: str, sensor: str = "none", sensor_noise: str =
 
 
 CHECKPOINT_HELP = ("A checkpoint file (ours or the authors'), or the name of a bundled pretrained "
-                   "model: procedural-small-2048in, procedural-small-2048in-weak (xmfnet/pretrained).")
+                   f"model: {', '.join(pretrained.names())} (xmfnet/pretrained).")
 
 SENSOR_HELP = ("Partials as a depth sensor measures them, from the shards' depth maps (`vipc "
                "shard --depth` of a clean `vipc generate` tree): none (the stored partials), "
