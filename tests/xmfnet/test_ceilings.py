@@ -65,3 +65,22 @@ def test_a_test_object_that_is_a_training_object_is_recalled_exactly(tool, small
     assert len(stored) == views and np.mean([f for _, f in stored]) > np.mean([f for _, f in given])
     every, = rows["coverage: every view's partial together"][twin.synset]
     assert 0 < every[0] <= 1 and every[0] >= max(x[0] for x in rows["coverage: one view's stored partial"][twin.synset])
+
+
+def test_training_shapes_from_another_tree_and_the_world_frame_only(tool, small_tree, tmp_path):
+    """--train-data: the bank is the other tree's train split; --frames world skips the camera rows,
+    and with as many input points as the GT there is no 'retrieval + partial' row."""
+    keys = keys_of(small_tree)
+    test_tree, train_tree = tmp_path / "test", tmp_path / "train"
+    shutil.copytree(small_tree, test_tree)
+    shutil.copytree(small_tree, train_tree)
+    key = keys[0]
+    (test_tree / "test_list.txt").write_text(layout.list_text([(key, 0)]))
+    (test_tree / "train_list.txt").write_text(layout.list_text([(k, 0) for k in keys[1:] if k.synset != key.synset]))
+    (train_tree / "train_list.txt").write_text(layout.list_text([(key, 0)]))
+    gt_points = len(layout.read_dat(layout.gt_path(small_tree, key, 0)))
+    rows = tool.ceilings(test_tree, points=gt_points, seed=0, train_tree=train_tree, frames=("world",))
+    (cd, f), = rows["oracle: best training shape"][key.synset]  # test_tree's own train list has no such synset
+    assert cd == pytest.approx(0, abs=1e-6) and f == 1.0
+    assert all(f == 1.0 for _, f in rows["retrieval, world frame"][key.synset])
+    assert not any(name.endswith("camera frame") or name.startswith("retrieval + partial") for name in rows)
