@@ -316,12 +316,23 @@ def load_any(path: str | os.PathLike) -> tuple[XMFnetConfig, dict[str, torch.Ten
     return config, state, {"source": "reference", **info}
 
 
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to ``path`` via a temporary file in the same folder and ``os.replace``,
+    so a crash never leaves a truncated checkpoint behind."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def save_model_file(path: str | os.PathLike, config: XMFnetConfig, state: dict[str, torch.Tensor],
                     **extra: Any) -> None:
     """Write ``{"model", "model_config", **extra}``, the file ``xmfnet.inference.load_model``
     reads (atomically: a temporary file then a rename)."""
-    from .train import atomic_torch_save
-
     atomic_torch_save({"model": state, "model_config": config.to_dict(), **extra}, Path(path))
 
 
@@ -329,7 +340,5 @@ def export_reference(path: str | os.PathLike, config: XMFnetConfig, state: dict[
                      epoch: int | None = None) -> None:
     """Write a file the authors' code loads: ``{"epoch", "model_state_dict"}`` with their keys
     (their eval script reads ``torch.load(f)["model_state_dict"]``)."""
-    from .train import atomic_torch_save
-
     atomic_torch_save({"epoch": epoch if epoch is not None else 0,
                        "model_state_dict": to_reference(state, config)}, Path(path))

@@ -48,6 +48,7 @@ from tqdm import tqdm
 
 from vipcdata.cameras import scale_intrinsics
 
+from .checkpoints import atomic_torch_save
 from .config import TrainConfig, XMFnetConfig, _tupled
 from .distributed import (
     DistContext,
@@ -86,19 +87,6 @@ def config_differences(saved: dict[str, Any], now: dict[str, Any], skip: tuple[s
     """``"field: saved -> now"`` for every field of ``now`` whose value differs from ``saved``'s
     (a config's ``to_dict``; lists read back from a file compare equal to tuples)."""
     return [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in now.items() if k not in skip and _tupled(saved.get(k)) != v]
-
-
-def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to ``path`` via a temporary file in the same folder and ``os.replace``,
-    so a crash never leaves a truncated checkpoint behind."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _slice_batch(batch: Batch, sl: slice) -> Batch:
