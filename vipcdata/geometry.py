@@ -38,10 +38,11 @@ def sample_surface(triangles: np.ndarray, count: int, rng: np.random.Generator,
 def farthest_point_indices(points: np.ndarray, count: int, start=None,
                            valid: np.ndarray | None = None) -> np.ndarray:
     """Greedy farthest point sampling: each pick is the point farthest (Euclidean) from those
-    already picked, ties to the lowest index; computed in float32.
+    already picked, ties to the lowest index; computed in float32 (the compiled loop of
+    :mod:`vipcdata.fps_kernel`).
 
     Args:
-        points: (N, 3) or (B, N, 3) float, N >= count.
+        points: (N, D) or (B, N, D) float, N >= count (D = 3 for clouds).
         count: points to pick.
         start: first index, an int or (B,) ints (default 0; must be a valid point).
         valid: (N,) or (B, N) bool, points that may be chosen (default all). Once every valid
@@ -49,36 +50,22 @@ def farthest_point_indices(points: np.ndarray, count: int, start=None,
     Returns:
         (count,) or (B, count) int64 indices, like ``points``.
     """
+    from .fps_kernel import farthest_points
+
     points = np.asarray(points)
     single = points.ndim == 2
     pts = points[None] if single else points
     B, M, _ = pts.shape
     if count > M:
         raise ValueError(f"cannot pick {count} of {M} points")
-    rows = np.arange(B)
-    idx = np.zeros(B, np.int64) if start is None else \
+    first = np.zeros(B, np.int64) if start is None else \
         np.broadcast_to(np.asarray(start, np.int64), (B,)) % M
-    out = np.empty((B, count), np.int64)
-    # One contiguous (B, M) plane per axis, ufuncs into preallocated buffers: ~4x the same
-    # loop over (B, M, 3) reductions, ~1.6x it in torch (per-op overhead at these sizes).
-    x, y, z = (np.ascontiguousarray(pts[..., k], dtype=np.float32) for k in range(3))
-    dist = np.full((B, M), np.inf, np.float32)
+    nearest = np.full((B, M), np.inf, np.float32)
     if valid is not None:
-        dist[~np.broadcast_to(np.asarray(valid, bool), (B, M))] = -1.0  # never the farthest
-    d, tmp = np.empty_like(dist), np.empty_like(dist)
-    for k in range(count):
-        out[:, k] = idx
-        np.subtract(x, x[rows, idx][:, None], out=d)
-        np.multiply(d, d, out=d)
-        for axis in (y, z):
-            np.subtract(axis, axis[rows, idx][:, None], out=tmp)
-            np.multiply(tmp, tmp, out=tmp)
-            np.add(d, tmp, out=d)
-        np.minimum(dist, d, out=dist)
-        idx = dist.argmax(1)
-        if valid is not None and k % 32 == 31 and k + 1 < count and dist.max() <= 0:
-            out[:, k + 1:] = idx[:, None]  # every valid point is at distance 0: idx repeats
-            break
+        nearest[~np.broadcast_to(np.asarray(valid, bool), (B, M))] = -1.0  # never the farthest
+    out = np.empty((B, count), np.int64)
+    coords = np.ascontiguousarray(pts.transpose(0, 2, 1), dtype=np.float32)  # (B, D, N)
+    farthest_points(coords, np.ascontiguousarray(first), nearest, out)
     return out[0] if single else out
 
 

@@ -19,6 +19,8 @@ from typing import NamedTuple
 
 import torch
 
+from vipcdata.geometry import farthest_point_indices
+
 # Upper bound on the entries of one distance block. On CPU small, cache-friendly blocks
 # are fastest (2**20 floats = 4 MB: 32 query rows at B=16, M=2048; a nearest-neighbour sweep
 # of 2048 x 2048 clouds is 2.5x faster than with 16 MB blocks here, kNN the same); on GPU
@@ -105,7 +107,7 @@ def knn_indices(
         out = torch.empty((B, N, K), dtype=torch.long, device=x.device)
         compiled = x.device.type == "cpu" and x.dtype == torch.float32 and K > 1
         if compiled:
-            from .cpu_kernels import smallest_k_indices
+            from .knn_kernel import smallest_k_indices
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
             if K == 1:  # min() gives argmin's first index of the minimum, ~3x faster on CPU
@@ -272,15 +274,14 @@ def sample_farthest_points(
             cur = torch.randint(N, (B,), generator=generator, device=gen_device).to(device)
         else:
             cur = torch.zeros(B, dtype=torch.long, device=device)
-        idx = torch.empty((B, K), dtype=torch.long, device=device)
         if device.type == "cpu" and p.dtype == torch.float32:  # one call, not K kernel steps
-            from .cpu_kernels import farthest_point_indices
-
-            farthest_point_indices(p.contiguous().numpy(), K, cur.numpy(), idx.numpy())
-        elif device.type == "cuda":
-            _farthest_point_cuda(p, cur, idx)
+            idx = torch.from_numpy(farthest_point_indices(p.numpy(), K, cur.numpy()))
         else:
-            _farthest_point_loop(p, cur, idx)
+            idx = torch.empty((B, K), dtype=torch.long, device=device)
+            if device.type == "cuda":
+                _farthest_point_cuda(p, cur, idx)
+            else:
+                _farthest_point_loop(p, cur, idx)
     return gather_points(points, idx), idx
 
 

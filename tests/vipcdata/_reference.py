@@ -57,3 +57,22 @@ def _distance_to_segment(p, a, b):
     ab = b - a
     t = np.clip((p - a) @ ab / (ab @ ab), 0, 1)
     return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def naive_farthest_point_indices(points, count, start=0, valid=None) -> np.ndarray:
+    """Farthest point sampling of one cloud, one pick at a time: each pick the point farthest
+    from those already picked, the first on ties. Points where ``valid`` is False are never
+    picked; once the valid ones are all picked, the picks repeat.
+
+    points (N, D) (an array or a CPU tensor), valid (N,) bool -> (count,) int64 indices.
+    The reference of :mod:`vipcdata.fps_kernel`, through ``vipcdata.geometry.farthest_point_indices``
+    and ``xmfnet.ops.sample_farthest_points``.
+    """
+    points = np.asarray(points, np.float64)
+    nearest = np.full(len(points), np.inf) if valid is None else np.where(valid, np.inf, -1.0)
+    chosen = [int(start)]
+    for _ in range(count - 1):
+        d = ((points - points[chosen[-1]]) ** 2).sum(1)
+        nearest = np.where(nearest < 0, nearest, np.minimum(nearest, d))
+        chosen.append(int(nearest.argmax()))
+    return np.array(chosen[:count], np.int64)

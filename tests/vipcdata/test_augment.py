@@ -9,6 +9,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
+from _reference import naive_farthest_point_indices
 from _shards_data import ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.streaming import augment
@@ -120,15 +121,6 @@ def test_mixup_lambda_distributions_and_seeds():
     assert not torch.equal(a[0], Mixup().draw(16, gen(2))[0])
 
 
-def naive_fps_prefix(points, count):
-    """Farthest point sampling from index 0, written out: the first ``count`` picks."""
-    chosen, d = [0], ((points - points[0]) ** 2).sum(-1)
-    while len(chosen) < count:
-        chosen.append(int(d.argmax()))
-        d = torch.minimum(d, ((points - points[chosen[-1]]) ** 2).sum(-1))
-    return points[chosen]
-
-
 def test_reference_mixup_one_lambda_fps_prefixes_and_one_shuffle():
     """Mixup.reference(): one lambda in [0.4, 0.6] for the batch, partners a permutation, each
     cloud the FPS-from-index-0 prefixes of itself (round(lambda N)) and of its partner (the
@@ -142,8 +134,9 @@ def test_reference_mixup_one_lambda_fps_prefixes_and_one_shuffle():
     n_own = round(float(lam.double()[0]) * N)
     for key in ("partial", "gt"):
         for b in range(B):
-            expect = torch.cat([naive_fps_prefix(batch[key][b], n_own),
-                                naive_fps_prefix(batch[key][int(partner[b])], N - n_own)])
+            own, other = batch[key][b], batch[key][int(partner[b])]
+            expect = torch.cat([own[naive_farthest_point_indices(own, n_own)],
+                                other[naive_farthest_point_indices(other, N - n_own)]])
             got = out[key][b]
             assert torch.equal(torch.sort(got, dim=0).values, torch.sort(expect, dim=0).values)
     # One shuffle for both clouds: point j of partial and of gt come from the same slot.

@@ -14,8 +14,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
+from _reference import naive_farthest_point_indices
 from _shards_data import ours_shards, ours_tree, release_shards, release_tree  # noqa: F401
-from test_shared import naive_fps
 
 from vipcdata import layout
 from vipcdata.storage.codec import SampleError
@@ -452,7 +452,8 @@ def test_fps_collation_against_a_naive_reference():
     out = collate_pairs(pairs, PairConfig(points=16, sampling="fps"))
     normed = normalise(pairs)[0]
     for b, (q, cloud) in enumerate(zip(pairs, normed)):
-        want = cloud if len(cloud) == 16 else cloud[naive_fps(cloud, 16, q["fps_start"] % len(cloud))]
+        start = q["fps_start"] % len(cloud)
+        want = cloud if len(cloud) == 16 else cloud[naive_farthest_point_indices(cloud, 16, start)]
         assert np.array_equal(out["partial"][b].numpy(), want), b
 
 
@@ -478,7 +479,8 @@ def test_stored_partial_against_a_naive_reference(ours_shards):
     assert out["partial_stored_points"].tolist() == sizes
     for b, cloud in enumerate(stored):
         n = len(cloud)
-        want = cloud[naive_fps(cloud, 16, 0)] if n > 16 else cloud[[i % n for i in range(16)]]
+        want = (cloud[naive_farthest_point_indices(cloud, 16, 0)] if n > 16
+                else cloud[[i % n for i in range(16)]])
         assert np.allclose(out["partial_stored"][b].numpy(), want, atol=1e-6), b
     # through workers (uint8 transport, shared-memory slots): the same batch as in-process
     cfg = StreamConfig(batch_size=4, mode="once", shuffle=False,

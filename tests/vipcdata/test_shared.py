@@ -7,23 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _reference import naive_farthest_point_indices
 
 import vipcdata
 from vipcdata.geometry import farthest_point_indices
 from vipcdata.images import DEPTH_LEVELS, composite, decode_depth, encode_depth
-
-
-def naive_fps(points: np.ndarray, count: int, start: int, valid=None) -> np.ndarray:
-    """Farthest point sampling of one cloud, one point at a time (the reference for the batched
-    one); invalid points are never taken, once the valid ones are all taken they repeat."""
-    nearest = np.where(valid, np.inf, -1.0) if valid is not None else np.full(len(points), np.inf)
-    chosen = [start]
-    for _ in range(count - 1):
-        last = points[chosen[-1]].astype(np.float64)
-        d = ((points.astype(np.float64) - last) ** 2).sum(1)
-        nearest = np.where(nearest < 0, nearest, np.minimum(nearest, d))
-        chosen.append(int(nearest.argmax()))
-    return np.array(chosen)
 
 
 def test_farthest_point_indices_against_the_naive_reference():
@@ -36,8 +24,9 @@ def test_farthest_point_indices_against_the_naive_reference():
     masked = farthest_point_indices(pts, 40, start, valid)  # more than the ~20 valid points
     assert got.dtype == np.int64 and got.shape == (3, 30)
     for b in range(3):
-        assert np.array_equal(got[b], naive_fps(pts[b], 30, int(start[b])))
-        assert np.array_equal(masked[b], naive_fps(pts[b], 40, int(start[b]), valid[b]))
+        assert np.array_equal(got[b], naive_farthest_point_indices(pts[b], 30, int(start[b])))
+        assert np.array_equal(masked[b],
+                              naive_farthest_point_indices(pts[b], 40, int(start[b]), valid[b]))
     # One cloud (N, 3) gives (count,) and the same picks as its row in a batch.
     single = farthest_point_indices(pts[1].astype(np.float64), 30, 17)
     assert single.shape == (30,) and np.array_equal(single, got[1])
@@ -93,7 +82,8 @@ def test_depth_codes_round_trip_within_one_step():
 # Shared modules import only each other; a stage imports the shared modules, itself, and the
 # stages it builds on (streaming reads the sample format of storage). The CLI and the stable
 # public names sit on top.
-SHARED = {"layout", "cameras", "geometry", "images", "drawing", "executors", "sensors", "sensor_kernel"}
+SHARED = {"layout", "cameras", "geometry", "fps_kernel", "images", "drawing", "executors", "sensors",
+          "sensor_kernel"}
 ALLOWED = {"shared": {"shared"}, "generation": {"shared", "generation"},
            "storage": {"shared", "storage"}, "streaming": {"shared", "storage", "streaming"}}
 TOP = {"cli", "loaders", "pairs", "augment", "__init__"}

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from _reference import naive_farthest_point_indices
 from xmf_helpers import make_batch
 
 from xmfnet import (
@@ -74,18 +75,6 @@ def test_partial_baseline_sizes():
     assert tiled.shape == (2, 512, 3) and torch.equal(tiled[:, 300:], p[:, :212])
 
 
-def numpy_fps(points: np.ndarray, k: int) -> np.ndarray:
-    """Farthest point sampling of one (N, 3) cloud from index 0, written out in float64:
-    k indices, each the point farthest from those already chosen (first on ties)."""
-    points = points.astype(np.float64)
-    chosen = [0]
-    dist = np.full(len(points), np.inf)
-    for _ in range(k - 1):
-        dist = np.minimum(dist, ((points - points[chosen[-1]]) ** 2).sum(1))
-        chosen.append(int(np.argmax(dist)))
-    return np.array(chosen)
-
-
 def test_protocol_gt_is_fps_2048_of_a_larger_gt(model):
     """GTs of 3,500 points (the release's count) are scored as their FPS-2048 subset from
     index 0; ``gt="stored"`` scores all of them, and the two differ."""
@@ -97,7 +86,7 @@ def test_protocol_gt_is_fps_2048_of_a_larger_gt(model):
         for batch, rows_p, rows_s in zip(data, (protocol.samples[:2], protocol.samples[2:]),
                                          (stored.samples[:2], stored.samples[2:])):
             pred = model(batch["partial"], batch["image"])
-            subset = torch.stack([g[numpy_fps(g.numpy(), 2048)] for g in batch["gt"]])
+            subset = torch.stack([g[naive_farthest_point_indices(g.numpy(), 2048)] for g in batch["gt"]])
             want = completion_metrics(pred, subset)
             assert [r["cd"] for r in rows_p] == pytest.approx(want["cd"].tolist(), rel=1e-6)
             assert [r["fscore"] for r in rows_p] == pytest.approx(want["fscore"].tolist())
@@ -130,7 +119,7 @@ def test_the_stored_partial_row_scores_the_partial_as_stored(model):
     stored = torch.cat([batch["partial"], torch.rand(2, 300, 3, generator=g) - 0.5], 1)  # 812 points
     batch.update(partial_stored=stored, partial_stored_points=torch.tensor([812, 812]))
     report = evaluate_model(model, [batch])
-    want = completion_metrics(torch.stack([c[numpy_fps(c.numpy(), 512)] for c in stored]), batch["gt"])
+    want = completion_metrics(torch.stack([c[naive_farthest_point_indices(c.numpy(), 512)] for c in stored]), batch["gt"])
     assert [r["baseline_cd"] for r in report.samples] == pytest.approx(want["cd"].tolist(), rel=1e-6)
     inp = completion_metrics(batch["partial"], batch["gt"])
     assert [r["input_cd"] for r in report.samples] == pytest.approx(inp["cd"].tolist(), rel=1e-6)
@@ -177,11 +166,11 @@ def test_release_like_tree_protocol_gt_and_stored_partial(release_like_shards):
                 scale = np.linalg.norm(gt - mean, axis=1).max()
                 gt_n, part_n = (gt - mean) / scale, (part - mean) / scale
                 assert len(part_n) == 2500 and int(batch["partial_stored_points"][b]) == 2500
-                want_part = part_n[numpy_fps(part_n, 2048)]
+                want_part = part_n[naive_farthest_point_indices(part_n, 2048)]
                 # Same points (near-ties in float32 may swap two of them in the order).
                 got = batch["partial_stored"][b].numpy()
                 np.testing.assert_allclose(got[np.lexsort(got.T)], want_part[np.lexsort(want_part.T)], atol=2e-6)
-                subset = torch.from_numpy(gt_n[numpy_fps(gt_n, 2048)]).float()[None]
+                subset = torch.from_numpy(gt_n[naive_farthest_point_indices(gt_n, 2048)]).float()[None]
                 m = completion_metrics(pred[b:b + 1], subset)
                 r = rows[(mod, v)]
                 assert r["cd"] == pytest.approx(m["cd"].item(), rel=1e-4)

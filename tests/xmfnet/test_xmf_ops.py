@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from _reference import naive_farthest_point_indices
 
 from xmfnet import ops
 
@@ -8,20 +9,6 @@ from xmfnet import ops
 def brute_sqdist(x, y):
     """(B, N, M) squared distances by explicit differences."""
     return ((x[:, :, None, :] - y[:, None, :, :]) ** 2).sum(-1)
-
-
-def brute_fps(points: np.ndarray, k: int, start: int) -> list[int]:
-    """Textbook farthest point sampling for one cloud, Python loops."""
-    n = len(points)
-    chosen = [start]
-    dist = [float("inf")] * n
-    for _ in range(k - 1):
-        last = points[chosen[-1]]
-        for i in range(n):
-            d = float(((points[i] - last) ** 2).sum())
-            dist[i] = min(dist[i], d)
-        chosen.append(int(np.argmax(dist)))
-    return chosen
 
 
 @pytest.mark.parametrize("chunk", [None, 1, 37, 10_000])
@@ -46,7 +33,7 @@ def test_knn_on_features_and_self():
 def test_compiled_k_smallest_equals_a_stable_sort():
     """The CPU selection behind knn_indices: the K smallest of each row by value, equal values
     by index (a stable sort's order), for K from 2 to M and rows full of ties."""
-    from xmfnet.cpu_kernels import smallest_k_indices
+    from xmfnet.knn_kernel import smallest_k_indices
 
     g = torch.Generator().manual_seed(4)
     d = torch.randint(0, 6, (40, 25), generator=g).float()  # ties everywhere
@@ -128,15 +115,17 @@ def test_fps_matches_reference_and_is_prefix_stable():
     pts = torch.rand(3, 64, 3, generator=g)
     sampled, idx = ops.sample_farthest_points(pts, 16)
     for b in range(3):
-        assert idx[b].tolist() == brute_fps(pts[b].numpy(), 16, start=0)
+        assert idx[b].tolist() == naive_farthest_point_indices(pts[b], 16, start=0).tolist()
     torch.testing.assert_close(sampled, ops.gather_points(pts, idx))
     _, idx8 = ops.sample_farthest_points(pts, 8)
     assert torch.equal(idx8, idx[:, :8])
 
 
 def test_fps_compiled_cpu_path_equals_the_tensor_loop():
-    """On CPU float32 FPS runs as one compiled call; it must pick exactly what the batched
-    tensor loop (the path of other devices) picks, ties included (duplicated points)."""
+    """On CPU float32 FPS runs as one compiled call (vipcdata's); it must pick exactly what the
+    batched tensor loop (the path of other devices) picks, ties included (duplicated points)."""
+    from vipcdata.geometry import farthest_point_indices
+
     g = torch.Generator().manual_seed(9)
     pts = torch.rand(4, 300, 3, generator=g)
     pts[:, 150:] = pts[:, :150]  # every point twice: distances tie everywhere
@@ -144,9 +133,7 @@ def test_fps_compiled_cpu_path_equals_the_tensor_loop():
     for K in (1, 37, 300):
         loop = torch.empty((4, K), dtype=torch.long)
         ops._farthest_point_loop(pts, start.clone(), loop)
-        compiled = torch.empty((4, K), dtype=torch.long)
-        from xmfnet.cpu_kernels import farthest_point_indices
-        farthest_point_indices(pts.numpy(), K, start.numpy(), compiled.numpy())
+        compiled = torch.from_numpy(farthest_point_indices(pts.numpy(), K, start.numpy()))
         assert torch.equal(compiled, loop)
     _, idx = ops.sample_farthest_points(pts, 37)
     _, idx64 = ops.sample_farthest_points(pts.double(), 37)  # float64: the tensor loop
@@ -161,7 +148,7 @@ def test_fps_random_start_uses_generator():
     assert torch.equal(a, b)
     assert torch.equal(a[:, 0], starts)
     for i in range(4):
-        assert a[i].tolist() == brute_fps(pts[i].numpy(), 10, start=int(starts[i]))
+        assert a[i].tolist() == naive_farthest_point_indices(pts[i], 10, start=int(starts[i])).tolist()
     with pytest.raises(ValueError):
         ops.sample_farthest_points(pts, 41)
 
