@@ -20,7 +20,7 @@ def resize_image(img: np.ndarray, size: int) -> np.ndarray:
     Colour images are enlarged with Pillow's bilinear filter, which is what the reference
     loader's ``transforms.Resize(224)`` applies to the release's 137 px PIL images: the same
     pixels, so ``PairConfig.reference()`` sees what it sees (Pillow premultiplies RGBA too).
-    Reductions and masks (2-D) use cv2 (area / bilinear), ~5x faster than Pillow.
+    Reductions and masks (2-D) use cv2 (area / bilinear), faster than Pillow.
     """
     if img.shape[0] == size:
         return img

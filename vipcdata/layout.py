@@ -89,6 +89,8 @@ def view_name(view: int) -> str:
 
 @dataclass(frozen=True, order=True)
 class ObjectKey:
+    """One object of a tree: its synset (category folder) and model name."""
+
     synset: str
     model: str
 

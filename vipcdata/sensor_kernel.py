@@ -3,8 +3,8 @@
 One pass over a view's covered pixels in a random order, measuring each until the partial has
 its points: dropout first (grazing incidence, depth discontinuities), then for the pixels kept
 flying pixels, axial noise, disparity quantisation, lateral jitter and the move to the output
-frame. As numpy, the same steps cost ~80 array calls per view whatever the point count; here
-they are one call (docs/BENCHMARKS.md). The random numbers come from a SplitMix64 stream keyed
+frame. As numpy, the same steps are dozens of array calls per view whatever the point count;
+here they are one call (docs/BENCHMARKS.md). The random numbers come from a SplitMix64 stream keyed
 per view, so a view's partial depends only on (key, depth codes, camera, sensor), whichever
 process computes it.
 

@@ -310,14 +310,14 @@ def sensor_partial(model: SensorModel, code: np.ndarray, near: float, far: float
 
 def rotate_points(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(N, 3) float32: ``points`` (N, 3) float32 turned by ``rotation`` (3, 3), how generation
-    and the loader alike move sensor partials into the view frame (cv2: SIMD, ~5x faster than
-    numpy's matmul promoting them to float64)."""
+    and the loader alike move sensor partials into the view frame (cv2 stays in float32 with SIMD,
+    where numpy's matmul promotes them to float64)."""
     return cv2.transform(points.reshape(-1, 1, 3), rotation).reshape(-1, 3)
 
 
 def gaussians(u: np.ndarray) -> np.ndarray:
     """(2 (n // 2),) standard normals from (n,) float32 uniforms on [0, 1), by Box-Muller in
-    float32 (~4x faster than ``Generator.standard_normal``; |x| < 5.8 from 24-bit uniforms)."""
+    float32, cheaper than ``Generator.standard_normal`` in float64 (|x| < 5.8 from 24-bit uniforms)."""
     m = len(u) // 2
     r = np.sqrt(np.log(1.0 - u[:m]) * np.float32(-2.0))  # 1 - u in (0, 1]
     theta = u[m:2 * m] * np.float32(2.0 * math.pi)
@@ -341,8 +341,8 @@ def inv_cos2_incidence(near: np.ndarray, a: np.ndarray, b: np.ndarray,
     """1 / cos^2 of the angle between the surface normal and the viewing ray (M,), the normal
     from central differences of the back-projected 4-neighbours ``near`` (4, M) (up, down,
     left, right; all present, any common scale) at pixels whose rays are (a, b, 1)."""
-    # The cross product of the central differences in closed form (~10x faster than points
-    # stacked into (M, 3) and np.cross / norm): scaled so that its dot product with the ray
+    # The cross product of the central differences in closed form (no (M, 3) stacks for
+    # np.cross and norm): scaled so that its dot product with the ray
     # is 1, the normal is (-P, -Q, 1 + a P + b Q), P = fx (right - left) / (right + left) and
     # Q = fy (down - up) / (down + up).
     g = (near[1::2] - near[0::2]) / (near[1::2] + near[0::2])  # (down - up, right - left) / sums

@@ -1,5 +1,7 @@
-"""Point cloud operations in pure PyTorch: nearest neighbours, Chamfer distance,
-farthest point sampling and gather helpers.
+"""Point cloud operations on batched tensors: nearest neighbours, Chamfer distance,
+farthest point sampling and gather helpers. PyTorch throughout, except two CPU float32 loops
+that are compiled (numba): FPS through :func:`vipcdata.geometry.farthest_point_indices` and
+kNN's K-smallest selection (:mod:`xmfnet.knn_kernel`).
 
 Conventions (as in PyTorch3D): clouds are batch-first, channels-last tensors,
 ``(B, N, D)`` with ``D = 3`` for coordinates or ``D = C`` for features. Every
@@ -21,10 +23,9 @@ import torch
 
 from vipcdata.geometry import farthest_point_indices
 
-# Upper bound on the entries of one distance block. On CPU small, cache-friendly blocks
-# are fastest (2**20 floats = 4 MB: 32 query rows at B=16, M=2048; a nearest-neighbour sweep
-# of 2048 x 2048 clouds is 2.5x faster than with 16 MB blocks here, kNN the same); on GPU
-# larger blocks (256 MB) mean fewer kernel launches.
+# Upper bound on the entries of one distance block. On CPU small blocks stay in cache and are
+# fastest (2**20 floats = 4 MB: 32 query rows at B=16, M=2048; docs/BENCHMARKS.md, "xmfnet
+# training"); on GPU larger blocks (256 MB) mean fewer kernel launches.
 DEFAULT_CHUNK_ELEMENTS = {"cpu": 1 << 20, "cuda": 1 << 26}
 
 
@@ -110,9 +111,9 @@ def knn_indices(
             from .knn_kernel import smallest_k_indices
         for s in range(0, N, rows):
             d = torch.bmm(x_aug[:, s : s + rows], y_aug)  # (B, c, M) squared distances
-            if K == 1:  # min() gives argmin's first index of the minimum, ~3x faster on CPU
+            if K == 1:  # min() gives argmin's first index of the minimum, and is cheaper than topk
                 out[:, s : s + rows, 0] = d.min(2).indices
-            elif compiled:  # 1.4x torch.topk on 2 threads, ~3x on one; ties by index
+            elif compiled:  # faster than torch.topk on CPU, and ties by index
                 block = torch.empty(d.shape[:2] + (K,), dtype=torch.long)
                 smallest_k_indices(d.view(-1, M).numpy(), K, block.view(-1, K).numpy())
                 out[:, s : s + rows] = block
@@ -165,8 +166,8 @@ def nearest_neighbours(
 
     Memory stays at one block. Ties resolve to the lowest index, like ``argmin`` on the full
     matrix. Distances are recomputed from gathered points and are differentiable. (One sweep
-    with running column minima would read the matrix once, but a min over the strided
-    dimension costs ~2.4x a row min on CPU: two row sweeps are faster.)
+    with running column minima would read the matrix once, but on CPU a min over the strided
+    dimension costs more than two row sweeps; docs/BENCHMARKS.md, "xmfnet training".)
 
     Args:
         x: (B, N, D) float.
@@ -243,11 +244,13 @@ def sample_farthest_points(
     """Batched farthest point sampling (no autograd through the selection).
 
     The greedy choice is sequential by nature, so the loop runs over the K selected
-    samples; each iteration is vectorised over the batch and all N points. On the CPU a
-    compiled kernel runs it; on CUDA a captured CUDA graph of the loop, replayed (no Python
-    iteration per point), with the loop's own indices. The result
-    is a prefix-stable ordering: the first k indices of a K-sample run equal a k-sample
-    run with the same start.
+    samples; each iteration is vectorised over the batch and all N points. CPU float32 points
+    go to the compiled loop of :func:`vipcdata.geometry.farthest_point_indices` (one call); on
+    CUDA a captured CUDA graph of the tensor loop is replayed (no Python iteration per point);
+    elsewhere (e.g. CPU float64) the tensor loop runs. The compiled loop picks what the tensor
+    loop picks (ties to the lowest index; tested), the graph replays the loop's own kernels.
+    The result is a prefix-stable ordering: the first k indices of a K-sample run equal a
+    k-sample run with the same start.
 
     Args:
         points: (B, N, D) float.

@@ -140,20 +140,27 @@ class Task:
 
 
 def object_rng(seed: int, key: ObjectKey, stream: str = "") -> np.random.Generator:
+    """The random stream of one object (and named sub-stream) of a run seeded ``seed``: keyed by
+    SHA-256 of the names, so an object's outputs do not depend on the order or the process that
+    builds them."""
     digest = hashlib.sha256(f"{seed}/{key.synset}/{key.model}/{stream}".encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:16], "little"))
 
 
 def procedural_tasks(spec: list[tuple[str, int]], seed: int) -> list[Task]:
+    """Tasks for ``n`` procedural shapes of each ``(category, n)``, model names
+    ``<category>_<seed>_<index>``."""
     return [Task(ObjectKey(layout.SYNSETS[cat], f"{cat}_{seed}_{i:05d}"), category=cat, index=i)
             for cat, n in spec for i in range(n)]
 
 
 def mesh_tasks(sources: list[MeshSource]) -> list[Task]:
+    """One task per mesh source, keyed by its synset and model name."""
     return [Task(ObjectKey(s.synset, s.model), source=s) for s in sources]
 
 
 def load_task_object(task: Task, seed: int) -> Object3D:
+    """The normalised object of a task: its mesh file read, or its procedural shape built."""
     if task.source is not None:
         return load_object(task.source.path)
     parts = procedural.build(task.category, object_rng(seed, task.key, "shape"))
@@ -185,6 +192,8 @@ def _renderer(size: int):
 
 @dataclass
 class ObjectResult:
+    """The outcome of one task: ``status`` "done" or "failed", and the one-line reason."""
+
     key: ObjectKey
     label: str
     status: str  # done | failed
@@ -323,6 +332,8 @@ def commit_object(out: Path, key: ObjectKey, files: dict[str, bytes]) -> None:
 
 
 def run_task(args) -> ObjectResult:
+    """Build and commit one object from ``(task, cfg, out)``; any failure becomes a failed
+    result with one line naming the object, never an exception that stops the run."""
     task, cfg, out = args
     try:
         commit_object(Path(out), task.key, build_object(task, cfg))
@@ -338,6 +349,8 @@ def run_task(args) -> ObjectResult:
 
 
 def write_lists(out: Path, cfg: GenerateConfig) -> tuple[int, int]:
+    """Write the train and test list files over the complete objects of ``out`` (every view of
+    each); returns the (train, test) object counts."""
     keys = layout.complete_objects(out)
     train, test = layout.split_objects(keys, cfg.train_fraction, cfg.seed)
     for name, ks in ((layout.TRAIN_LIST, train), (layout.TEST_LIST, test)):
@@ -348,6 +361,8 @@ def write_lists(out: Path, cfg: GenerateConfig) -> tuple[int, int]:
 
 @dataclass
 class Summary:
+    """Counts and wall time of a ``generate`` run, printed as one line at its end."""
+
     done: int = 0
     skipped: int = 0
     failed: int = 0

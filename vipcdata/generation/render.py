@@ -9,8 +9,8 @@ Shading: one unlit ("flat") GL pass gives the albedo (material colours and textu
 the light comes from the ray-cast face normal at each pixel centre:
 ``albedo * (ambient + diffuse * |n . l|)`` with a light fixed relative to the camera (above left of
 it), two-sided because ShapeNet normals are not consistently oriented. Outline pixels whose centre
-misses the object take the shading of a neighbour. An unlit pass is ~4x cheaper than pyrender's
-PBR shader on a software GL.
+misses the object take the shading of a neighbour. An unlit pass costs a fraction of pyrender's
+PBR shader on a software GL (docs/BENCHMARKS.md, "Data generation").
 
 A GL context must be created inside the process that uses it (one made before a fork hangs the
 children), so :class:`Renderer` is built lazily, per process.

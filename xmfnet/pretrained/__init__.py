@@ -28,6 +28,7 @@ def card(name: str) -> dict[str, Any]:
 
 
 def weights_path(name: str) -> Path:
+    """The bundled weights file of a model (a :func:`xmfnet.checkpoints.save_model_file` file)."""
     return HERE / f"{name}.pt"
 
 
