@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).parent / "vipcdata"))  # helper modules by
 from _http import ShardServer
 
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
-from vipcdata.storage.shards import ShardConfig, read_manifest, shard_tree
+from vipcdata.storage.manifest import read_manifest
+from vipcdata.storage.shards import ShardConfig, shard_tree
 from xmfnet.cli import main as xmf
 
 TRAIN = ["--preset", "small", "--batch-size", "4", "--no-progress"]

@@ -32,7 +32,8 @@ import numpy as np
 
 from vipcdata.images import resize_image
 from vipcdata.storage import codec
-from vipcdata.storage.shards import iter_tar, read_manifest
+from vipcdata.storage.manifest import read_manifest
+from vipcdata.storage.tar_reader import iter_tar
 
 
 def _views(shards: Path, count: int):

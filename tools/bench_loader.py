@@ -168,7 +168,7 @@ def read_costs(work: Path, trees, repeats: int) -> None:
     import json
 
     from vipcdata.storage import fetch
-    from vipcdata.storage.shards import iter_tar
+    from vipcdata.storage.tar_reader import iter_tar
 
     server, http = http_server(work)
     try:

@@ -60,7 +60,7 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
             read=None):
     from vipcdata.loaders import ShardStream, StreamConfig
     from vipcdata.storage.fetch import ReadConfig
-    from vipcdata.storage.shards import ShardError
+    from vipcdata.storage.errors import ShardError
 
     manifest, urls = _manifest_or_urls(shards, split, param)
     if manifest is not None and epoch_batches:
@@ -485,7 +485,7 @@ def _data_errors(on_corrupt: str):
     """A shard or sample that cannot be used, met while streaming: one line, exit status 1
     (the last checkpoint is the one written before; nothing is saved on the way out)."""
     from vipcdata.storage.codec import SampleError
-    from vipcdata.storage.shards import ShardError
+    from vipcdata.storage.errors import ShardError
 
     try:
         yield

@@ -19,7 +19,7 @@ from test_shared import naive_fps
 
 from vipcdata import layout
 from vipcdata.storage.codec import SampleError
-from vipcdata.storage.shards import ShardError
+from vipcdata.storage.errors import ShardError
 from vipcdata.storage.tree import ReleaseCameras
 from vipcdata.streaming.loaders import (
     HDF5Pairs,

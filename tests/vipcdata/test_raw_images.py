@@ -16,7 +16,10 @@ from test_shards import all_shard_samples, check_against_tree, tar_samples
 
 from vipcdata.cli import main as vipc
 from vipcdata.storage import codec
-from vipcdata.storage.shards import MappedTar, ShardConfig, iter_tar, read_manifest
+from vipcdata.storage.fetch import MappedTar
+from vipcdata.storage.manifest import read_manifest
+from vipcdata.storage.shards import ShardConfig
+from vipcdata.storage.tar_reader import iter_tar
 from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
 from vipcdata.streaming.pairs import PairConfig
 

@@ -18,7 +18,8 @@ from _http import Faults, ShardServer
 from _shards_data import ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.storage.fetch import ReadConfig, join_url, open_shard, read_bytes, resolve_source
-from vipcdata.storage.shards import ShardError, read_manifest
+from vipcdata.storage.errors import ShardError
+from vipcdata.storage.manifest import read_manifest
 from vipcdata.streaming.loaders import ShardInfo, ShardStream, StreamConfig, make_loader
 from vipcdata.streaming.pairs import PairConfig
 
@@ -192,7 +193,7 @@ def test_verification_reads_each_byte_once(copy):
     rec = read_manifest(copy / "train.json")["shardlist"][2]
     with ShardServer(copy) as server:
         reader = open_shard(f"{server.url}/{rec['url']}", rec["bytes"], rec["sha256"], FAST)
-        from vipcdata.storage.shards import iter_tar
+        from vipcdata.storage.tar_reader import iter_tar
 
         assert len(list(iter_tar(reader, "x"))) == 1
         reader.finish()
@@ -341,7 +342,8 @@ def test_large_members_across_blocks_read_and_verify_alike(tmp_path):
     byte past the first block is caught on each."""
     import fsspec
 
-    from vipcdata.storage.shards import TarShard, iter_tar
+    from vipcdata.storage.tar_reader import iter_tar
+    from vipcdata.storage.tar_writer import TarShard
 
     rng = np.random.default_rng(1)
     sizes = [3 * (1 << 20) + 100, 700_000, 10, 1 << 20, 500_001]

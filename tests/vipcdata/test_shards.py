@@ -21,7 +21,10 @@ from vipcdata.storage import codec
 from vipcdata.cli import main as vipc
 from vipcdata.storage.hdf5 import HDF5Objects
 from vipcdata.storage.check import inspect_path
-from vipcdata.storage.shards import ShardConfig, ShardError, iter_tar, parse_size, read_manifest
+from vipcdata.storage.errors import ShardError
+from vipcdata.storage.manifest import read_manifest
+from vipcdata.storage.shards import ShardConfig, parse_size
+from vipcdata.storage.tar_reader import iter_tar
 
 
 def tar_samples(path):

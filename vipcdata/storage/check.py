@@ -7,12 +7,15 @@ size and sha256; a lone tar is read through to count its samples.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import codec
-from .shards import ShardError, iter_tar, read_manifest, sha256_file
+from .errors import ShardError
+from .manifest import read_manifest
+from .tar_reader import iter_tar
 
 
 @dataclass
@@ -56,6 +59,15 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
                      f"(uint16 depth codes, each PNG its nonzero box)")
     lines.append(f"    meta.json     {sorted(sample.meta)}")
     return lines
+
+
+def sha256_file(path, chunk: int = 1 << 22) -> str:
+    """The sha256 hex digest of a local file, read ``chunk`` bytes at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while data := f.read(chunk):
+            h.update(data)
+    return h.hexdigest()
 
 
 def _categories(table: dict) -> list[str]:

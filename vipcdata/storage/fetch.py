@@ -12,7 +12,7 @@ sample is read. Remote bytes are verified on every read (each fetch may differ);
 (a path, ``file://``, a cached shard) once per process and file version: it is hashed again
 when its size, modification or change time, device or inode differ from those of the verified
 read (so a file rewritten in place is checked again; later epochs over unchanged files do not
-pay the hash). Every failure is a :class:`vipcdata.storage.shards.ShardError` whose one-line
+pay the hash). Every failure is a :class:`vipcdata.storage.errors.ShardError` whose one-line
 message names the shard and what differs.
 
 Transient failures (connection reset or closed early, timeouts, HTTP 5xx/408/429) are retried
@@ -39,7 +39,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-from .shards import MappedTar, ShardError
+from .errors import ShardError
 
 
 @dataclass(frozen=True)
@@ -157,6 +157,39 @@ def _describe(e: BaseException) -> str:
 def _missing(e: BaseException) -> bool:
     return isinstance(e, FileNotFoundError) or (
         isinstance(e, urllib.error.HTTPError) and e.code in (404, 410))
+
+
+class MappedTar:
+    """A read-only stream over a memory-mapped local shard:
+    :func:`vipcdata.storage.tar_reader.iter_tar` gets payloads of ``zero_copy`` bytes or more
+    as memoryviews into the page cache (no copy, no fresh memory to fault in; pages a loader
+    never touches, e.g. unused raw views, are never read), smaller reads as bytes. Views keep
+    the mapping alive after :meth:`close`."""
+
+    def __init__(self, path, zero_copy: int = 1 << 16):
+        import mmap
+
+        with open(path, "rb") as f:
+            self._view = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+        self._pos, self.zero_copy = 0, zero_copy
+
+    def read(self, n: int = -1):
+        start = self._pos
+        end = len(self._view) if n < 0 else min(start + n, len(self._view))
+        self._pos = end
+        chunk = self._view[start:end]
+        return chunk if end - start >= self.zero_copy else chunk.tobytes()
+
+    def tell(self) -> int:
+        return self._pos
+
+    @property
+    def view(self) -> memoryview:
+        """The whole mapped file."""
+        return self._view
+
+    def close(self) -> None:
+        self._view = memoryview(b"")
 
 
 class RemoteReader:
@@ -310,7 +343,7 @@ _BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
 
 
 class ShardReader:
-    """The bytes of one shard as :func:`vipcdata.storage.shards.iter_tar` reads them, hashed
+    """The bytes of one shard as :func:`vipcdata.storage.tar_reader.iter_tar` reads them, hashed
     on the way (``sha256``/``size`` None: not checked). ``finish()`` reads what is left, checks
     size and digest, and keeps a shard being cached; ``close()`` gives everything back.
 
@@ -425,7 +458,7 @@ def _size_check(url: str, actual: int | None, size: int | None) -> None:
 def open_shard(url: str, size: int | None = None, sha256: str | None = None,
                cfg: ReadConfig = ReadConfig()) -> ShardReader:
     """A :class:`ShardReader` over the shard at ``url``: local files memory-mapped
-    (:class:`vipcdata.storage.shards.MappedTar`), ``http(s)``/fsspec URLs through
+    (:class:`MappedTar`), ``http(s)``/fsspec URLs through
     :class:`RemoteReader` (or the cache), ``pipe:`` and the rest through WebDataset's
     ``gopen``. ``size``/``sha256``: the manifest's, checked unless ``cfg.verify`` is off.
 

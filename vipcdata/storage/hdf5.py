@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import layout
 from . import codec
+from .manifest import category_table
 
 SCHEMA = "vipc-hdf5"
 SCHEMA_VERSION = 2  # 1 held schema-1 object samples (BGR(A) PNGs)
@@ -93,9 +93,7 @@ class HDF5Writer:
         attrs["schema"], attrs["schema_version"] = SCHEMA, SCHEMA_VERSION
         attrs["split"], attrs["source"] = self.split, source
         attrs["samples"], attrs["pairs"] = totals["nsamples"], totals["pairs"]
-        attrs["categories"] = json.dumps(
-            {s: {"name": layout.CATEGORY_NAMES.get(s, s), "samples": n, "pairs": p}
-             for s, (n, p) in sorted(self._cats.items())}, sort_keys=True)
+        attrs["categories"] = json.dumps(category_table([totals]), sort_keys=True)
         attrs["config"] = json.dumps(config, sort_keys=True)
         self._f.close()
         os.replace(self.tmp, self.path)

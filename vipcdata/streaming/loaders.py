@@ -58,7 +58,9 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 from .. import layout
 from ..storage.codec import SampleError, decode_sample, key_synset
 from ..storage.fetch import ReadConfig, join_url, open_shard
-from ..storage.shards import ShardError, iter_tar, read_manifest
+from ..storage.errors import ShardError
+from ..storage.manifest import read_manifest
+from ..storage.tar_reader import iter_tar
 from .pairs import (
     PairConfig,
     collate_pairs,
