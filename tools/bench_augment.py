@@ -50,7 +50,8 @@ from vipcdata.images import composite
 from vipcdata.pairs import PairConfig, collate_pairs, expand
 from vipcdata.storage.codec import decode_sample
 from vipcdata.storage.shards import ShardConfig, shard_tree
-from vipcdata.streaming.loaders import read_segment, shards_from_manifest
+from vipcdata.streaming.shardlist import shards_from_manifest
+from vipcdata.streaming.stream import read_segment
 from vipcdata.streaming.realism import (
     Backgrounds,
     CalibrationError,

@@ -105,7 +105,7 @@ def stage_steps() -> dict:
 
 
 def stage_paper() -> dict:
-    from vipcdata.streaming.pairs import transport_fields
+    from vipcdata.streaming.collate import transport_fields
     from vipcdata.streaming.transport import layout_bytes
 
     out = {}

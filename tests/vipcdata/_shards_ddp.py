@@ -13,7 +13,8 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.loaders import make_loader
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.pairs import PairConfig
 
 

@@ -13,7 +13,7 @@ from _shards_data import ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.streaming import augment
 from vipcdata.streaming.augment import Mixup, Resample
-from vipcdata.streaming.loaders import ShardStream, StreamConfig
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.pairs import PairConfig
 
 

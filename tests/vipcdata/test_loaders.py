@@ -21,16 +21,13 @@ from vipcdata import layout
 from vipcdata.storage.codec import SampleError
 from vipcdata.storage.errors import ShardError
 from vipcdata.storage.tree import ReleaseCameras
-from vipcdata.streaming.loaders import (
-    HDF5Pairs,
-    ShardInfo,
-    ShardStream,
-    StreamConfig,
-    make_loader,
-    reader_segments,
-)
-from vipcdata.streaming.pairs import PairConfig, collate_pairs
+from vipcdata.streaming.collate import collate_pairs
+from vipcdata.streaming.hdf5_dataset import HDF5Pairs
+from vipcdata.streaming.loaders import make_loader
+from vipcdata.streaming.pairs import PairConfig
 from vipcdata.streaming.reference import ReferenceTreeDataset
+from vipcdata.streaming.shardlist import ShardInfo, reader_segments
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 
 SMALL = PairConfig(points=256)
 
@@ -420,7 +417,7 @@ def test_category_filter_inside_mixed_shards(ours_tree, tmp_path):
 
 
 def test_uint8_transport_converts_to_the_same_batch(ours_shards):
-    from vipcdata.streaming.pairs import to_float
+    from vipcdata.streaming.contract import to_float
 
     cfg = StreamConfig(batch_size=6, mode="once", shuffle=False, pairs=SMALL)
     direct = next(iter(ShardStream(ours_shards / "train.json", cfg)))
@@ -437,7 +434,7 @@ def test_uint8_transport_converts_to_the_same_batch(ours_shards):
 
 
 def test_fps_collation_against_a_naive_reference():
-    from vipcdata.streaming.pairs import normalise
+    from vipcdata.streaming.collate import normalise
 
     rng = np.random.default_rng(5)
     base = {"image": np.zeros((3, 2, 2), np.uint8), "image_at": (0, 0), "image_size": 2,
@@ -459,7 +456,7 @@ def test_fps_collation_against_a_naive_reference():
 def test_stored_partial_against_a_naive_reference(ours_shards):
     """``partial_stored``: every stored point, normalised like ``partial``, FPS from index 0 to
     K when longer, tiled when shorter; the same through the loader's worker transport."""
-    from vipcdata.streaming.pairs import normalise
+    from vipcdata.streaming.collate import normalise
 
     rng = np.random.default_rng(6)
     base = {"image": np.zeros((3, 2, 2), np.uint8), "image_at": (0, 0), "image_size": 2,

@@ -20,7 +20,8 @@ from vipcdata.storage.fetch import MappedTar
 from vipcdata.storage.manifest import read_manifest
 from vipcdata.storage.shards import ShardConfig
 from vipcdata.storage.tar_reader import iter_tar
-from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.loaders import make_loader
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.pairs import PairConfig
 
 RAW = ShardConfig(maxcount=1, image_size=0, image_format="raw")

@@ -21,7 +21,8 @@ from vipcdata.augment import Mixup  # noqa: E402
 from vipcdata.loaders import ShardStream, StreamConfig, make_loader  # noqa: E402
 from vipcdata.pairs import PairConfig, collate_pairs, expand, to_float  # noqa: E402
 from vipcdata.storage.codec import decode_sample  # noqa: E402
-from vipcdata.streaming.loaders import read_segment, shards_from_manifest  # noqa: E402
+from vipcdata.streaming.shardlist import shards_from_manifest  # noqa: E402
+from vipcdata.streaming.stream import read_segment  # noqa: E402
 from vipcdata.streaming.realism import (  # noqa: E402
     Backgrounds,
     CalibrationError,
@@ -130,7 +131,7 @@ def numpy_occluder(sil, box, fraction, centre, aspect, rect):
 
 
 def test_occluder_shape_equals_the_numpy_reference():
-    from vipcdata.streaming.realism import _occluder
+    from vipcdata.streaming.realism.occluders import _occluder
 
     rng = np.random.default_rng(3)
     for trial in range(40):

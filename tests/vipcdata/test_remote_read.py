@@ -20,7 +20,9 @@ from _shards_data import ours_shards, ours_tree  # noqa: F401
 from vipcdata.storage.fetch import ReadConfig, join_url, open_shard, read_bytes, resolve_source
 from vipcdata.storage.errors import ShardError
 from vipcdata.storage.manifest import read_manifest
-from vipcdata.streaming.loaders import ShardInfo, ShardStream, StreamConfig, make_loader
+from vipcdata.streaming.loaders import make_loader
+from vipcdata.streaming.shardlist import ShardInfo
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.pairs import PairConfig
 
 SMALL = PairConfig(points=64, image_size=32)
@@ -291,7 +293,7 @@ def test_ddp_two_ranks_stream_exact_mode_over_http(ours_shards, tmp_path):
     # twice); no reader requests another's shards.
     from collections import Counter
 
-    from vipcdata.streaming.loaders import reader_segments
+    from vipcdata.streaming.shardlist import reader_segments
     from vipcdata.streaming.pairs import derive_seed
 
     m = read_manifest(ours_shards / "train.json")

@@ -137,10 +137,14 @@ def test_package_layout_has_no_back_edges():
 def test_stable_public_names_are_the_implementations():
     from vipcdata import augment, loaders, pairs
     from vipcdata.streaming import augment as s_augment
+    from vipcdata.streaming import collate, contract, hdf5_dataset, shardlist, stream, transport
     from vipcdata.streaming import loaders as s_loaders
     from vipcdata.streaming import pairs as s_pairs
 
-    for public, impl in ((loaders, s_loaders), (pairs, s_pairs), (augment, s_augment)):
+    homes = ((loaders, (stream, shardlist, hdf5_dataset, transport, s_loaders)),
+             (pairs, (s_pairs, collate, contract)), (augment, (s_augment,)))
+    for public, impls in homes:
         assert public.__all__
         for name in public.__all__:
+            impl = next(m for m in impls if name in vars(m))
             assert getattr(public, name) is getattr(impl, name), name

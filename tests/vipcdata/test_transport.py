@@ -12,8 +12,10 @@ sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
 from _shards_data import ours_shards, ours_tree  # noqa: F401
 
-from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader, transport_arena
-from vipcdata.streaming.pairs import PairConfig, to_float
+from vipcdata.streaming.contract import to_float
+from vipcdata.streaming.loaders import make_loader, transport_arena
+from vipcdata.streaming.pairs import PairConfig
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.transport import ALIGN, SlotArena, layout_bytes
 
 PAIRS = PairConfig(points=128)

@@ -7,7 +7,8 @@ import numpy as np
 
 from .. import layout
 from ..drawing import draw_points, labelled_cell, stack_rows
-from .pairs import PairConfig, collate_pairs, expand
+from .collate import collate_pairs
+from .pairs import PairConfig, expand
 
 
 def pair_sheet(samples, views: int = 2) -> np.ndarray:

@@ -17,11 +17,18 @@ their slots busy until that worker starts its next pass (:meth:`SlotArena.reset`
 DataLoader has drained every batch of the previous pass, so nobody reads them any more. That
 holds for persistent workers, the only ones :func:`vipcdata.loaders.make_loader` gives an arena
 (non-persistent ones could outlive their iterator and write into slots a new one uses).
+
+Slots take their pages as workers first write them: a full /dev/shm then kills a worker with
+SIGBUS. :func:`shared_memory_budget` counts every arena a process holds, times the processes on
+the node, so a loader can compare it with :func:`shared_memory_free` before its workers start.
 """
 
 from __future__ import annotations
 
+import gc
 import math
+import os
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,3 +134,42 @@ class SlotArena:
     def busy_slots(self, worker: int) -> int:
         """How many of ``worker``'s slots are reserved (for tests and diagnostics)."""
         return int(self._busy.numpy()[worker].sum())
+
+
+def shared_memory_free(path: str = "/dev/shm") -> int | None:
+    """Bytes free in the shared memory filesystem (None where there is none, e.g. not Linux)."""
+    try:
+        st = os.statvfs(path)
+    except (OSError, AttributeError):
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+# The slot arenas this process has made and still holds (train and validation loaders alike):
+# the shared memory budget counts them all.
+_ARENAS: weakref.WeakSet = weakref.WeakSet()
+
+
+def hold(arena: SlotArena) -> None:
+    """Count ``arena`` in this process's shared memory budget (:func:`shared_memory_budget`)
+    for as long as it lives."""
+    _ARENAS.add(arena)
+
+
+def local_processes() -> int:
+    """Processes of this job on this node (torchrun's LOCAL_WORLD_SIZE; 1 without it)."""
+    return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+
+
+def shared_memory_budget(new_bytes: int) -> tuple[int, int]:
+    """(bytes this node needs, bytes this process's share of it) once a new arena of
+    ``new_bytes`` is added: every arena this process holds plus the new one, times the local
+    processes, which all make the same loaders.
+
+    The slots' pages are taken as workers first write them, so each process comparing only its
+    own arena with the free space at the same moment passes on every rank, and together they
+    overfill /dev/shm later (a worker dies with SIGBUS).
+    """
+    gc.collect()  # loaders already dropped give their arenas back
+    mine = sum(a.total_bytes for a in _ARENAS) + new_bytes
+    return mine * local_processes(), mine
