@@ -50,8 +50,6 @@ from vipcdata.images import composite
 from vipcdata.pairs import PairConfig, collate_pairs, expand
 from vipcdata.storage.codec import decode_sample
 from vipcdata.storage.shards import ShardConfig, shard_tree
-from vipcdata.streaming.shardlist import shards_from_manifest
-from vipcdata.streaming.stream import read_segment
 from vipcdata.streaming.realism import (
     Backgrounds,
     CalibrationError,
@@ -61,6 +59,8 @@ from vipcdata.streaming.realism import (
     ThresholdSilhouette,
     realism_transforms,
 )
+from vipcdata.streaming.shardlist import shards_from_manifest
+from vipcdata.streaming.stream import read_segment
 
 
 def half_spheres(batch: int, n: int, generator: torch.Generator) -> torch.Tensor:

@@ -59,8 +59,8 @@ def _stream(shards: str, split: str, *, batch_size: int, mode: str, seed: int, p
             transforms: tuple = (), param: str = "--shards", on_corrupt: str = "fail",
             read=None):
     from vipcdata.loaders import ShardStream, StreamConfig
-    from vipcdata.storage.fetch import ReadConfig
     from vipcdata.storage.errors import ShardError
+    from vipcdata.storage.fetch import ReadConfig
 
     manifest, urls = _manifest_or_urls(shards, split, param)
     if manifest is not None and epoch_batches:

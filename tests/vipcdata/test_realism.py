@@ -21,8 +21,6 @@ from vipcdata.augment import Mixup  # noqa: E402
 from vipcdata.loaders import ShardStream, StreamConfig, make_loader  # noqa: E402
 from vipcdata.pairs import PairConfig, collate_pairs, expand, to_float  # noqa: E402
 from vipcdata.storage.codec import decode_sample  # noqa: E402
-from vipcdata.streaming.shardlist import shards_from_manifest  # noqa: E402
-from vipcdata.streaming.stream import read_segment  # noqa: E402
 from vipcdata.streaming.realism import (  # noqa: E402
     Backgrounds,
     CalibrationError,
@@ -32,6 +30,8 @@ from vipcdata.streaming.realism import (  # noqa: E402
     ThresholdSilhouette,
     realism_transforms,
 )
+from vipcdata.streaming.shardlist import shards_from_manifest  # noqa: E402
+from vipcdata.streaming.stream import read_segment  # noqa: E402
 
 S = 48
 

@@ -36,11 +36,11 @@ RAW_IMAGES = "images.npy"  # (V, C, S, S) uint8 RGB(A) planes, straight alpha
 RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of {0, 1} rows
 # Decoding is the loaders' largest cost. A view's image is stored as its RGB(A) planes, cropped
 # to the box outside which every value is 0, as one greyscale PNG (C h, w): decoding yields the
-# batch's plane layout with no pixel shuffle, and inflates only the object's box (~a quarter of
-# the pixels of a 224 px render here). Unfiltered rows let :func:`png_rows` read the scanlines
-# straight out of zlib (libpng's per-row work and copies skipped; row filters cost more to undo
-# than they save); zlib level 6 inflates ~10% faster than level 1 (fewer literals) for ~1.5x
-# the encoding time. Bilevel silhouettes come out of it as the transport's packed bits.
+# batch's plane layout with no pixel shuffle, and inflates only the object's box, not the empty
+# background around it. Unfiltered rows let :func:`png_rows` read the scanlines straight out of
+# zlib (libpng's per-row work and copies skipped; row filters cost more to undo than they
+# save); zlib level 6 inflates faster than level 1 (fewer literals) at more encoding time
+# (docs/BENCHMARKS.md). Bilevel silhouettes come out of it as the transport's packed bits.
 PNG_IMAGE = [cv2.IMWRITE_PNG_COMPRESSION, 6, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
             cv2.IMWRITE_PNG_BILEVEL, 1]
@@ -105,7 +105,8 @@ def npy_array(data) -> np.ndarray:
 @functools.lru_cache(maxsize=4096)
 def _npy_header(header: bytes):
     """(shape, fortran, dtype) of a ``.npy`` header. Cached: numpy parses it with
-    ``ast.literal_eval`` (~25 us), and a shard's headers repeat from sample to sample."""
+    ``ast.literal_eval``, slow next to reading the array, and a shard's headers repeat from
+    sample to sample."""
     buf = io.BytesIO(header)
     version = np.lib.format.read_magic(buf)
     read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
@@ -192,9 +193,9 @@ def depth_png(code: np.ndarray) -> tuple[bytes, list[int]]:
     """(D, D) uint16 depth codes -> (16-bit greyscale PNG of their nonzero box, the box [y0, x0,
     h, w]): unfiltered rows in one IDAT chunk, deflated at level 0 (stored blocks).
 
-    zlib would shrink the codes ~4x, but their low bytes are noise, so inflating them is Huffman
-    decoding of every byte, ~56 us per 224 px view here: more than a quarter of the loader's
-    0.2 ms per pair for the sensor, whatever the level or PNG filter (docs/BENCHMARKS.md).
+    zlib would shrink the codes, but their low bytes are noise, so inflating them is Huffman
+    decoding of every byte, a large share of the loader's time per pair for the sensor, whatever
+    the level or PNG filter (docs/BENCHMARKS.md).
     Stored blocks in one chunk read as one copy (cv2 writes 8 KB chunks)."""
     y0, x0, h, w = nonzero_box(code[None])
     crop = code[y0:y0 + h, x0:x0 + w].astype(">u2")
@@ -211,7 +212,7 @@ def to_planes(image: np.ndarray) -> np.ndarray:
     c = image.shape[2]
     out = np.empty((c,) + image.shape[:2], np.uint8)
     pairs = [2, 0, 1, 1, 0, 2, 3, 3][:2 * c]  # (source channel, plane) pairs
-    cv2.mixChannels([np.ascontiguousarray(image)], list(out), pairs)  # ~1.3x numpy's copy
+    cv2.mixChannels([np.ascontiguousarray(image)], list(out), pairs)  # faster than numpy's copy
     return out
 
 
@@ -238,8 +239,8 @@ def encode_object(obj, image_format: str = "png",
         image_format: ``png`` (schema 4: per view one greyscale PNG of its RGB(A) planes cropped
             to their nonzero box, the boxes in ``meta["image_boxes"]``, and a bilevel PNG
             silhouette) or ``raw`` (schema 3: all views' RGB(A) planes in one uint8
-            ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; ~4.7x the bytes, no
-            decoding at load time).
+            ``images.npy``, silhouettes bit-packed in ``silhouettes.npy``; several times the
+            bytes (docs/BENCHMARKS.md), no decoding at load time).
         generation_seed: the tree's ``vipc generate --seed``, recorded with depth maps (the
             seed of its sensor streams, :func:`vipcdata.sensors.sensor_key`).
     Returns:

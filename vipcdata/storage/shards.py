@@ -54,7 +54,7 @@ class ShardConfig:
         maxcount: samples per tar shard (0: no limit).
         image_size: side of the stored images; 137x137 release images are resized (0: keep).
         image_format: ``png`` (default) or ``raw`` (uint8 arrays: no decoding when loading,
-            ~4.7x the bytes; WebDataset only), see docs/FORMAT.md.
+            several times the bytes; WebDataset only), see docs/FORMAT.md.
         split: which objects/views go into which split.
         depth: also store every view's depth map (trees of `vipc generate` only; for sensor
             partials at load time, ``PairConfig.sensor``).

@@ -59,7 +59,7 @@ def normalise(pairs: list[dict]):
         np.divide(G, s[:, None, None], out=G)
     normed = [g for G in normed for g in G]
     # Rotation and normalisation as one affine map per pair, x -> (x M^T - mean) / scale, by
-    # cv2.transform (SIMD; numpy's matmul over (N, 3) x (3, 3) runs a scalar loop, ~15x).
+    # cv2.transform (SIMD; numpy's matmul over (N, 3) x (3, 3) runs a scalar loop).
     maps = np.concatenate([np.stack([q["move"] for q in pairs]),
                            -mean.astype(np.float64)[:, :, None]], axis=2)
     maps /= scale.astype(np.float64)[:, None, None]

@@ -72,7 +72,7 @@ def _to_contract(batch: dict, device, non_blocking: bool) -> dict:
 def uint8_to_float(a: torch.Tensor, scale: bool = True, block: int = 1 << 17) -> torch.Tensor:
     """(...) uint8 -> new (...) float32, ``a / 255`` (``scale``; bit-identical to ToTensor's)
     or ``a``. On CPU: cast, then divide in place, ``block`` elements at a time so each block is
-    still in cache for the division (~1.4x numpy's one-pass cast-and-divide), in numpy, not
+    still in cache for the division (faster than numpy's one-pass cast-and-divide), in numpy, not
     torch (its intra-op threads spin against the loader's workers) nor cv2.LUT (its thread
     pool makes every later fork of the process hang)."""
     if a.device.type != "cpu":

@@ -15,8 +15,8 @@ from .pairs import PairConfig, check_depth, derive_seed, expand
 
 class HDF5Pairs(Dataset):
     """Map-style training pairs from one ``<split>.h5``: item k is (object, listed view) number k
-    with the same pairing and output as :class:`ShardStream`; use :func:`make_loader` (it passes
-    :meth:`collate`).
+    with the same pairing and output as :class:`vipcdata.streaming.stream.ShardStream`; use
+    :func:`vipcdata.streaming.loaders.make_loader` (it passes :meth:`collate`).
 
     Randomness (image view, resampling) is drawn from (seed, epoch, object, view), so an item is
     the same whatever worker reads it; :meth:`set_epoch` changes it.

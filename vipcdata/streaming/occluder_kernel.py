@@ -3,9 +3,9 @@ rectangle centred on a silhouette pixel covers a drawn share of the silhouette, 
 
 The size is an exact quantile of the silhouette pixels' distances to the centre in the shape's
 metric (the reaches by one compiled scan of the silhouette's box, the quantile by numpy's
-``np.partition``); as whole-array numpy this took ~15 array calls, the largest cost of the
+``np.partition``): in whole-array numpy it is many array calls per pair, the largest cost of the
 realism transforms (docs/BENCHMARKS.md). The loops run row by row without branches, so that
-they vectorise (half the time of per-pixel branches). Float32 throughout, as the numpy form (the
+they vectorise. Float32 throughout, as the numpy form (the
 tests hold the two equal).
 """
 

@@ -2,11 +2,10 @@
 stored crop, lights it and lays it over a background, the thresholded silhouette, and the
 bounding box of packed silhouette rows.
 
-As OpenCV calls the same work was six passes over the crop (compositing, lighting) with a
-float field made per pair, then a masked add per channel over the whole image (~80 against ~35
-us per 224 px pair, docs/BENCHMARKS.md).
-The loops are written so that LLVM vectorises them: no branch inside a row, integers for the
-compositing, float32 for the light.
+One pass over the crop instead of OpenCV calls: those are several passes (compositing,
+lighting) with a float field made per pair, then a masked add per channel over the whole image
+(docs/BENCHMARKS.md). The loops are written so that LLVM vectorises them: no branch inside a
+row, integers for the compositing, float32 for the light.
 """
 
 from __future__ import annotations
@@ -59,7 +58,7 @@ def brightest_at_least(image, level):
     below = np.uint8(level - 1)
     for y in range(image.shape[1]):
         r, g, b, o = image[0, y], image[1, y], image[2, y], out[y]
-        for x in range(image.shape[2]):  # uint8 throughout, so that it vectorises (~1/3 of cv2)
+        for x in range(image.shape[2]):  # uint8 throughout, so that it vectorises
             o[x] = np.uint8(max(max(r[x], g[x]), b[x]) > below)
     return out
 
@@ -68,7 +67,7 @@ def brightest_at_least(image, level):
 def packed_box(bits, width):
     """Bounding box of a silhouette given as ``np.packbits`` rows: ``bits`` (S, ceil(width /
     8)) uint8 -> (x, y, w, h) as ``cv2.boundingRect`` of the unpacked mask ((0, 0, 0, 0) when
-    empty); ~5x cheaper than that on the 8x smaller rows."""
+    empty), on rows 8x smaller than the mask's."""
     rows, nb = bits.shape
     columns = np.zeros(nb, np.uint8)  # OR of every row
     y_first, y_last = -1, -1

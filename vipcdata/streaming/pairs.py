@@ -246,7 +246,8 @@ def make_pair(obj: PreparedObject, p: int, i: int, seed: int) -> dict:
     stored = part if cfg.stored_partial_points else None
     n_pre = cfg.points if cfg.sampling != "fps" else max(cfg.points, len(part))
     n_gt = cfg.gt_points if cfg.sampling != "fps" else max(cfg.gt_points, len(gt))
-    # A Generator costs ~12 us to make: made on the first draw (fps_start is the seed's).
+    # A Generator is costly to make next to a pair's work: made on the first draw (fps_start is
+    # the seed's).
     rng = functools.cache(lambda: np.random.default_rng(seed))
     if len(part) != n_pre:
         part = part[_resample_indices(len(part), n_pre, cfg.sampling, rng)]

@@ -95,8 +95,8 @@ class StreamConfig:
             manifest, counts, the rank/worker split and ``exact`` quotas follow the kept samples.
         image_dtype: ``float32`` (the contract) or ``uint8`` (the transport form of
             :func:`vipcdata.pairs.collate_pairs`, converted by :func:`vipcdata.pairs.to_float`;
-            what :func:`vipcdata.loaders.make_loader` uses between processes). ``uint8`` cannot be combined with
-            ``transforms`` other than realism ones.
+            what :func:`vipcdata.loaders.make_loader` uses between processes). ``uint8`` cannot
+            be combined with ``transforms`` other than realism ones.
         read: how shards are fetched and verified (:class:`vipcdata.storage.fetch.ReadConfig`:
             size and sha256 checks, retries, local cache).
     """

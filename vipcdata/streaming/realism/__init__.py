@@ -6,12 +6,12 @@ Each transform runs two ways, drawing the same random numbers in the same order 
 * as a batch transform ``t(batch, generator) -> batch`` (the :class:`vipcdata.loaders.StreamConfig`
   ``transforms`` contract, float32 batches): the reference, and what a stream runs for a
   realism transform placed after another kind (e.g. after :class:`vipcdata.augment.Mixup`);
-* inside :func:`vipcdata.streaming.pairs.collate_pairs` through :class:`PairRealism`, on each
-  pair's uint8 image as it is composited (lighting and background in the same compiled pass,
-  the rest while the image is in cache), which is what a stream runs for the realism
-  transforms at the head of its list: tens of microseconds per pair instead of float32 passes
-  over the batch, and with realism alone the stream can send uint8 images. The two agree to within uint8 rounding
-  (tests/vipcdata/test_realism.py; timings in docs/BENCHMARKS.md).
+* inside :func:`vipcdata.streaming.collate.collate_pairs` through :class:`PairRealism`
+  (:mod:`vipcdata.streaming.realism.fused`), on each pair's uint8 image as it is composited
+  (lighting and background in the same compiled pass, the rest while the image is in cache),
+  which is what a stream runs for the realism transforms at the head of its list: no float32
+  passes over the batch (docs/BENCHMARKS.md), and with realism alone the stream can send uint8
+  images. The two agree to within uint8 rounding (tests/vipcdata/test_realism.py).
 
 Seeded by the stream. They change what the network sees and leave the data's truth alone:
 ``silhouette`` stays the stored (rendered) one unless :class:`ThresholdSilhouette` replaces it,
@@ -20,8 +20,12 @@ and the cameras the rendering loss uses are perturbed only by :class:`Calibratio
 The foreground is the stored silhouette (exact ray casting): images arrive composited on black,
 so ``min(image + background * (1 - silhouette), 1)`` puts a background behind the object (edge
 pixels keep their rendered colour).
+
+One module per transform (backgrounds, lighting, occluders, calibration, silhouette), the fused
+path in ``fused``; :func:`realism_transforms` builds a list from names (``--realism``).
 """
 
+from __future__ import annotations
 
 from .backgrounds import BACKGROUND_KINDS, Backgrounds
 from .calibration import CalibrationError

@@ -53,7 +53,7 @@ class Backgrounds:
             flip = torch.rand(n, generator=generator) < 0.5
             a, b = torch.rand(2, n, 3, generator=generator)
             return {"on": on, "pattern": pattern, "flip": flip, "a": a, "b": b}
-        # Batched draws: a few calls per batch, not four per sample (~19 against 1.6 us a pair)
+        # Batched draws: a few calls per batch, not four per sample (each call has its overhead)
         index = torch.randint(len(self._pool), (n,), generator=generator).tolist()
         share = uniform((0.5, 1.0), (n,), generator).tolist()
         where = torch.rand(n, 2, generator=generator).tolist()
@@ -90,8 +90,8 @@ class Backgrounds:
         aliasing; for 224 px images it never does, the pool's short side being 256 px).
 
         The bilinear resize is ``cv2.warpAffine`` of each plane, the flip in its map, straight
-        into the planes: ~0.7x ``cv2.resize`` of the three-channel crop, a flipped copy before
-        it and the split after it (docs/BENCHMARKS.md); in bands of at most 56 KB, as a call
+        into the planes: cheaper than ``cv2.resize`` of the three-channel crop, a flipped copy
+        before it and the split after it (docs/BENCHMARKS.md); in bands of at most 56 KB, as a call
         writing over 64 KB goes to OpenCV's thread pool and would start it (a test checks)."""
         i, y, x, side, flip = crop
         planes = self._pool[i][:, y:y + side, x:x + side]
@@ -114,7 +114,7 @@ class Backgrounds:
 
     def _bank(self, size: int) -> torch.Tensor:
         """(PATTERNS, 1, size, size) grey patterns, made once per size from a fixed seed: smooth
-        noise plus a grating of random angle and frequency (~4 ms to synthesise one)."""
+        noise plus a grating of random angle and frequency (kept: costly to synthesise)."""
         if self._patterns is None or self._patterns.shape[-1] != size:
             g = torch.Generator().manual_seed(1234)
             coarse = torch.rand(PATTERNS, 1, 6, 6, generator=g)
@@ -159,7 +159,7 @@ class Backgrounds:
             lo, hi = drawn["b"][b].tolist(), drawn["a"][b].tolist()
             for c, plane in enumerate(planes):  # 255 lo + (hi - lo) pattern, rounded: the
                 # colours' blend in levels (never negative, so the absolute value changes
-                # nothing; ~2/3 of addWeighted's time)
+                # nothing; cheaper than addWeighted)
                 cv2.convertScaleAbs(pattern, plane, hi[c] - lo[c], 255.0 * lo[c])
 
     def paint(self, image: np.ndarray, sil: np.ndarray, box, drawn: dict, b: int) -> None:

@@ -35,8 +35,8 @@ class CalibrationError:
 
     def perturb(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, drawn: dict):
         """(B, 3, 3), (B, 3, 3), (B, 3) float32 cameras -> new ones with :meth:`draw`'s errors
-        (``drawn`` as numpy). Numpy: on 3 x 3 matrices torch's per-call overhead made this
-        0.41 ms per batch of 32, numpy's 0.18 (docs/BENCHMARKS.md)."""
+        (``drawn`` as numpy). Numpy: on 3 x 3 matrices torch's per-call overhead is most of
+        the work (docs/BENCHMARKS.md)."""
         K = K.copy()
         f = 1 + np.float32(self.focal_sigma) * drawn["focal"]
         K[:, 0, 0] *= f

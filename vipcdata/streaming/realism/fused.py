@@ -20,7 +20,7 @@ PAIR_TRANSFORMS = (Lighting, Backgrounds, Occluders, CalibrationError, Threshold
 
 
 class PairRealism:
-    """Realism transforms inside :func:`vipcdata.streaming.pairs.collate_pairs`: each pair's
+    """Realism transforms inside :func:`vipcdata.streaming.collate.collate_pairs`: each pair's
     uint8 image is composited and changed while it is in cache, the cameras once they are made.
     The random numbers are the batch transforms' (same ``generator``, same order), so the batch
     is theirs to within uint8 rounding.
@@ -97,7 +97,7 @@ class PairRealism:
         black = blank_level(channels, background) == 0
         laid = self._backdrop is not None and self.drawn[self._lead - 1]["on"][b]
         # The object's box: where occluders work, and a laid background must not show through
-        # (~1.6 us from packed rows, ~7 us by cv2.boundingRect).
+        # (from the packed rows when at hand: cheaper than cv2.boundingRect).
         box = None
         if self._boxes or laid:
             box = packed_box(bits, sil.shape[1]) if bits is not None else cv2.boundingRect(sil)

@@ -45,7 +45,7 @@ class Occluders:
         int64 (which silhouette pixel, in row-major order), ``aspect`` (B,), ``rect`` (B,)
         bool, ``colour`` (B, 3)."""
         n = len(silhouettes)
-        # cv2: ~3x np.count_nonzero on uint8 masks
+        # cv2: faster than np.count_nonzero on uint8 masks
         area = torch.tensor([cv2.countNonZero(sil) for sil in silhouettes], dtype=torch.int64)
         on = (torch.rand(n, generator=generator) < self.p) & (area > 0)
         fraction = uniform(self.fraction, (n,), generator)
@@ -80,6 +80,6 @@ class Occluders:
         if not drawn["on"][b]:
             return 0.0
         # Painted by the shape's own kernel: a mask-sized plane per channel and its masked copy
-        # cost ~20 us a pair more (docs/BENCHMARKS.md)
+        # cost more (docs/BENCHMARKS.md)
         return self._shape(sil, box, drawn, b, image, to_levels(drawn["colour"][b]))[3]
 
