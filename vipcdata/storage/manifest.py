@@ -77,4 +77,3 @@ def build_manifest(split: str, records: list, config: dict, src: str, hdf5: str 
                                          "categories")} for r in records],
         "hdf5": hdf5, "source": src, "config": config,
     }
-

@@ -97,7 +97,9 @@ def sample_schema(image_format: str) -> int:
 
 
 def shard_name(split: str, index: int) -> str:
+    """``<split>-%06d.tar``: the name of a split's shard number ``index``."""
     return f"{split}-{index:06d}.tar"
+
 
 def _encode_task(args):
     """Worker: read + encode one object; returns (index, key, fields | None, reason)."""

@@ -104,4 +104,3 @@ def iter_tar(stream, url: str):
         current[suffix] = payload
     if current:
         yield current
-

@@ -94,4 +94,3 @@ class TarShard:
         self._tar.close()
         self._file.close()
         self.tmp.unlink(missing_ok=True)
-

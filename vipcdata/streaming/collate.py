@@ -256,4 +256,3 @@ class SmallArrays:
 
     def __setstate__(self, state):
         self.arrays = state
-

@@ -86,4 +86,3 @@ def uint8_to_float(a: torch.Tensor, scale: bool = True, block: int = 1 << 17) ->
         if scale:
             np.divide(d, np.float32(255.0), out=d)
     return torch.from_numpy(out)
-

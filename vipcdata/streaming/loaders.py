@@ -139,8 +139,8 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
                     ranks = local_processes()
                     whose = f" of the {ranks} processes on this node" if ranks > 1 else ""
                     warn(f"/dev/shm has {free / 2**20:.0f} MB free, the batch slots{whose} need "
-                          f"{need / 2**20:.0f} MB: using per-tensor shared memory "
-                          "instead (slower; raise /dev/shm, e.g. docker run --shm-size=1g)")
+                         f"{need / 2**20:.0f} MB: using per-tensor shared memory "
+                         "instead (slower; raise /dev/shm, e.g. docker run --shm-size=1g)")
                 else:
                     stream.arena = arena.allocate()
                     hold(stream.arena)

@@ -296,7 +296,6 @@ def check_depth(shard_config: dict, where, pairs: PairConfig) -> None:
                          f"needs: re-shard the tree with `vipc shard --depth`")
 
 
-
 @dataclass
 class PairSpec:
     """A pair not yet materialised: its object, views and seed (cheap to skip)."""

@@ -31,7 +31,6 @@ class ShardInfo:
     sha256: str | None = None
 
 
-
 def shards_from_manifest(path, shard_url: str | None = None,
                          keep: frozenset | None = None, manifest: dict | None = None,
                          read: ReadConfig | None = None) -> list[ShardInfo]:

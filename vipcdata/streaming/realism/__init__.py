@@ -61,4 +61,3 @@ def realism_transforms(spec: str, folder: str | None = None) -> tuple:
     if "calibration" in names:
         out.append(CalibrationError())
     return tuple(out)
-

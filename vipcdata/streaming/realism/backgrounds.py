@@ -202,4 +202,3 @@ def _read_folder(folder) -> list[np.ndarray]:
     if not pool:
         raise ValueError(f"background images: no PNG or JPEG in {folder}")
     return pool
-

@@ -59,4 +59,3 @@ def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     cross = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], 1).reshape(-1, 3, 3)
     s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
     return np.eye(3, dtype=axis.dtype) + s * cross + (1 - c) * cross @ cross
-

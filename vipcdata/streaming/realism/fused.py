@@ -159,4 +159,3 @@ def _inside(box, outer) -> bool:
     x, y, w, h = box
     ox, oy, ow, oh = outer
     return not w or (ox <= x and oy <= y and x + w <= ox + ow and y + h <= oy + oh)
-

@@ -73,4 +73,3 @@ class Lighting:
         for c, gain in enumerate(gains):
             plane = image[c, y0:y0 + h, x0:x0 + w]
             cv2.multiply(plane, field, dst=plane, scale=gain, dtype=cv2.CV_8U)  # rounds, saturates
-

@@ -82,4 +82,3 @@ class Occluders:
         # Painted by the shape's own kernel: a mask-sized plane per channel and its masked copy
         # cost more (docs/BENCHMARKS.md)
         return self._shape(sil, box, drawn, b, image, to_levels(drawn["colour"][b]))[3]
-
