@@ -16,8 +16,12 @@ from test_shards import all_shard_samples, check_against_tree, tar_samples
 
 from vipcdata.cli import main as vipc
 from vipcdata.storage import codec
-from vipcdata.storage.shards import MappedTar, ShardConfig, iter_tar, read_manifest
-from vipcdata.streaming.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.storage.fetch import MappedTar
+from vipcdata.storage.manifest import read_manifest
+from vipcdata.storage.shards import ShardConfig
+from vipcdata.storage.tar_reader import iter_tar
+from vipcdata.streaming.loaders import make_loader
+from vipcdata.streaming.stream import ShardStream, StreamConfig
 from vipcdata.streaming.pairs import PairConfig
 
 RAW = ShardConfig(maxcount=1, image_size=0, image_format="raw")
