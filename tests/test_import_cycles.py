@@ -9,15 +9,10 @@ to the package itself (its ``__init__``).
 import ast
 from pathlib import Path
 
-import pytest
 
 PACKAGES = ("vipcdata", "xmfnet")
 ROOT = Path(__file__).resolve().parents[1]
 
-# A cycle in modules a parallel branch of issue 25 is rewriting, pending its merge: while it is
-# the only one, the test reports it as an expected failure naming it; any other cycle fails.
-# Delete this once the merged tree has no cycle.
-PENDING = [["vipcdata.storage.fetch", "vipcdata.storage.shards"]]
 
 
 def modules(root: Path = ROOT, packages=PACKAGES) -> dict[str, Path]:
@@ -130,6 +125,4 @@ def test_no_import_cycle_in_the_packages():
     assert set(graph) >= {"vipcdata.geometry", "xmfnet.ops", "xmfnet.train"}
     cycles = import_cycles(graph)
     report = "\n".join(f"cycle {' <-> '.join(c)}:\n{describe(c, graph)}" for c in cycles)
-    if cycles and cycles == PENDING:
-        pytest.xfail(f"pending merge of issue 25's storage split:\n{report}")
     assert not cycles, report
