@@ -9,7 +9,6 @@ to the package itself (its ``__init__``).
 import ast
 from pathlib import Path
 
-
 PACKAGES = ("vipcdata", "xmfnet")
 ROOT = Path(__file__).resolve().parents[1]
 
