@@ -7,7 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cameras import project
+from .cameras import CameraSampling, make_view, project
+from .images import composite
 
 CELL = 160
 BG = 235  # light grey: tiles stay readable over black renders
@@ -62,3 +63,29 @@ def stack_rows(rows: list[np.ndarray], fill: int = 255) -> np.ndarray:
     width = max(r.shape[1] for r in rows)
     return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)),
                                   constant_values=fill) for r in rows], axis=0)
+
+
+def to_rgb(img: np.ndarray) -> np.ndarray:
+    """An image as cv2 reads it (H, W) grey or (H, W, 3 | 4) BGR(A), uint8 or wider, as (H, W, 3)
+    uint8 RGB composited on black: what the loaders give the network."""
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.dtype != np.uint8:
+        img = (img / np.iinfo(img.dtype).max * 255).round().astype(np.uint8)
+    order = [2, 1, 0, 3][:img.shape[2]]  # BGR(A) -> RGB(A) planes
+    return np.ascontiguousarray(np.moveaxis(composite(np.moveaxis(img[..., order], -1, 0),
+                                                      "black"), 0, -1))
+
+
+def comparison_picture(partial: np.ndarray, completed: np.ndarray, size: int = 320) -> np.ndarray:
+    """(size, 2 size, 3) uint8 RGB: the (N, 3) partial (left) and the (M, 3) completion (right)
+    seen from the same three-quarter camera, each captioned with its point count."""
+    view = make_view(45.0, 25.0, 0.8, CameraSampling(), size, size)
+    panels = []
+    for name, pts in (("partial", partial), ("completion", completed)):
+        cam = np.asarray(pts, np.float64) @ view.R.T + view.t
+        img = draw_points(cam, view.K, size, size, radius=2)
+        cv2.putText(img, f"{name} ({len(pts)})", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (20, 20, 20), 1, cv2.LINE_AA)
+        panels.append(img)
+    return np.concatenate(panels, axis=1)

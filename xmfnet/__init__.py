@@ -1,7 +1,8 @@
 """XMFnet: image-guided point cloud completion (Aiello et al., NeurIPS 2022) in pure PyTorch.
 
 Modules: ``ops`` (kNN, Chamfer, FPS), ``nn`` (the network), ``config`` (dataclasses,
-presets and recipes), ``checkpoints`` (the authors' checkpoints in and out), ``losses``, ``render`` (soft-silhouette point renderer), ``train``,
+presets and recipes), ``checkpoints`` (the authors' checkpoints in and out), ``losses``, ``render`` (soft-silhouette point renderer), ``objectives`` (the step losses), ``train`` (the loop),
+``run`` (a run's description and its one builder), ``clouds`` (cloud files in and out),
 ``evaluate`` / ``metrics`` (the ShapeNet-ViPC protocol), ``inference``. See docs/XMFNET.md.
 """
 
@@ -13,7 +14,8 @@ from .metrics import completion_metrics
 from .nn import XMFnet, load_resnet18_weights
 from .ops import chamfer_distance, knn_points, nearest_neighbours, sample_farthest_points
 from .render import project_points, render_silhouette
-from .train import Trainer, run_training
+from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, run_training
+from .train import Trainer
 
 __all__ = [
     "PRESETS", "RECIPES", "Recipe", "TrainConfig", "XMFnetConfig", "get_config",
@@ -21,5 +23,6 @@ __all__ = [
     "chamfer_l1", "density_aware_chamfer", "rendering_loss", "silhouette_edge_band", "weighted_chamfer",
     "completion_metrics", "XMFnet", "load_resnet18_weights",
     "chamfer_distance", "knn_points", "nearest_neighbours", "sample_farthest_points",
-    "project_points", "render_silhouette", "Trainer", "run_training",
+    "project_points", "render_silhouette", "Trainer",
+    "DataSpec", "LoopSpec", "ModelSpec", "RecipeSpec", "RunSpec", "build", "run_training",
 ]

@@ -12,6 +12,16 @@ from typing import Any
 
 AMP_MODES = ("auto", "none", "bf16", "fp16")
 INIT_MODES = ("default", "reference")
+MODES = ("supervised", "weak")
+# The weak mode's spelling on the command line before the rename ("xmfnet train --mode weakly"):
+# model cards, recorded commands and runs started before it still carry it.
+_FORMER_MODE_NAMES = {"weakly": "weak"}
+
+
+def canonical_mode(name: str) -> str:
+    """A training mode as one of ``MODES``: the former spelling "weakly" (commands, cards and
+    configs written before the rename) reads as "weak"; any other name is returned as given."""
+    return _FORMER_MODE_NAMES.get(name, name)
 
 
 def _tupled(value: Any) -> Any:
@@ -232,6 +242,19 @@ class TrainConfig(_DictMixin):
     save_every: int = 10
     checkpoint_every: int = 0
 
+    @classmethod
+    def stored(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """A ``to_dict`` read back from a checkpoint, in today's terms: fields added since it was
+        written at their defaults (its run had them) and the mode through :func:`canonical_mode`."""
+        data = {**cls().to_dict(), **data}
+        return {**data, "mode": canonical_mode(data["mode"])}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build from ``to_dict`` output, also one written by an earlier version (:meth:`stored`);
+        lists become tuples, unknown keys raise."""
+        return super().from_dict(cls.stored(data))
+
     def __post_init__(self) -> None:
         # Values that would make a run "finish" without training, or fail after it started
         # (a modulo by save_every at the first epoch's end), are refused here, up front.
@@ -242,8 +265,8 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.mode not in ("supervised", "weak"):
-            raise ValueError(f"mode must be 'supervised' or 'weak', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.init not in INIT_MODES:

@@ -11,15 +11,9 @@ loaders (tensors on the CPU; the trainer moves what it needs to its device)::
     "category", "model": list[str]; "view_partial", "view_image": (B,) int64
 
 Supervised mode uses partial, image, gt. Weak mode never reads gt: it uses partial,
-image and, for the rendering term, silhouette and K, R, t.
-
-Augmentations of the weak mode are injected callables (the project's implementations
-live in ``vipcdata.augment``), both driven by the trainer's CPU ``torch.Generator``
-(seeded, per rank, saved in checkpoints); they get the batch tensors wherever the loader
-put them, so they should draw random numbers on the CPU and move them if needed:
-
-    resample(partial (B, N, 3), generator) -> (input (B, N', 3), pseudo_gt (B, M, 3))
-    mixup(batch: dict, generator) -> dict   # same keys and shapes; mixes "partial", "gt", "image"
+image and, for the rendering term, silhouette and K, R, t. The losses of each step are
+:mod:`xmfnet.objectives`'; the trainer owns the loop around them: the optimizer, schedule,
+AMP, validation, logging and checkpoints. Runs are put together by :mod:`xmfnet.run`.
 
 Under ``torchrun`` every rank must build a :class:`Trainer` and iterate over its own
 shard with the same number of batches; only rank 0 writes files.
@@ -42,11 +36,8 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
-
-from vipcdata.cameras import scale_intrinsics
 
 from .config import TrainConfig, XMFnetConfig, _tupled
 from .distributed import (
@@ -58,21 +49,10 @@ from .distributed import (
     gather_lists,
     init_distributed,
 )
-from .losses import (
-    chamfer_l1,
-    density_aware_chamfer,
-    rendering_loss,
-    rendering_loss_mse,
-    weighted_chamfer,
-)
 from .nn import XMFnet, reference_init_
-from .ops import nearest_neighbours
+from .objectives import Batch, Mixup, Objectives, Resample
 from .plot import plot_training_curves
-from .render import render_silhouette
 
-Batch = dict[str, Any]
-Resample = Callable[[torch.Tensor, torch.Generator], tuple[torch.Tensor, torch.Tensor]]
-Mixup = Callable[[Batch, torch.Generator], Batch]
 DataSource = Iterable[Batch] | Callable[[int], Iterable[Batch]]
 
 CHECKPOINT_VERSION = 1
@@ -101,11 +81,6 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _slice_batch(batch: Batch, sl: slice) -> Batch:
-    """Rows ``sl`` of every tensor / list entry of a batch."""
-    return {k: (v[sl] if isinstance(v, (torch.Tensor, list, tuple)) else v) for k, v in batch.items()}
-
-
 def amp_dtype(amp: str, device: torch.device, capability: tuple[int, int] | None = None) -> torch.dtype | None:
     """The autocast dtype of ``TrainConfig.amp`` on ``device`` (None: full precision).
 
@@ -130,7 +105,7 @@ class Trainer:
         train_config: hyper-parameters; ``mode="weak"`` needs ``resample`` and ``mixup``.
         out_dir: where rank 0 writes ``metrics.jsonl``, ``curves.png`` and
             ``checkpoints/``; None writes nothing.
-        resample, mixup: weak-mode augmentations (see the module docstring).
+        resample, mixup: weak-mode augmentations (``xmfnet.objectives``).
         device: override the device (default: ``cuda:LOCAL_RANK`` if available, else CPU).
         progress: show a tqdm bar on rank 0.
 
@@ -152,15 +127,11 @@ class Trainer:
         device: str | torch.device | None = None,
         progress: bool = True,
     ):
-        if train_config.mode == "weak" and (resample is None or mixup is None):
-            raise ValueError("weak mode needs the resample and mixup augmentations")
         self.model_config = model_config
         self.config = train_config
         self.ctx: DistContext = init_distributed(device)
         self.device = self.ctx.device
         self.out_dir = Path(out_dir) if out_dir is not None else None
-        self.resample = resample
-        self.mixup = mixup
         self.progress = progress
 
         # Same initial weights on every rank, without touching the global RNG.
@@ -181,6 +152,7 @@ class Trainer:
         self.amp_dtype = amp_dtype(train_config.amp, self.device)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp_dtype == torch.float16)
         self.generator = torch.Generator().manual_seed(train_config.seed + 1_000_003 * (self.ctx.rank + 1))
+        self.objectives = Objectives(train_config, self._predict, self._to, resample, mixup, self.generator)
         self.epoch = 0
         self.step = 0
         self.batch_in_epoch = 0
@@ -205,88 +177,6 @@ class Trainer:
         with self._autocast():
             pred = self.net(self._to(partial), img)
         return pred.float()
-
-    # ------------------------------------------------------------------ losses
-
-    # The losses return their terms as detached 0-d tensors on the device: reading them
-    # (.item()) waits for the GPU, which fit does on logging steps only.
-
-    def _supervised_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        pred = self._predict(batch["partial"], batch.get("image"))
-        gt = self._to(batch["gt"])
-        cfg = self.config
-        nn = nearest_neighbours(pred, gt)  # one sweep for every term
-        cd = chamfer_l1(pred, gt, nn=nn)
-        if not cfg.supervised_dcd:
-            return cd, {"cd_l1": cd.detach()}
-        dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
-                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
-        loss = cd + cfg.supervised_dcd * dcd
-        return loss, {"cd_l1": cd.detach(), "dcd": dcd.detach()}
-
-    def _weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
-        """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original
-        samples start in them: ``weak_batch="half"`` mixes the first B // 2 samples among
-        themselves and keeps the rest; ``"doubled"`` puts the whole mixed batch before the whole
-        original batch (2B samples, originals from B on)."""
-        partial = batch["partial"]
-        inp, pseudo = self.resample(partial, self.generator) if resample else (partial, partial)
-        image = batch.get("image")
-        doubled = self.config.weak_batch == "doubled"
-        h = partial.shape[0] if doubled else partial.shape[0] // 2
-        if h == 0:
-            return inp, pseudo, image, 0
-        first = batch if doubled else _slice_batch(batch, slice(0, h))
-        mixed = self.mixup(dict(first, partial=inp[:h], gt=pseudo[:h]), self.generator)
-        rest = slice(0, None) if doubled else slice(h, None)
-        inp = torch.cat([mixed["partial"], inp[rest]])
-        pseudo = torch.cat([mixed["gt"], pseudo[rest]])
-        if image is not None:
-            image = torch.cat([mixed["image"], image[rest]])
-        return inp, pseudo, image, h
-
-    def _pc_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """L_PC: weighted Chamfer to the pseudo-GT with resampling and mixup: on the whole batch
-        mixed (``weak_batch="half"``) or on [mixed batch; original batch] ("doubled")."""
-        cfg = self.config
-        if cfg.weak_batch == "doubled":
-            inp, pseudo, image, _ = self._weak_inputs(batch)
-        else:
-            inp, pseudo = self.resample(batch["partial"], self.generator)
-            mixed = self.mixup(dict(batch, partial=inp, gt=pseudo), self.generator)
-            inp, pseudo, image = mixed["partial"], mixed["gt"], mixed.get("image")
-        pred = self._predict(inp, image)
-        loss = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
-        return loss, {"wcd": loss.detach()}
-
-    def _image_loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """L_I: DCD on the whole step's batch plus lambda * the rendering loss of the original
-        samples' predictions against their own silhouettes and cameras (see _weak_inputs)."""
-        cfg = self.config
-        inp, pseudo, image, h = self._weak_inputs(batch, cfg.resample_in_image_step)
-        pred = self._predict(inp, image)
-        if cfg.image_distance == "wcd":
-            dcd = weighted_chamfer(pred, self._to(pseudo), cfg.beta, cfg.wcd_squared)
-        else:
-            dcd = density_aware_chamfer(pred, self._to(pseudo), cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
-                                        cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps)
-        originals = slice(0, None) if cfg.weak_batch == "doubled" else slice(h, None)
-        sil = self._to(batch["silhouette"][originals])
-        K, R, t = (self._to(batch[k][originals]) for k in ("K", "R", "t"))
-        size = tuple(sil.shape[-2:])
-        if cfg.render_size is not None and size != (cfg.render_size, cfg.render_size):
-            new = (cfg.render_size, cfg.render_size)
-            sil_4d = sil if sil.dim() == 4 else sil.unsqueeze(1)
-            sil = (F.interpolate(sil_4d.float(), size=new, mode="area") >= 0.5).float()
-            K, size = scale_intrinsics(K, new[1] / size[1], new[0] / size[0]), new
-        rendered = render_silhouette(pred[h:], K, R, t, size, cfg.render_radius, profile=cfg.render_profile,
-                                     points_per_pixel=cfg.render_points_per_pixel, value=cfg.render_value)
-        if cfg.render_error == "mse":
-            render = rendering_loss_mse(rendered, sil, cfg.render_eps, cfg.render_log_threshold)
-        else:
-            render = rendering_loss(rendered, sil, cfg.render_eps, cfg.log_sigma, cfg.edge_band)
-        loss = dcd + cfg.render_lambda * render
-        return loss, {("dcd" if cfg.image_distance == "dcd" else "image_wcd"): dcd.detach(), "render": render.detach()}
 
     # ------------------------------------------------------------------ steps
 
@@ -322,8 +212,7 @@ class Trainer:
         scaler, which checks the gradients for infinities."""
         self.net.train()
         phase = self.phase()
-        loss_fn = {"supervised": self._supervised_loss, "pc": self._pc_loss, "image": self._image_loss}[phase]
-        loss, logs = loss_fn(batch)
+        loss, logs = self.objectives(phase, batch)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         if self.config.grad_clip is not None:
@@ -521,7 +410,7 @@ class Trainer:
         # checkpoint's run had its default, so a long run resumes across such additions.
         network = config_differences({**XMFnetConfig().to_dict(), **ckpt["model_config"]},
                                      self.model_config.to_dict())
-        options = config_differences({**TrainConfig().to_dict(), **ckpt["train_config"]}, self.config.to_dict(),
+        options = config_differences(TrainConfig.stored(ckpt["train_config"]), self.config.to_dict(),
                                      skip=("epochs", "log_every", "save_every", "checkpoint_every"))
         if ckpt.get("world_size", 1) != self.ctx.world_size:
             options.append(f"world_size: {ckpt.get('world_size', 1)} -> {self.ctx.world_size}")
@@ -648,30 +537,3 @@ class Trainer:
         trainer.load_checkpoint(path)
         return trainer
 
-
-def run_training(
-    model_config: XMFnetConfig,
-    train_config: TrainConfig,
-    data: DataSource,
-    out_dir: str | os.PathLike,
-    *,
-    resume: bool = True,
-    val_data: DataSource | None = None,
-    resample: Resample | None = None,
-    mixup: Mixup | None = None,
-    device: str | torch.device | None = None,
-    progress: bool = True,
-) -> Trainer:
-    """Train (or continue training) in ``out_dir``: the entry point for the CLI.
-
-    With ``resume`` and an existing ``out_dir/checkpoints/last.pt`` on rank 0, training
-    continues from it exactly (same batches, RNG streams, LR schedule) on every rank, whether
-    or not the other nodes' ``out_dir`` has it. Returns the trainer.
-    """
-    trainer = Trainer(model_config, train_config, out_dir, resample=resample, mixup=mixup, device=device,
-                      progress=progress)
-    last = trainer.checkpoint_dir / "last.pt"
-    if resume and trainer.checkpoint_exists(last):
-        trainer.load_checkpoint(last)
-    trainer.fit(data, train_config.epochs, val_data=val_data)
-    return trainer
