@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.storage.shards import ShardConfig, shard_tree
-from xmfnet.cli import _read_pcd
+from xmfnet.clouds import read_pcd
 from xmfnet.cli import main as xmf
 
 
@@ -52,7 +52,7 @@ def test_train_checkpoints_and_resumes_where_it_stopped(shards, tmp_path):
 
 def test_weakly_supervised_training_runs(shards, tmp_path):
     run = tmp_path / "weak"
-    _train(shards, run, "--mode", "weakly", "--max-steps", "2")
+    _train(shards, run, "--mode", "weak", "--max-steps", "2")
     phases = [r["phase"] for r in _steps(run)]
     assert len(phases) == 2 and len(set(phases)) == 2  # the two alternating steps
 
@@ -93,7 +93,7 @@ def test_pcd_reader_ascii_and_binary(tmp_path):
     for binary in (False, True):
         path = tmp_path / f"p{binary}.pcd"
         _write_pcd(path, pts, binary)
-        np.testing.assert_allclose(_read_pcd(path), pts, atol=1e-5)
+        np.testing.assert_allclose(read_pcd(path), pts, atol=1e-5)
 
 
 def test_complete_from_npy_ply_and_pcd(shards, tmp_path):
@@ -214,10 +214,10 @@ def test_weakly_mode_trains_the_weak_network_of_the_chosen_size(shards, tmp_path
     from xmfnet.config import get_config
 
     run = tmp_path / "weak"
-    _train(shards, run, "--mode", "weakly", "--max-steps", "1")
+    _train(shards, run, "--mode", "weak", "--max-steps", "1")
     saved = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model_config"]
     assert saved == get_config("small-weak").to_dict()
-    _train(shards, tmp_path / "uni", "--mode", "weakly", "--unimodal", "--max-steps", "1")
+    _train(shards, tmp_path / "uni", "--mode", "weak", "--unimodal", "--max-steps", "1")
     saved = torch.load(tmp_path / "uni" / "checkpoints" / "last.pt", weights_only=True)["model_config"]
     assert saved == get_config("small-weak", unimodal=True).to_dict()
 
@@ -299,7 +299,7 @@ def test_complete_and_init_from_take_reference_checkpoints(shards, tmp_path):
     assert result.exit_code == 2 and "small.pth" in result.output and "weakly supervised network" in result.output
 
 
-@pytest.mark.parametrize("mode,recipe", [("supervised", "paper"), ("weakly", "paper"), ("weakly", "reference-code")])
+@pytest.mark.parametrize("mode,recipe", [("supervised", "paper"), ("weak", "paper"), ("weak", "reference-code")])
 def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode, recipe):
     """k steps, stop, resume to the end == the same run uninterrupted: weights, optimizer
     state and the logged losses, for the supervised, the alternating weak and the weak schedule
@@ -324,15 +324,15 @@ def test_a_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path, mode,
 
 def test_reference_pairing_feeds_fps_of_the_padded_partial(shards, tmp_path):
     from vipcdata.streaming.pairs import REFERENCE_POINTS
-    from xmfnet.cli import _pairs
     from xmfnet.config import get_config
     from xmfnet.nn import XMFnet
     from xmfnet.ops import sample_farthest_points
+    from xmfnet.run import pair_config
 
     cfg = get_config("small")
-    pairs = _pairs(cfg, "reference")
+    pairs = pair_config(cfg, "reference")
     assert pairs.points == REFERENCE_POINTS and pairs.sampling == "repeat"
-    assert _pairs(cfg, "random").points == cfg.num_points
+    assert pair_config(cfg, "random").points == cfg.num_points
     # The network sees FPS(padded partial, num_points), as the authors' script feeds it.
     model = XMFnet(cfg).eval()
     padded = torch.rand(2, REFERENCE_POINTS, 3)
@@ -373,7 +373,7 @@ def test_reference_code_recipe_runs_its_schedule(shards, tmp_path):
     """--recipe reference-code in weak mode: a full L_PC pass, then a full L_I pass per epoch, at
     a constant 1e-4, the authors' initialisation, doubled batches and their loss forms."""
     run = tmp_path / "ref"
-    _train(shards, run, "--mode", "weakly", "--recipe", "reference-code", "--epochs", "1", "--batch-size", "4")
+    _train(shards, run, "--mode", "weak", "--recipe", "reference-code", "--epochs", "1", "--batch-size", "4")
     steps = _steps(run)
     assert [r["phase"] for r in steps] == ["pc"] * 3 + ["image"] * 3
     assert all(r["lr"] == pytest.approx(1e-4) for r in steps)
@@ -398,7 +398,7 @@ def test_torchrun_run_stopped_mid_epoch_resumes_bit_identically(shards, tmp_path
     def torchrun(out, port, *extra):
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
                "-m", "xmfnet.cli", "train", "--shards", str(shards / "shards"), "--out", str(out), "--preset", "small",
-               "--mode", "weakly", "--epochs", "2", "--batch-size", "2", "--workers", "1", "--no-progress", *extra]
+               "--mode", "weak", "--epochs", "2", "--batch-size", "2", "--workers", "1", "--no-progress", *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
         assert proc.returncode == 0, proc.stderr[-3000:]
 
@@ -460,17 +460,17 @@ def test_realism_in_training_and_evaluation(shards, tmp_path, monkeypatch):
     """--realism reaches the batches the trainer and the evaluation see; a perturbed evaluation
     scores differently from the clean one, deterministically; --silhouette-source threshold
     gives the rendering loss the binarised image."""
-    import xmfnet.train as train_module
+    from xmfnet.objectives import Objectives
 
     seen = []
-    real = train_module.Trainer._image_loss
+    real = Objectives.image
 
     def spy(self, batch):
         seen.append((batch["image"].clone(), batch["silhouette"].clone()))
         return real(self, batch)
 
-    monkeypatch.setattr(train_module.Trainer, "_image_loss", spy)
-    _train(shards, tmp_path / "weak", "--mode", "weakly", "--max-steps", "2", "--realism",
+    monkeypatch.setattr(Objectives, "image", spy)
+    _train(shards, tmp_path / "weak", "--mode", "weak", "--max-steps", "2", "--realism",
            "backgrounds", "--silhouette-source", "threshold")
     image, sil = seen[0]
     assert sil.mean() > 0.95  # the image binarised: the textured background counts as object
@@ -496,7 +496,7 @@ def test_small_2048_presets_train_with_the_protocols_output_size(shards, tmp_pat
     from xmfnet.config import get_config
     from xmfnet.inference import load_model
 
-    for mode, preset in (("supervised", "small-2048"), ("weakly", "small-2048-weak")):
+    for mode, preset in (("supervised", "small-2048"), ("weak", "small-2048-weak")):
         run = tmp_path / mode
         _train(shards, run, "--preset", "small-2048", "--mode", mode, "--max-steps", "1")
         saved = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["model_config"]

@@ -17,12 +17,13 @@ import time
 
 import torch
 
-from vipcdata.loaders import ShardStream, StreamConfig
-from vipcdata.pairs import PairConfig
+from vipcdata.loaders import StreamConfig
+from vipcdata.streaming.source import open_stream
 from xmfnet.config import get_config
 from xmfnet.losses import chamfer_l1
 from xmfnet.metrics import completion_metrics
 from xmfnet.nn import XMFnet
+from xmfnet.run import pair_config
 
 VARIANTS = {
     "small-2048in-weak": ("small-2048in-weak", {}),
@@ -42,9 +43,8 @@ def main():
     ap.add_argument("--variant", action="append", choices=sorted(VARIANTS))
     args = ap.parse_args()
     cfg0 = get_config("small-2048in")
-    stream = ShardStream(f"{args.shards}/{args.split}.json", StreamConfig(
-        batch_size=args.pairs, mode="once", shuffle=True, seed=0,
-        pairs=PairConfig(policy="aligned", points=cfg0.num_points, image_size=cfg0.image_size)))
+    stream = open_stream(args.shards, args.split, StreamConfig(
+        batch_size=args.pairs, mode="once", shuffle=True, seed=0, pairs=pair_config(cfg0, "aligned")))
     data = next(iter(stream))
     print("| network | parameters | CD x1e3 | F-score | s / step |\n|---|---:|---:|---:|---:|")
     for name in args.variant or VARIANTS:

@@ -14,11 +14,12 @@ import json
 
 import torch
 
-from vipcdata.loaders import ShardStream, StreamConfig
-from vipcdata.pairs import PairConfig
+from vipcdata.loaders import StreamConfig
+from vipcdata.streaming.source import open_stream
 from xmfnet.evaluate import protocol_gt
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
+from xmfnet.run import pair_config
 
 
 def main():
@@ -31,9 +32,8 @@ def main():
     cfg = model.config
     if cfg.keep_points == 0:
         raise SystemExit(f"{args.checkpoint}: this network copies no partial points (keep_points=0)")
-    stream = ShardStream(f"{args.shards}/{args.split}.json",
-                         StreamConfig(batch_size=32, mode="once", shuffle=False,
-                                      pairs=PairConfig(points=cfg.num_points, image_size=cfg.image_size)))
+    stream = open_stream(args.shards, args.split, StreamConfig(batch_size=32, mode="once", shuffle=False,
+                                                               pairs=pair_config(cfg)))
     sums: dict[str, dict[str, list[float]]] = {}
     with torch.no_grad():
         for batch in stream:

@@ -54,14 +54,14 @@ def stage_device() -> dict:
 def _trainer(preset: str, mode: str, amp: str, batch: int):
     from xmf_helpers import make_batch
 
-    from vipcdata.streaming.augment import Mixup, Resample
-    from xmfnet import TrainConfig, Trainer, get_config
+    from xmfnet import LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, get_config
 
     cfg = get_config(preset)
-    kw = dict(resample=Resample(), mixup=Mixup()) if mode == "weak" else {}
-    tc = TrainConfig(mode=mode, amp=amp, batch_size=batch, **({"render_radius": 0.02} if mode == "weak" else {}))
-    tr = Trainer(cfg, tc, device=_device(), progress=False, **kw)
+    options = (("render_radius", 0.02),) if mode == "weak" else ()
     data = make_batch(batch, n_partial=cfg.num_points, n_gt=2048, image_size=cfg.image_size, seed=1)
+    tr = build(RunSpec(model=ModelSpec(config=cfg), recipe=RecipeSpec(mode=mode, options=options),
+                       loop=LoopSpec(amp=amp, batch_size=batch, device=str(_device()), progress=False)),
+               batches=[data]).trainer
     return tr, {k: (v.to(tr.device) if isinstance(v, torch.Tensor) else v) for k, v in data.items()}
 
 

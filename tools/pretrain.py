@@ -77,7 +77,7 @@ MODELS = {
                                milestones="16", batch_size=16, extra=("--dcd-weight", "2")),
     # The paper's weakly supervised recipe: resampled partials, symmetric mixup, the rendering
     # loss; the network of the same size with 8 fusion blocks and 2048 decoder points.
-    "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weakly", epochs=20,
+    "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weak", epochs=20,
                          milestones="16", batch_size=16),
 }
 

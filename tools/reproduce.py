@@ -36,15 +36,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from vipcdata.augment import Mixup, RangeImageResample, Resample
 from vipcdata.drawing import draw_points, labelled_cell
-from vipcdata.loaders import ShardStream, StreamConfig, make_loader
+from vipcdata.loaders import StreamConfig
 from vipcdata.pairs import PairConfig
-from xmfnet.config import RECIPES, TrainConfig, XMFnetConfig, get_config, weak_preset
+from vipcdata.streaming.source import open_stream
+from xmfnet.config import RECIPES, XMFnetConfig, get_config, weak_preset
 from xmfnet.evaluate import evaluate_model
 from xmfnet.inference import load_model
 from xmfnet.plot import line_chart
-from xmfnet.train import Trainer
+from xmfnet.run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, eval_loader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other tools, also when imported
 from demo_figures import first_per_category  # noqa: E402
@@ -145,22 +145,27 @@ class Scale:
 
     def network(self, ablation: Ablation) -> XMFnetConfig:
         if ablation.mode == "weak":
-            cfg = get_config(weak_preset(self.preset), **dict(self.weak_overrides))
-        else:
-            cfg = get_config(self.preset, **dict(self.supervised_overrides))
-        return cfg.replace(unimodal=ablation.unimodal) if ablation.unimodal else cfg
+            return get_config(weak_preset(self.preset), **dict(self.weak_overrides))
+        return get_config(self.preset, **dict(self.supervised_overrides))
 
-    def training(self, ablation: Ablation, seed: int) -> TrainConfig:
-        recipe = RECIPES[ablation.recipe]
-        base = recipe.train_config(ablation.mode)
+    def run_spec(self, ablation: Ablation, seed: int, shards: Path, synset: str | None, out: Path,
+                 device: str, workers: int) -> RunSpec:
+        """The training run of ``ablation`` at ``seed`` on ``shards``' train split (``synset``'s
+        pairs only when given), in ``out``."""
+        base = RECIPES[ablation.recipe].train_config(ablation.mode)
         epochs = self.epochs or base.epochs
         # Milestones keep their place in the schedule when the epoch count changes.
         milestones = tuple(sorted({max(1, round(m * epochs / base.epochs)) for m in base.milestones
                                    if round(m * epochs / base.epochs) < epochs}))
-        return recipe.train_config(
-            ablation.mode, epochs=epochs, milestones=milestones, lr=base.lr * self.lr_factor, batch_size=self.batch_size,
-            seed=seed, weak_steps=None if ablation.image_step else "pc",
-            image_distance=None if ablation.dcd else "wcd", save_every=10_000)
+        options = (() if ablation.image_step else (("weak_steps", "pc"),)) + \
+            (() if ablation.dcd else (("image_distance", "wcd"),))
+        return RunSpec(
+            data=DataSpec(shards=str(shards), categories=(synset,) if synset else (), workers=workers),
+            model=ModelSpec(config=self.network(ablation), unimodal=ablation.unimodal),
+            recipe=RecipeSpec(mode=ablation.mode, name=ablation.recipe, mixup=ablation.mixup, options=options),
+            loop=LoopSpec(out=out, epochs=epochs, milestones=milestones, lr=base.lr * self.lr_factor,
+                          batch_size=self.batch_size, max_steps=self.max_steps, save_every=10_000, device=device,
+                          seed=seed, progress=False))
 
 
 SCALES: dict[str, Scale] = {
@@ -222,19 +227,11 @@ def prepare_data(scale: Scale, out: Path, workers: int) -> Path:
 # ---------------------------------------------------------------------------- one run
 
 
-def _no_mixup(batch: dict, generator: torch.Generator) -> dict:
-    return batch
-
-
-def _loader(shards: Path, split: str, cfg: XMFnetConfig, batch: int, mode: str, seed: int,
-            category: str | None, workers: int, device: str, stored: int = 0):
-    """``stored`` > 0: batches carry the stored partial at that count (the evaluation's first
-    baseline row)."""
-    pairs = PairConfig(points=cfg.num_points, image_size=cfg.image_size, stored_partial_points=stored)
-    stream = ShardStream(str(shards / f"{split}.json"),
-                         StreamConfig(batch_size=batch, mode=mode, seed=seed, pairs=pairs, shuffle=mode != "once",
-                                      categories=(category,) if category else ()))
-    return make_loader(stream, num_workers=workers, device=device)
+def _test_loader(shards: Path, cfg: XMFnetConfig, category: str | None, workers: int, device: str, stored: int):
+    """The test split for scoring ``cfg``'s network, batches carrying the stored partial at ``stored``
+    points (the evaluation's first baseline row)."""
+    data = DataSpec(shards=str(shards), split="test", categories=(category,) if category else (), workers=workers)
+    return eval_loader(data, cfg, batch_size=32, device=device, stored_points=stored)
 
 
 def _category_ids(shards: Path, names: tuple[str, ...]) -> dict[str, str]:
@@ -251,32 +248,19 @@ def execute(run: Run, scale: Scale, shards: Path, out: Path, device: str, worker
     if result_path.is_file():
         return json.loads(result_path.read_text())
     ab = run.ablation
-    net, train_cfg = scale.network(ab), scale.training(ab, run.seed)
     synset = _category_ids(shards, (run.category,))[run.category] if run.category else None
-    loader = _loader(shards, "train", net, train_cfg.batch_size, "exact", run.seed, synset, workers, device)
-    resample = mixup = None
-    if ab.mode == "weak":
-        recipe = RECIPES[ab.recipe]
-        resample = RangeImageResample(points=net.num_points) if recipe.resample == "range-image" else Resample()
-        mixup = Mixup(**recipe.mixup_config()) if ab.mixup else _no_mixup
-    trainer = Trainer(net, train_cfg, folder / "train", resample=resample, mixup=mixup, device=device, progress=False)
-    last = trainer.checkpoint_dir / "last.pt"
-    if last.exists():
-        trainer.load_checkpoint(last)
+    built = build(scale.run_spec(ab, run.seed, shards, synset, folder / "train", device, workers))
+    trainer = built.trainer
+    net, train_cfg = trainer.model_config, trainer.config
     spent = json.loads((folder / "time.json").read_text())["train_s"] if (folder / "time.json").exists() else 0.0
-
-    def epoch_data(epoch: int):
-        loader.set_epoch(epoch, trainer.batch_in_epoch if epoch == trainer.data_epoch else 0)
-        return loader
-
     t0 = time.perf_counter()
     # One epoch per fit call, so the time spent is on disk with every checkpoint.
     while trainer.epoch < train_cfg.epochs and not (scale.max_steps and trainer.step >= scale.max_steps):
-        trainer.fit(epoch_data, trainer.epoch + 1, max_steps=scale.max_steps or None)
+        built.fit(trainer.epoch + 1)
         (folder / "time.json").write_text(json.dumps({"train_s": spent + time.perf_counter() - t0}))
     train_s = spent + time.perf_counter() - t0
     t1 = time.perf_counter()
-    test = _loader(shards, "test", net, 32, "once", 0, synset, workers, device, stored=net.output_points)
+    test = _test_loader(shards, net, synset, workers, device, stored=net.output_points)
     report = evaluate_model(trainer.model, test, device=device)
     report.save(folder / "eval")
     result = {"run": run.key, "ablation": ab.name, "seed": run.seed, "category": run.category,
@@ -475,8 +459,8 @@ def figure_completions(out: Path, shards: Path, results: list[dict[str, Any]], p
         return
     first = next(iter(runs.values()))
     cfg = XMFnetConfig.from_dict(first["network"])
-    stream = ShardStream(str(shards / "test.json"), StreamConfig(batch_size=count, mode="once", shuffle=False,
-                                                                 pairs=PairConfig(points=cfg.num_points, image_size=224)))
+    stream = open_stream(str(shards), "test", StreamConfig(batch_size=count, mode="once", shuffle=False,
+                                                          pairs=PairConfig(points=cfg.num_points, image_size=224)))
     picked = first_per_category(stream, count)
     preds = {}
     for name, r in runs.items():

@@ -29,11 +29,11 @@ TRAININGS = {
     "clean": ("supervised", []),
     "realism": ("supervised", ["--realism", "lighting,backgrounds,occluders"]),
     "kinect-like partials": ("supervised", ["--sensor", "kinect-like", "--sensor-noise", "per-epoch"]),
-    "weak": ("weakly", []),
-    "weak calibration-error": ("weakly", ["--realism", "calibration"]),
-    "weak backgrounds": ("weakly", ["--realism", "backgrounds"]),
+    "weak": ("weak", []),
+    "weak calibration-error": ("weak", ["--realism", "calibration"]),
+    "weak backgrounds": ("weak", ["--realism", "backgrounds"]),
     "weak backgrounds threshold-silhouettes": (
-        "weakly", ["--realism", "backgrounds", "--silhouette-source", "threshold"]),
+        "weak", ["--realism", "backgrounds", "--silhouette-source", "threshold"]),
 }
 EXACT_DEPTH = {"name": "exact-depth"}  # every error off: back-projection of the depth map
 EVALS = {  # name -> extra `xmfnet eval` arguments ({exact} is the exact-depth sensor file)
@@ -108,7 +108,7 @@ def main(argv=None) -> None:
             f"{(time.time() - t0) / 60:.0f} min for this call.")
     done = {r["train"] for r in results}
     sup = [t for t in TRAININGS if t in done and TRAININGS[t][0] == "supervised"]
-    weak = [t for t in TRAININGS if t in done and TRAININGS[t][0] == "weakly"]
+    weak = [t for t in TRAININGS if t in done and TRAININGS[t][0] == "weak"]
     lines = [head, ""] + table(results, sup, list(EVALS)) + [""] + table(results, weak, list(WEAK_EVALS))
     (work / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

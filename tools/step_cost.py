@@ -15,8 +15,8 @@ import time
 
 import torch
 
-from xmfnet.config import TrainConfig, get_config
-from xmfnet.train import Trainer
+from xmfnet.config import get_config
+from xmfnet.run import LoopSpec, ModelSpec, RecipeSpec, RunSpec, build
 
 CANDIDATES = {
     "small-2048 (512 in)": ("small-2048", {}),
@@ -45,9 +45,9 @@ def main():
     print(f"| network | parameters | s / step (B={args.batch}, {args.threads} thread(s)) |\n|---|---:|---:|")
     for name, (preset, overrides) in CANDIDATES.items():
         config = get_config(preset, **overrides)
-        trainer = Trainer(config, TrainConfig(supervised_dcd=args.dcd_weight, amp="none"), None, device="cpu",
-                          progress=False)
         data = batch(args.batch, config.image_size, torch.Generator().manual_seed(0))
+        trainer = build(RunSpec(model=ModelSpec(config=config), recipe=RecipeSpec(dcd_weight=args.dcd_weight),
+                                loop=LoopSpec(amp="none", device="cpu", progress=False)), batches=[data]).trainer
         times = []
         for _ in range(args.repeats + 1):
             t0 = time.perf_counter()

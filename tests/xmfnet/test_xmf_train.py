@@ -8,7 +8,7 @@ import pytest
 import torch
 from xmf_helpers import make_batch, simple_mixup, simple_resample
 
-from xmfnet import TrainConfig, Trainer, get_config, run_training
+from xmfnet import LoopSpec, ModelSpec, RunSpec, TrainConfig, Trainer, get_config, run_training
 
 SMALL = get_config("small")
 # The weak network: all 512 output points come from the decoder, so the rendering term has
@@ -78,7 +78,7 @@ def test_rendering_term_contributes_gradients():
         tr = Trainer(SMALL_WEAK, weak_config(render_lambda=lam), resample=simple_resample, mixup=simple_mixup,
                      progress=False)
         tr.step = 1  # odd step: the L_I phase
-        loss, logs = tr._image_loss(batch)
+        loss, logs = tr.objectives.image(batch)
         loss.backward()
         grads.append(torch.cat([p.grad.flatten() for p in tr.model.parameters() if p.grad is not None]))
         assert logs["render"] > 0
@@ -86,11 +86,11 @@ def test_rendering_term_contributes_gradients():
 
 
 def test_render_size_rescales_camera_and_silhouette(monkeypatch):
-    import xmfnet.train as train_module
+    import xmfnet.objectives as objectives_module
     from vipcdata.cameras import scale_intrinsics
 
     seen = {}
-    real_render, real_loss = train_module.render_silhouette, train_module.rendering_loss
+    real_render, real_loss = objectives_module.render_silhouette, objectives_module.rendering_loss
 
     def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(K=K, size=size, n=points.shape[0])
@@ -100,13 +100,13 @@ def test_render_size_rescales_camera_and_silhouette(monkeypatch):
         seen.update(rendered=rendered.shape, sil=sil)
         return real_loss(rendered, sil, *args)
 
-    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
-    monkeypatch.setattr(train_module, "rendering_loss", spy_loss)
+    monkeypatch.setattr(objectives_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(objectives_module, "rendering_loss", spy_loss)
     batch = make_batch(4, seed=2, image_size=64)
     tr = Trainer(SMALL_WEAK, weak_config(render_size=32), resample=simple_resample, mixup=simple_mixup,
                  progress=False)
     tr.step = 1
-    _, logs = tr._image_loss(batch)
+    _, logs = tr.objectives.image(batch)
     assert seen["n"] == 2 and seen["size"] == (32, 32) and seen["rendered"] == (2, 32, 32)
     torch.testing.assert_close(seen["K"], scale_intrinsics(batch["K"][2:], 0.5))
     expect = (torch.nn.functional.avg_pool2d(batch["silhouette"][2:], 2) >= 0.5).float()
@@ -119,10 +119,10 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
     only the second half's predictions, silhouettes and cameras (K, R, t of the image's view,
     as the loaders deliver them) may reach the rendering loss; NaN in the first half's
     silhouettes and cameras would make it NaN."""
-    import xmfnet.train as train_module
+    import xmfnet.objectives as objectives_module
 
     seen = {}
-    real_render, real_dcd = train_module.render_silhouette, train_module.density_aware_chamfer
+    real_render, real_dcd = objectives_module.render_silhouette, objectives_module.density_aware_chamfer
 
     def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(points=points.detach().clone(), K=K, R=R, t=t)
@@ -132,8 +132,8 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
         seen.update(pred=pred.detach().clone())
         return real_dcd(pred, target, *args)
 
-    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
-    monkeypatch.setattr(train_module, "density_aware_chamfer", spy_dcd)
+    monkeypatch.setattr(objectives_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(objectives_module, "density_aware_chamfer", spy_dcd)
     batch = make_batch(4, seed=4, image_size=64)
     for key in ("silhouette", "K", "R", "t"):
         batch[key] = batch[key].clone()
@@ -141,7 +141,7 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
     tr = Trainer(SMALL_WEAK, weak_config(resample_in_image_step=False), resample=simple_resample,
                  mixup=simple_mixup, progress=False)
     tr.step = 1
-    _, logs = tr._image_loss(batch)
+    _, logs = tr.objectives.image(batch)
     assert math.isfinite(logs["render"]) and logs["render"] > 0
     for key in ("K", "R", "t"):
         assert torch.equal(seen[key], batch[key][2:])
@@ -213,11 +213,29 @@ def test_resume_accepts_a_checkpoint_from_before_a_config_field_existed(tmp_path
         Trainer(SMALL, TrainConfig(dcd_count_eps=0.5), progress=False).load_checkpoint(path)
 
 
+def test_a_checkpoint_with_the_former_weak_mode_spelling_resumes(tmp_path):
+    """Configs written before the weak mode's rename ("weakly") read as "weak": no mismatch."""
+    from xmfnet.config import canonical_mode
+
+    tr = Trainer(SMALL_WEAK, weak_config(), resample=simple_resample, mixup=simple_mixup, progress=False)
+    path = tr.save_checkpoint(tmp_path / "c.pt")
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["train_config"]["mode"] = "weakly"
+    torch.save(ckpt, path)
+    assert TrainConfig.from_dict(ckpt["train_config"]) == weak_config()
+    assert canonical_mode("weakly") == "weak" and canonical_mode("supervised") == "supervised"
+    again = Trainer(SMALL_WEAK, weak_config(), resample=simple_resample, mixup=simple_mixup, progress=False)
+    assert again.load_checkpoint(path) == []
+    assert Trainer.from_checkpoint(path, resample=simple_resample, mixup=simple_mixup,
+                                   progress=False).config.mode == "weak"
+
+
 def test_run_training_resumes_from_last(tmp_path):
     data = [make_batch(2, seed=s) for s in range(2)]
-    tr = run_training(SMALL, TrainConfig(epochs=1), data, tmp_path, progress=False)
+    spec = RunSpec(model=ModelSpec(config=SMALL), loop=LoopSpec(out=tmp_path, epochs=1, progress=False))
+    tr = run_training(spec, data).trainer
     assert (tr.epoch, tr.step) == (1, 2)
-    tr = run_training(SMALL, TrainConfig(epochs=2), data, tmp_path, progress=False)
+    tr = run_training(RunSpec(model=spec.model, loop=LoopSpec(out=tmp_path, epochs=2, progress=False)), data).trainer
     assert (tr.epoch, tr.step) == (2, 4)
     epochs = [r["epoch"] for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "epoch"]
     assert epochs == [1, 2]
@@ -280,10 +298,10 @@ def test_mixed_precision_training(mode, amp, tmp_path):
 def test_doubled_weak_batches_put_the_mixed_batch_before_the_originals(monkeypatch):
     """weak_batch="doubled" (the authors' code): both phases run on [mixed batch; original batch],
     2B samples; the rendering term sees the B originals' predictions with their own cameras."""
-    import xmfnet.train as train_module
+    import xmfnet.objectives as objectives_module
 
     seen = {}
-    real_render, real_predict = train_module.render_silhouette, Trainer._predict
+    real_render, real_predict = objectives_module.render_silhouette, Trainer._predict
 
     def spy_render(points, K, R, t, size, radius, **kw):
         seen.update(render_points=points.detach().clone(), K=K)
@@ -295,14 +313,14 @@ def test_doubled_weak_batches_put_the_mixed_batch_before_the_originals(monkeypat
         seen.update(pred=out.detach().clone())
         return out
 
-    monkeypatch.setattr(train_module, "render_silhouette", spy_render)
+    monkeypatch.setattr(objectives_module, "render_silhouette", spy_render)
     monkeypatch.setattr(Trainer, "_predict", spy_predict)
     batch = make_batch(4, seed=6, image_size=64)
     tr = Trainer(SMALL_WEAK, weak_config(weak_batch="doubled", resample_in_image_step=False),
                  resample=simple_resample, mixup=simple_mixup, progress=False)
     for step in (0, 1):  # L_PC, then L_I
         tr.step = step
-        (tr._pc_loss if step == 0 else tr._image_loss)(batch)
+        (tr.objectives.point_cloud if step == 0 else tr.objectives.image)(batch)
         assert seen["inputs"].shape[0] == 8
         assert torch.equal(seen["images"][4:], batch["image"])  # the originals, after the mixed batch
     assert torch.equal(seen["inputs"][4:], batch["partial"])  # L_I without resampling: the partials themselves

@@ -1,7 +1,7 @@
 """Worker for the resume tests of test_xmf_ddp.py, run by torchrun (one or two simulated
 nodes). ``OUT PHASE``: ``stop`` trains the small model for 4 steps (mid-epoch 2 of 3 batches
-each) and stops with a checkpoint; ``resume`` and ``full`` call ``run_training`` (which resumes
-from OUT's checkpoint when rank 0 has one) to the end of epoch 2; ``kill`` does too with a
+each) and stops with a checkpoint; ``resume`` and ``full`` call ``xmfnet.run.run_training`` (which
+resumes from OUT's checkpoint when rank 0 has one) to the end of epoch 2; ``kill`` does too with a
 checkpoint every 2 steps, and on torchrun's first attempt rank 1 kills itself (SIGKILL) after
 step 5, mid-epoch, for torchrun ``--max-restarts 1`` to restart the job. Every rank then saves its parameters,
 buffers and counters to OUT/ranks/PHASE-rank<R>.pt."""
@@ -15,11 +15,8 @@ from pathlib import Path
 import torch
 from xmf_helpers import make_batch
 
-from xmfnet import TrainConfig, Trainer, get_config
+from xmfnet import LoopSpec, ModelSpec, RunSpec, get_config, run_training
 from xmfnet.distributed import shutdown_distributed
-from xmfnet.train import run_training
-
-CONFIG = TrainConfig(epochs=2, milestones=(1,))
 
 
 def main(out: str, phase: str) -> None:
@@ -38,14 +35,17 @@ def main(out: str, phase: str) -> None:
             yield batch
 
     resumed_at = None
+    loop = LoopSpec(out=out, epochs=2, milestones=(1,), progress=False)
     if phase == "stop":
-        trainer = Trainer(model_config, CONFIG, out, progress=False)
-        trainer.fit(shard, max_steps=4)
+        # (a fresh folder: nothing to resume)
+        trainer = run_training(RunSpec(model=ModelSpec(config=model_config),
+                                       loop=dataclasses.replace(loop, max_steps=4)), shard).trainer
     else:
-        config = dataclasses.replace(CONFIG, checkpoint_every=2) if phase == "kill" else CONFIG
+        if phase == "kill":
+            loop = dataclasses.replace(loop, checkpoint_every=2)
         last = Path(out) / "checkpoints" / "last.pt"  # (rank 0's node: where the run resumes from)
         resumed_at = torch.load(last, weights_only=True)["step"] if last.exists() else None
-        trainer = run_training(model_config, config, shard, out, progress=False)
+        trainer = run_training(RunSpec(model=ModelSpec(config=model_config), loop=loop), shard).trainer
     ranks = Path(out) / "ranks"
     ranks.mkdir(parents=True, exist_ok=True)
     torch.save({"rank": trainer.ctx.rank, "step": trainer.step, "epoch": trainer.epoch, "resumed_at": resumed_at,
