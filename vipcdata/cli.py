@@ -11,7 +11,9 @@ from . import layout
 from .cameras import CameraSampling
 from .executors import EXECUTORS, Executor, start
 from .generation import procedural
-from .sensors import sensor_model
+from .generation.partial import METHODS as PARTIAL_METHODS
+from .sensors import SENSOR_CHOICES, sensor_model
+from .storage.codec import IMAGE_FORMATS
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -81,7 +83,7 @@ def main():
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--limit", default=0, type=int, help="Use only the first N inputs.")
 @click.option("--partial-method", default="samples", show_default=True,
-              type=click.Choice(["samples", "depth"]))
+              type=click.Choice(PARTIAL_METHODS))
 @click.option("--background", default="transparent", show_default=True,
               type=click.Choice(["transparent", "black"]))
 @click.option("--train-fraction", default=0.8, show_default=True, type=float)
@@ -91,8 +93,8 @@ def main():
 @click.option("--fov", default=CameraSampling().fov_deg, show_default=True, type=float,
               help="Horizontal field of view, degrees.")
 @click.option("--sensor", default="none", show_default=True,
-              help="Depth-sensor errors in the partials (with --partial-method depth): none, "
-                   "kinect-like, realsense-like, or a JSON file of vipcdata.sensors.SensorModel "
+              help="Depth-sensor errors in the partials (with --partial-method depth): "
+                   f"{', '.join(SENSOR_CHOICES)}, or a JSON file of vipcdata.sensors.SensorModel "
                    "fields.")
 @click.option("--save-meshes", is_flag=True, help="Also write normalised meshes as PLY.")
 @click.option("--preview", "preview_count", default=0, type=int,
@@ -205,7 +207,7 @@ def preview(target, out, views, objects):
 @click.option("--image-size", default=224, show_default=True, type=int,
               help="Stored image side; 137 px release images are resized (0: keep).")
 @click.option("--image-format", default="png", show_default=True,
-              type=click.Choice(["png", "raw"]),
+              type=click.Choice(IMAGE_FORMATS),
               help="png, or raw uint8 arrays: no decoding when loading, ~4.7x the bytes "
                    "(WebDataset only).")
 @click.option("--depth", is_flag=True,

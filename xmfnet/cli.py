@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from vipcdata.sensors import SENSOR_CHOICES
+
 from . import pretrained
 from .checkpoints import VARIANTS
 from .config import AMP_MODES, INIT_MODES, MODES, PRESETS, RECIPES, canonical_mode
@@ -47,7 +49,7 @@ CHECKPOINT_HELP = ("A checkpoint file (ours or the authors'), or the name of a b
 
 SENSOR_HELP = ("Partials as a depth sensor measures them, from the shards' depth maps (`vipc "
                "shard --depth` of a clean `vipc generate` tree): none (the stored partials), "
-               "kinect-like, realsense-like, or a JSON file of vipcdata.sensors.SensorModel "
+               f"{', '.join(SENSOR_CHOICES[1:])}, or a JSON file of vipcdata.sensors.SensorModel "
                "fields.")
 
 

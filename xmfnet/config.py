@@ -150,8 +150,10 @@ class TrainConfig(_DictMixin):
         terms saturate beyond ~1 / alpha, so it rewards points within the F-score's reach of
         the surface (docs/RESULTS.md).
     epochs, lr, milestones, gamma: Adam at ``lr``, divided by ``1/gamma`` at each
-        milestone epoch (MultiStepLR stepped once per epoch).
-    batch_size: per-process batch the loaders are asked for (informational for the trainer).
+        milestone epoch (MultiStepLR stepped once per epoch); ``Trainer.fit`` trains to
+        ``epochs`` unless told otherwise.
+    batch_size: the per-process batch: its one home (``xmfnet.run`` asks the loaders for it; a
+        resumed run must keep it unless changes are allowed).
     weight_decay, grad_clip: Adam weight decay; optional max gradient norm.
     amp: mixed precision: "auto" (bf16 autocast on CUDA of compute capability 8.0+, none elsewhere),
         "none", or
@@ -382,7 +384,7 @@ _SMALL = XMFnetConfig(
 # input points are all copied into the output and the 4 decoder branches add 384 points each
 # (2048 in all); the weak variant makes all 2048 with its decoder. 64 tokens, not small's 32:
 # every decoded point is a convex mix of its branch's per-token points, and 32 anchors for
-# 384 points kept them off the surface (docs/RESULTS.md: CD 8.8 -> 6.2 at the same steps).
+# 384 points kept them off the surface (docs/RESULTS.md, the decoder's anchors).
 _SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384, encoder_points=(256, 64))
 # The small network at the protocol's sizes in and out, as the paper's network: the whole
 # 2048-point partial in, FPS(partial)'s 1024 points kept, 4 x 256 decoder points (the bundled

@@ -72,13 +72,13 @@ def test_rerun_skips_finished_runs_and_resumes_an_unfinished_one(study, monkeypa
     tool, out = study
     before = (out / "RESULTS.md").read_text()
     built = []
-    real = tool.Trainer
+    real = tool.build
 
     def counting(*args, **kwargs):
         built.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(tool, "Trainer", counting)
+    monkeypatch.setattr(tool, "build", counting)
     assert tool.main(["--out", str(out), "--quick", "--threads", "1"]) == 0
     assert built == []  # nothing trained again
     after = (out / "RESULTS.md").read_text()

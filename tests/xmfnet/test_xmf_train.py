@@ -348,15 +348,15 @@ def test_curves_put_validation_cd_and_fscore_on_separate_axes(tmp_path):
 def test_weak_ablation_switches_change_the_losses(monkeypatch):
     """weak_steps="pc" never takes an image step (no renderer call); image_distance="wcd" takes the
     image step with the weighted Chamfer instead of DCD."""
-    import xmfnet.train as train_mod
+    import xmfnet.objectives as objectives_mod
 
     batch = make_batch(4, seed=2)
     renders = []
-    real_render = train_mod.render_silhouette
-    monkeypatch.setattr(train_mod, "render_silhouette", lambda *a, **k: renders.append(1) or real_render(*a, **k))
+    real_render = objectives_mod.render_silhouette
+    monkeypatch.setattr(objectives_mod, "render_silhouette", lambda *a, **k: renders.append(1) or real_render(*a, **k))
     calls = {"dcd": 0}
-    real_dcd = train_mod.density_aware_chamfer
-    monkeypatch.setattr(train_mod, "density_aware_chamfer",
+    real_dcd = objectives_mod.density_aware_chamfer
+    monkeypatch.setattr(objectives_mod, "density_aware_chamfer",
                         lambda *a, **k: calls.__setitem__("dcd", calls["dcd"] + 1) or real_dcd(*a, **k))
 
     pc_only = Trainer(SMALL_WEAK, weak_config(weak_steps="pc"), resample=simple_resample, mixup=simple_mixup,
