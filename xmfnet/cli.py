@@ -237,6 +237,9 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                       max_steps=max_steps, save_every=save_every, checkpoint_every=checkpoint_every,
                       device=device, amp=amp, seed=seed, resume=resume, allow_changes=allow_changes,
                       progress=not no_progress))
+    if image_weights and init_from:
+        raise click.UsageError("--image-weights and --init-from both set the image encoder: "
+                               "--init-from's checkpoint has one already; give one of them")
     _warn_ignored_realism(realism, backgrounds_dir, cameras_used=mode == "weak")
     if sensor_noise != "fixed" and sensor == "none":
         warn("--sensor-noise is ignored without --sensor")
