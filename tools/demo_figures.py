@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from vipcdata.drawing import draw_points, labelled_cell
-from vipcdata.loaders import ShardStream, StreamConfig
+from vipcdata.loaders import StreamConfig
+from vipcdata.streaming.source import open_stream
 from vipcdata.pairs import PairConfig
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
@@ -59,7 +60,7 @@ def main():
     models = {Path(c).parent.parent.name if Path(c).is_file() else c.removeprefix("procedural-"): load_model(c)
               for c in args.checkpoint}
     points = max(m.config.num_points for m in models.values())
-    stream = ShardStream(f"{args.shards}/{args.split}.json",
+    stream = open_stream(args.shards, args.split,
                          StreamConfig(batch_size=args.count, mode="once", shuffle=False,
                                       pairs=PairConfig(points=points, image_size=224)))
     batch = _stacked(first_per_category(stream, args.count))

@@ -25,7 +25,8 @@ import argparse
 
 import torch
 
-from vipcdata.loaders import ShardStream, StreamConfig
+from vipcdata.loaders import StreamConfig
+from vipcdata.streaming.source import open_stream
 from vipcdata.pairs import PairConfig
 from xmfnet.config import RECIPES
 from xmfnet.losses import density_aware_chamfer, rendering_loss, rendering_loss_mse, weighted_chamfer
@@ -82,7 +83,7 @@ def main():
     ap.add_argument("--points", type=int, default=2048)
     args = ap.parse_args()
     cfg = RECIPES[args.recipe].train_config("weak")
-    stream = ShardStream(f"{args.shards}/{args.split}.json", StreamConfig(
+    stream = open_stream(args.shards, args.split, StreamConfig(
         batch_size=args.pairs, mode="once", shuffle=True, seed=0,
         pairs=PairConfig(policy="random", points=args.points, image_size=args.image_size)))
     batch = next(iter(stream))

@@ -1,4 +1,5 @@
-"""`xmfnet`: train, evaluate and use the model; a thin layer over xmfnet and vipcdata.loaders."""
+"""`xmfnet`: train, evaluate and use the model. Parses options and prints; the work is done by
+xmfnet.run (training runs), xmfnet.evaluate, xmfnet.inference and xmfnet.clouds."""
 
 from __future__ import annotations
 
