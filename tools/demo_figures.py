@@ -20,8 +20,8 @@ import torch
 
 from vipcdata.drawing import draw_points, labelled_cell
 from vipcdata.loaders import StreamConfig
-from vipcdata.streaming.source import open_stream
 from vipcdata.pairs import PairConfig
+from vipcdata.streaming.source import open_stream
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
 

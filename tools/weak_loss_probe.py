@@ -26,8 +26,8 @@ import argparse
 import torch
 
 from vipcdata.loaders import StreamConfig
-from vipcdata.streaming.source import open_stream
 from vipcdata.pairs import PairConfig
+from vipcdata.streaming.source import open_stream
 from xmfnet.config import RECIPES
 from xmfnet.losses import density_aware_chamfer, rendering_loss, rendering_loss_mse, weighted_chamfer
 from xmfnet.metrics import completion_metrics
