@@ -116,7 +116,8 @@ class RecipeSpec:
         resampling.
     dcd_weight: supervised mode: the density-aware Chamfer's weight added to the L1 Chamfer.
     mixup: the weak mode's mixup (False: samples pass unmixed, an ablation).
-    options: further ``TrainConfig`` fields as (name, value) pairs (ablations of the losses).
+    options: further ``TrainConfig`` fields as (name, value) pairs (ablations of the losses;
+        not the fields the loop and the model set).
     """
 
     mode: str = "supervised"
