@@ -12,6 +12,16 @@ from typing import Any
 
 AMP_MODES = ("auto", "none", "bf16", "fp16")
 INIT_MODES = ("default", "reference")
+MODES = ("supervised", "weak")
+# The weak mode's spelling on the command line before the rename ("xmfnet train --mode weakly"):
+# model cards, recorded commands and runs started before it still carry it.
+_FORMER_MODE_NAMES = {"weakly": "weak"}
+
+
+def canonical_mode(name: str) -> str:
+    """A training mode as one of ``MODES``: the former spelling "weakly" (commands, cards and
+    configs written before the rename) reads as "weak"; any other name is returned as given."""
+    return _FORMER_MODE_NAMES.get(name, name)
 
 
 def _tupled(value: Any) -> Any:
@@ -140,8 +150,10 @@ class TrainConfig(_DictMixin):
         terms saturate beyond ~1 / alpha, so it rewards points within the F-score's reach of
         the surface (docs/RESULTS.md).
     epochs, lr, milestones, gamma: Adam at ``lr``, divided by ``1/gamma`` at each
-        milestone epoch (MultiStepLR stepped once per epoch).
-    batch_size: per-process batch the loaders are asked for (informational for the trainer).
+        milestone epoch (MultiStepLR stepped once per epoch); ``Trainer.fit`` trains to
+        ``epochs`` unless told otherwise.
+    batch_size: the per-process batch: its one home (``xmfnet.run`` asks the loaders for it; a
+        resumed run must keep it unless changes are allowed).
     weight_decay, grad_clip: Adam weight decay; optional max gradient norm.
     amp: mixed precision: "auto" (bf16 autocast on CUDA of compute capability 8.0+, none elsewhere),
         "none", or
@@ -232,6 +244,19 @@ class TrainConfig(_DictMixin):
     save_every: int = 10
     checkpoint_every: int = 0
 
+    @classmethod
+    def stored(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """A ``to_dict`` read back from a checkpoint, in today's terms: fields added since it was
+        written at their defaults (its run had them) and the mode through :func:`canonical_mode`."""
+        data = {**cls().to_dict(), **data}
+        return {**data, "mode": canonical_mode(data["mode"])}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build from ``to_dict`` output, also one written by an earlier version (:meth:`stored`);
+        lists become tuples, unknown keys raise."""
+        return super().from_dict(cls.stored(data))
+
     def __post_init__(self) -> None:
         # Values that would make a run "finish" without training, or fail after it started
         # (a modulo by save_every at the first epoch's end), are refused here, up front.
@@ -242,8 +267,8 @@ class TrainConfig(_DictMixin):
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.mode not in ("supervised", "weak"):
-            raise ValueError(f"mode must be 'supervised' or 'weak', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.init not in INIT_MODES:
@@ -359,7 +384,7 @@ _SMALL = XMFnetConfig(
 # input points are all copied into the output and the 4 decoder branches add 384 points each
 # (2048 in all); the weak variant makes all 2048 with its decoder. 64 tokens, not small's 32:
 # every decoded point is a convex mix of its branch's per-token points, and 32 anchors for
-# 384 points kept them off the surface (docs/RESULTS.md: CD 8.8 -> 6.2 at the same steps).
+# 384 points kept them off the surface (docs/RESULTS.md, the decoder's anchors).
 _SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384, encoder_points=(256, 64))
 # The small network at the protocol's sizes in and out, as the paper's network: the whole
 # 2048-point partial in, FPS(partial)'s 1024 points kept, 4 x 256 decoder points (the bundled

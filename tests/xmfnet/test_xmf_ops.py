@@ -1,4 +1,3 @@
-import numpy as np
 import pytest
 import torch
 from _reference import naive_farthest_point_indices
