@@ -298,36 +298,6 @@ class RemoteReader:
         self._retrying(more)
         return parts[0] if len(parts) == 1 else b"".join(parts)
 
-    def readinto(self, buf) -> int:
-        """Fill the writable buffer ``buf`` (a memoryview) and return the bytes written, fewer
-        than ``len(buf)`` only at the end; with ``read``'s retries. The block is filled in
-        place, so the pieces of a block are not joined into a new object as ``read`` does."""
-        got = 0
-
-        def more():
-            nonlocal got
-            while got < len(buf) and not self._at_end():
-                f = self._f
-                # readinto1: one socket read at a time, so bytes that arrive before a failure
-                # are counted and a retry asks for the rest only (as with read1)
-                fill = getattr(f, "readinto1", None) or getattr(f, "readinto", None)
-                if fill is not None:
-                    k = fill(buf[got:])
-                else:
-                    data = f.read(len(buf) - got)
-                    k = len(data)
-                    buf[got:got + k] = data
-                if not k:
-                    if self.size is not None and self.pos < self.size:
-                        raise ConnectionResetError(f"connection closed at byte {self.pos} "
-                                                   f"of {self.size}")
-                    return
-                got += k
-                self.pos += k
-
-        self._retrying(more)
-        return got
-
     def _at_end(self) -> bool:
         """Every byte of a known size read (a connection lost after the last one is not
         reopened: a range past the end would be refused)."""
@@ -397,11 +367,7 @@ class ShardReader:
         self.finished = False
         self._mapped = isinstance(raw, MappedTar)
         self._hashed = 0  # mapped: bytes hashed so far
-        # streams: the current block (filled in place where the source can), its length and
-        # the read position in it
-        self._readinto = getattr(raw, "readinto", None) if not self._mapped else None
-        self._buf = memoryview(bytearray(_BLOCK)) if self._readinto is not None else b""
-        self._len, self._off = 0, 0
+        self._buf, self._off = b"", 0  # streams: the current block and the position in it
 
     @property
     def verifies(self) -> bool:
@@ -432,25 +398,19 @@ class ShardReader:
             while chunk := self.read(_BLOCK):
                 parts.append(chunk)
             return b"".join(parts)
-        if self._off == self._len and n >= _BLOCK:  # a large payload: straight through
+        if self._off == len(self._buf) and n >= _BLOCK:  # a large payload: straight through
             data = self.raw.read(n)
             self._took(data)
             return data
         out = []
         while n:
-            if self._off == self._len:
-                self._off = 0
-                if self._readinto is not None:
-                    self._len = self._readinto(self._buf)
-                else:
-                    self._buf = self.raw.read(_BLOCK)
-                    self._len = len(self._buf)
-                if not self._len:
+            if self._off == len(self._buf):
+                self._buf, self._off = self.raw.read(_BLOCK), 0
+                if not self._buf:
                     break
-                self._took(self._buf[:self._len])
-            take = min(n, self._len - self._off)
-            # bytes of their own: the block is refilled in place
-            out.append(bytes(self._buf[self._off:self._off + take]))
+                self._took(self._buf)
+            take = min(n, len(self._buf) - self._off)
+            out.append(self._buf[self._off:self._off + take])
             self._off += take
             n -= take
         return out[0] if len(out) == 1 else b"".join(out)
@@ -462,7 +422,7 @@ class ShardReader:
                 self._hash.update(self.raw.view[self._hashed:end])
             self._hashed = self.read_bytes = end
         else:
-            self._len = self._off = 0  # what is left of the block was hashed already
+            self._buf, self._off = b"", 0  # what is left of the block was hashed already
             while self.read(_BLOCK):
                 pass
         if self.size is not None and self.read_bytes != self.size:
