@@ -313,14 +313,15 @@ def http_server(root: Path):
     proc = subprocess.Popen([sys.executable, __file__, "--serve", str(root), str(port)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    for _ in range(100):
+    deadline = time.monotonic() + 120  # its imports take a while on a busy machine
+    while time.monotonic() < deadline and proc.poll() is None:
         try:
             urllib.request.urlopen(url, timeout=1).close()
             return proc, url
         except OSError:
-            time.sleep(0.1)
+            time.sleep(0.2)
     proc.kill()
-    raise SystemExit("the HTTP server did not start")
+    raise SystemExit(f"the HTTP server did not start (exit status {proc.poll()})")
 
 
 def main(argv=None) -> None:
