@@ -1,8 +1,8 @@
 """The paper's ablations in one command: data, every run (3 seeds each), tables and figures.
 
-    python tools/reproduce.py --out results/cpu                          # CPU scale, procedural data
+    python tools/reproduce.py --out runs/study-cpu                        # CPU scale, procedural data
     python tools/reproduce.py --out /tmp/quick --quick                   # the same in about a minute
-    python tools/reproduce.py --out results/paper --scale paper --device cuda \\
+    python tools/reproduce.py --out runs/study-paper --scale paper --device cuda \\
         --shards /data/vipc-shards                                       # the public release, a GPU
     python tools/reproduce.py --out /tmp/dry --scale paper --shards /data/vipc-shards \\
         --max-steps 2 --batch-size 2 --seeds 0                           # the same path, 2 steps a run
