@@ -14,6 +14,7 @@ from .generation import procedural
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
 from .storage.codec import IMAGE_FORMATS
+from .storage.shards import ORDERS
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -213,12 +214,16 @@ def preview(target, out, views, objects):
 @click.option("--depth", is_flag=True,
               help="Also store every view's depth map (trees of `vipc generate` only): for "
                    "sensor partials at load time (xmfnet train/eval --sensor).")
+@click.option("--order", default="shuffled", show_default=True, type=click.Choice(ORDERS),
+              help="Objects in the shards: in a fixed pseudo-random order that mixes the "
+                   "categories (what a shuffle buffer needs to give mixed batches), or as listed "
+                   "(sorted: each category in few shards, for --categories fetches).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of --by-object.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256))
 @click.option("--no-progress", is_flag=True)
 @executor_options
 def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, maxcount,
-          image_size, image_format, depth, seed, workers, no_progress, executor_kind,
+          image_size, image_format, depth, order, seed, workers, no_progress, executor_kind,
           ray_address, ray_cpus_per_task):
     """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
     from .storage.remote import is_url
@@ -244,7 +249,7 @@ def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, m
         formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
         cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
                           image_size=image_size, image_format=image_format, split=spec,
-                          depth=depth)
+                          depth=depth, order=order)
         if staging and not is_url(out):
             raise ValueError("--staging is for an fsspec URL --out")
         executor = _executor(executor_kind, workers, ray_address, ray_cpus_per_task)

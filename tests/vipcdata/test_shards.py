@@ -1,5 +1,6 @@
 """vipc shard / inspect: round trips, determinism, resume, bad input, the public-release layout."""
 
+import itertools
 import json
 import pickle
 import shutil
@@ -23,7 +24,7 @@ from vipcdata.storage.hdf5 import HDF5Objects
 from vipcdata.storage.check import inspect_path
 from vipcdata.storage.errors import ShardError
 from vipcdata.storage.manifest import read_manifest
-from vipcdata.storage.shards import ShardConfig, parse_size
+from vipcdata.storage.shards import ShardConfig, parse_size, shuffled_order
 from vipcdata.storage.tar_reader import iter_tar
 
 
@@ -430,3 +431,46 @@ def test_depth_from_a_tree_without_depth_maps_is_one_error_naming_it(release_tre
     assert res.exit_code == 2
     assert str(release_tree) in res.output and "no depth maps" in res.output
     assert not (tmp_path / "out" / "train.json").exists()
+
+
+def test_objects_go_into_the_shards_in_a_fixed_shuffled_order_unless_listed(ours_tree, tmp_path):
+    """The default order is shuffled_order's (categories interleaved, the same for any worker
+    count); --order listed keeps the split's sorted order. Same samples, same bytes per sample."""
+    from vipcdata.storage.tree import split_items
+
+    runs = {}
+    for name, cfg, workers in (("shuffled", ShardConfig(image_size=0), 1),
+                               ("shuffled-2", ShardConfig(image_size=0), 2),
+                               ("listed", ShardConfig(image_size=0, order="listed"), 1)):
+        shard(ours_tree, tmp_path / name, cfg, workers=workers)
+        runs[name] = all_shard_samples(tmp_path / name, "train")
+    items = split_items(ours_tree, ShardConfig().split)["train"]
+    keys = {name: [(s.synset, s.model) for s in samples] for name, samples in runs.items()}
+    assert keys["listed"] == [(k.synset, k.model) for k, _ in items] == sorted(keys["listed"])
+    assert keys["shuffled"] == [(k.synset, k.model) for k, _ in shuffled_order("train", items)]
+    assert keys["shuffled"] != keys["listed"] and sorted(keys["shuffled"]) == keys["listed"]
+    assert file_bytes(tmp_path / "shuffled") == file_bytes(tmp_path / "shuffled-2")
+    listed = {(s.synset, s.model): s for s in runs["listed"]}
+    for s in runs["shuffled"]:
+        assert np.array_equal(s.partial, listed[(s.synset, s.model)].partial)
+    assert read_manifest(tmp_path / "shuffled" / "train.json")["config"]["order"] == "shuffled"
+    assert "order" not in read_manifest(tmp_path / "listed" / "train.json")["config"]
+    # a rerun with the other order is refused, not mixed into the finished shards
+    with pytest.raises(ValueError, match="order"):
+        shard(ours_tree, tmp_path / "listed", ShardConfig(image_size=0))
+
+
+def test_shuffled_order_interleaves_categories_and_keeps_relative_order():
+    """8 categories x 64 objects: sorted, each category is one run of 64; shuffled, no run of
+    one category is longer than a few objects. Dropping objects leaves the others' order."""
+    items = [(layout.ObjectKey(f"{c:08d}", f"m{i:03d}"), None) for c in range(8) for i in range(64)]
+    order = shuffled_order("train", items)
+    assert shuffled_order("train", list(reversed(items))) == order  # depends on the keys only
+    cats = [k.synset for k, _ in order]
+    longest = max(len(list(g)) for _, g in itertools.groupby(cats))
+    assert longest <= 8
+    firsts = {k.synset for k, _ in order[:64]}  # the first eighth holds every category
+    assert len(firsts) == 8
+    kept = [it for it in items if it[0].model != "m007"]
+    assert shuffled_order("train", kept) == [it for it in order if it[0].model != "m007"]
+    assert shuffled_order("test", items) != order

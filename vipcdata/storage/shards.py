@@ -15,6 +15,7 @@ Resuming: after each finished shard a line goes to ``<split>.progress.jsonl``
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import sys
@@ -58,6 +59,11 @@ class ShardConfig:
         split: which objects/views go into which split.
         depth: also store every view's depth map (trees of `vipc generate` only; for sensor
             partials at load time, ``PairConfig.sensor``).
+        order: ``shuffled`` (default): a split's objects go into the shards in a fixed
+            pseudo-random order (:func:`shuffled_order`), so every stretch of a shard holds every
+            category; ``listed``: in the split's sorted order, which keeps each category in a
+            few shards (``--categories`` then fetches only those) but streams a category at a
+            time through a shuffle buffer smaller than a category (docs/FORMAT.md).
     """
 
     formats: tuple = ("webdataset",)
@@ -67,6 +73,7 @@ class ShardConfig:
     image_format: str = "png"
     split: SplitSpec = field(default_factory=SplitSpec)
     depth: bool = False
+    order: str = "shuffled"
 
     def __post_init__(self):
         bad = set(self.formats) - {"webdataset", "hdf5"}
@@ -77,6 +84,8 @@ class ShardConfig:
         if self.image_format not in codec.IMAGE_FORMATS:
             raise ValueError(f"image_format must be one of {codec.IMAGE_FORMATS}, got "
                              f"{self.image_format!r}")
+        if self.order not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {self.order!r}")
         if self.image_format == "raw" and "hdf5" in self.formats:
             raise ValueError("image_format 'raw' is for WebDataset shards only (HDF5 keeps PNG)")
 
@@ -86,9 +95,25 @@ class ShardConfig:
         d["split"] = self.split.to_json()
         if not self.depth:  # absent, as in shards made before depth maps could be stored
             del d["depth"]
+        if self.order == "listed":  # absent, as in shards made before the order was chosen
+            del d["order"]
         # Sample layouts have changed: shards of another one are not resumed.
         d["sample_schema_version"] = sample_schema(self.image_format)
         return d
+
+
+ORDERS = ("shuffled", "listed")
+
+
+def shuffled_order(split: str, items: list) -> list:
+    """``items`` ((object key, views) pairs) sorted by sha256 of ``<split>/<synset>/<model>``:
+    an order that mixes categories, the same on every machine and for every worker count, and in
+    which an object keeps its place relative to the others when objects are added or left out."""
+    def rank(item) -> bytes:
+        key = item[0]
+        return hashlib.sha256(f"{split}/{key.synset}/{key.model}".encode()).digest()
+
+    return sorted(items, key=rank)
 
 
 def sample_schema(image_format: str) -> int:
@@ -302,6 +327,8 @@ def shard_tree(src, out, cfg: ShardConfig, workers: int = 1, progress: bool = Tr
     t0 = time.perf_counter()
     summary = Summary()
     for split, items in splits.items():
+        if cfg.order == "shuffled":
+            items = shuffled_order(split, items)
         s, fails = _shard_split(src, out, split, items, cfg, executor, progress, log,
                                 remote.upload if remote else None, seed)
         if remote:
