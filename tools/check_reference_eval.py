@@ -71,7 +71,7 @@ def run_ours(checkpoint: Path, shards: str, split: str, views: str, seed: int, o
 def reference_state(checkpoint: Path) -> tuple[dict, str]:
     """Their state dict and network variant for ``checkpoint`` (theirs or ours)."""
     config, state, _ = load_any(checkpoint)
-    variant = "weakly" if config.keep_points == 0 else "supervised"
+    variant = "weak" if config.keep_points == 0 else "supervised"
     if config != reference_config(variant):
         raise SystemExit(f"--checkpoint: {checkpoint} is not one of the authors' two networks "
                          f"(preset paper or paper-weak): their code cannot run it")

@@ -208,7 +208,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(torch.get_num_threads())
     rows = [compare(args.reference_dir, v, args.batch, args.seed,
-                    torch.float64 if args.double else torch.float32) for v in ("supervised", "weakly")]
+                    torch.float64 if args.double else torch.float32) for v in ("supervised", "weak")]
     print(f"torch {torch.__version__}, {'float64' if args.double else 'float32'}, batch {args.batch}, "
           f"2048 points, seed {args.seed}")
     print("| network | pool scores > 0 | max |out| | eval max abs diff | train max abs diff "

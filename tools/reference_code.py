@@ -31,7 +31,7 @@ import torch
 _SOURCES = {
     "supervised": ["model.py", "config.py", "encoder_dgcnn/dgcnn.py", "encoder_image/resnet.py",
                    "decoder/dec_net.py", "decoder/utils/utils.py"],
-    "weakly": ["weakly_supervised/model.py", "weakly_supervised/config.py", "encoder_dgcnn/dgcnn.py",
+    "weak": ["weakly_supervised/model.py", "weakly_supervised/config.py", "encoder_dgcnn/dgcnn.py",
                "encoder_image/resnet.py", "weakly_supervised/decoder/dec_net.py",
                "weakly_supervised/decoder/utils/utils.py"],
 }
@@ -163,7 +163,7 @@ def load_reference_eval(reference_dir: str | Path):
 
 
 def load_reference_network(reference_dir: str | Path, variant: str) -> torch.nn.Module:
-    """A fresh instance of their ``Network`` ("supervised" or "weakly"), default init.
+    """A fresh instance of their ``Network`` ("supervised" or "weak"), default init.
 
     Raises FileNotFoundError when the checkout lacks a file, ImportError without torchvision.
     """

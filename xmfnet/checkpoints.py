@@ -29,10 +29,10 @@ from typing import Any
 
 import torch
 
-from .config import WEAK_FUSION, XMFnetConfig, get_config
+from .config import MODES, WEAK_FUSION, XMFnetConfig, canonical_mode, get_config
 from .nn import ResNetTrunk, XMFnet
 
-VARIANTS = ("supervised", "weakly")
+VARIANTS = MODES  # the authors' two networks, named as the modes that train them
 _BN_ENTRIES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 _ATTN_ENTRIES = ("in_proj_weight", "in_proj_bias", "out_proj.weight", "out_proj.bias")
 
@@ -252,8 +252,8 @@ def reference_state_dict(obj: dict[str, Any], path: str | os.PathLike = "checkpo
 
 
 def detect_variant(ref_state: dict[str, torch.Tensor]) -> str:
-    """"weakly" when the state dict has the weak network's extra first attention block."""
-    return "weakly" if any(k.startswith("self_attn0.") for k in ref_state) else "supervised"
+    """"weak" when the state dict has the weak network's extra first attention block."""
+    return "weak" if any(k.startswith("self_attn0.") for k in ref_state) else "supervised"
 
 
 def reference_configs(variant: str, unimodal: bool = False) -> list[XMFnetConfig]:
@@ -262,7 +262,7 @@ def reference_configs(variant: str, unimodal: bool = False) -> list[XMFnetConfig
     down, which ``export-checkpoint`` writes in their layout too)."""
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    suffix = "-weak" if variant == "weakly" else ""
+    suffix = "-weak" if variant == "weak" else ""
     return [get_config(f"{size}{suffix}", unimodal=unimodal) for size in ("paper", "small", "small-2048")]
 
 
@@ -277,7 +277,8 @@ def import_reference(path: str | os.PathLike, variant: str = "auto",
 
     Args:
         path: the file (their ``torch.save`` dict, or a bare state dict).
-        variant: "auto" (detected from the keys), "supervised" or "weakly".
+        variant: "auto" (detected from the keys), "supervised" or "weak" (or its former
+            spelling "weakly", see :func:`xmfnet.config.canonical_mode`).
         obj: the already loaded file contents, to avoid reading it twice.
     Returns:
         (config, our state dict, info) with info = {"variant", "epoch"} (epoch None when absent).
@@ -287,7 +288,7 @@ def import_reference(path: str | os.PathLike, variant: str = "auto",
     """
     obj = read_checkpoint(path) if obj is None else obj
     ref = reference_state_dict(obj, path)
-    variant = detect_variant(ref) if variant == "auto" else variant
+    variant = detect_variant(ref) if variant == "auto" else canonical_mode(variant)
     unimodal = not any(k.startswith("im_encoder.") for k in ref)
     first_error = None
     for config in reference_configs(variant, unimodal):

@@ -12,7 +12,6 @@ import click
 from vipcdata.sensors import SENSOR_CHOICES
 
 from . import pretrained
-from .checkpoints import VARIANTS
 from .config import AMP_MODES, INIT_MODES, MODES, PRESETS, RECIPES, canonical_mode
 from .evaluate import GT_CHOICES
 from .run import ON_CORRUPT, PAIRINGS, SENSOR_NOISE, SILHOUETTE_SOURCES, SpecError
@@ -116,11 +115,11 @@ def _usage_error(e: SpecError) -> click.UsageError:
 
 
 class ModeChoice(click.Choice):
-    """``--mode``: one of ``xmfnet.config.MODES``; the former spelling "weakly" (recorded
-    commands, runs started before the rename) is read as "weak"."""
+    """``--mode`` (one of ``xmfnet.config.MODES``) and ``--variant`` (``extra`` first); the former
+    spelling "weakly" (recorded commands, runs started before the rename) is read as "weak"."""
 
-    def __init__(self):
-        super().__init__(MODES)
+    def __init__(self, extra: tuple[str, ...] = ()):
+        super().__init__([*extra, *MODES])
 
     def convert(self, value, param, ctx):
         return super().convert(canonical_mode(value), param, ctx)
@@ -376,7 +375,7 @@ def _load_model(checkpoint: str, device):
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Our checkpoint file, for xmfnet eval / complete / train --init-from.")
 @click.option("--variant", default="auto", show_default=True,
-              type=click.Choice(["auto", *VARIANTS]),
+              type=ModeChoice(extra=("auto",)),
               help="Which of the authors' networks the file holds (auto: from its keys).")
 def import_checkpoint(reference, out, variant):
     """Convert a checkpoint of the authors' code (github diegovalsesia/XMFnet) into ours.

@@ -34,7 +34,7 @@ GATES = dict(tolerance=1e-4, grad_tolerance=0.1, stats_tolerance=1e-4)
 
 
 def test_agreeing_numbers_pass(tool):
-    assert tool.gate_failures([row(), row(variant="weakly")], LOSSES, **GATES) == []
+    assert tool.gate_failures([row(), row(variant="weak")], LOSSES, **GATES) == []
 
 
 @pytest.mark.parametrize("key, value, named", [
@@ -45,8 +45,8 @@ def test_agreeing_numbers_pass(tool):
     ("grad_max_rel_diff", float("nan"), "gradient"),
 ])
 def test_each_quantity_past_its_gate_fails_alone(tool, key, value, named):
-    bad = tool.gate_failures([row(), row(variant="weakly", **{key: value})], LOSSES, **GATES)
-    assert len(bad) == 1 and bad[0].startswith("weakly: ") and named in bad[0], bad
+    bad = tool.gate_failures([row(), row(variant="weak", **{key: value})], LOSSES, **GATES)
+    assert len(bad) == 1 and bad[0].startswith("weak: ") and named in bad[0], bad
 
 
 def test_gradient_and_statistics_gates_are_their_own(tool):

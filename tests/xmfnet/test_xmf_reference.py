@@ -27,7 +27,7 @@ from xmfnet.nn import BranchDecoder, EdgeConv, EdgePool, Fusion, XMFnet, referen
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 LISTINGS = {"supervised": ("paper", DATA / "xmfnet-supervised-state-dict.tsv"),
-            "weakly": ("paper-weak", DATA / "xmfnet-weakly-state-dict.tsv")}
+            "weak": ("paper-weak", DATA / "xmfnet-weakly-state-dict.tsv")}
 
 
 def read_listing(path):
@@ -69,7 +69,7 @@ def test_paper_networks_have_the_reference_parameter_counts():
         assert n_trainable(model.fusion) == fusion and n_trainable(model.decoder) == decoder
 
 
-@pytest.mark.parametrize("name", ["supervised", "weakly"])
+@pytest.mark.parametrize("name", ["supervised", "weak"])
 def test_listing_counts_match_ours(name):
     preset, path = LISTINGS[name]
     rows = read_listing(path)
@@ -269,7 +269,7 @@ def test_reference_init_follows_the_authors_script():
 # ----------------------------------------------------------------------------- checkpoints
 
 
-@pytest.mark.parametrize("name", ["supervised", "weakly"])
+@pytest.mark.parametrize("name", ["supervised", "weak"])
 def test_listing_imports_strictly_and_exports_back_byte_for_byte(name):
     preset, path = LISTINGS[name]
     ref = listing_state(path)
@@ -337,7 +337,7 @@ def test_a_file_that_does_not_fit_names_the_first_bad_key(tmp_path):
     with pytest.raises(CheckpointError, match=r"pc_encoder\.conv3\.1\.running_mean: differs from pc_encoder\.bn3"):
         from_reference(twins, cfg)
     # A weak file forced to the supervised variant fails on its first extra block.
-    weak = _save({"model_state_dict": listing_state(LISTINGS["weakly"][1])}, tmp_path / "weak.pth")
+    weak = _save({"model_state_dict": listing_state(LISTINGS["weak"][1])}, tmp_path / "weak.pth")
     with pytest.raises(CheckpointError, match=r"weak\.pth: self_attn0\..*unexpected"):
         import_reference(weak, "supervised")
 
