@@ -506,3 +506,14 @@ def test_reference_preset_matches_the_reader_on_the_release(release_tree, releas
         assert torch.equal(b["image"][j], ref_pair["image"]), j
         assert torch.allclose(b["partial"][j], ref_pair["partial"], atol=2e-6)
         assert torch.allclose(b["gt"][j], ref_pair["gt"], atol=2e-6)
+
+
+def test_make_loader_takes_a_batch_size_for_hdf5_only(ours_shards):
+    """A stream's batch size has one home, its StreamConfig: make_loader refuses a second one,
+    and a map-style dataset must be given one."""
+    stream = ShardStream(ours_shards / "train.json", StreamConfig(batch_size=3, pairs=SMALL))
+    with pytest.raises(ValueError, match="StreamConfig.batch_size"):
+        make_loader(stream, batch_size=3, num_workers=0)
+    assert next(iter(make_loader(stream, num_workers=0)))["partial"].shape[0] == 3
+    with pytest.raises(ValueError, match="needs a batch_size"):
+        make_loader(HDF5Pairs(ours_shards / "train.h5", SMALL), num_workers=0)

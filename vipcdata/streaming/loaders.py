@@ -103,7 +103,7 @@ def transport_arena(config: StreamConfig, num_workers: int, prefetch_factor: int
     return SlotArena(num_workers, prefetch_factor + 2, layout_bytes(fields), allocate=allocate)
 
 
-def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bool = True,
+def make_loader(dataset, batch_size: int | None = None, num_workers: int = 2, shuffle: bool = True,
                 seed: int = 0, drop_last: bool = True, device=None, shared_slots: bool = True,
                 **kwargs) -> PairLoader:
     """A loader of contract batches for a :class:`ShardStream` (batching is the stream's own)
@@ -118,11 +118,19 @@ def make_loader(dataset, batch_size: int = 32, num_workers: int = 2, shuffle: bo
     (prefetch_factor + 2) x num_workers batches, ~6.6 MB each at batch 32 with 224 px images),
     when /dev/shm holds those of every loader of this process times the processes on this node
     (:func:`shared_memory_budget`); else, or with False: torch's per-tensor shared memory
-    (slower, allocated as batches go). ``batch_size``,
-    ``shuffle``, ``seed``, ``drop_last`` apply to HDF5Pairs only; ``kwargs`` go to DataLoader
-    (e.g. ``pin_memory``, ``prefetch_factor``).
+    (slower, allocated as batches go). ``batch_size`` (required), ``shuffle``, ``seed`` and
+    ``drop_last`` are for HDF5Pairs only: a stream's batch size is its ``StreamConfig``'s, the one
+    place it is set. ``kwargs`` go to DataLoader (e.g. ``pin_memory``, ``prefetch_factor``).
+
+    Raises:
+        ValueError: ``batch_size`` given with a stream, or missing for HDF5Pairs.
     """
     kwargs.setdefault("persistent_workers", num_workers > 0)  # no fork and warm-up per epoch
+    if isinstance(dataset, ShardStream) and batch_size is not None:
+        raise ValueError("a ShardStream makes its own batches: set StreamConfig.batch_size, "
+                         "not make_loader's batch_size")
+    if not isinstance(dataset, ShardStream) and batch_size is None:
+        raise ValueError("make_loader of a map-style dataset (HDF5Pairs) needs a batch_size")
     if isinstance(dataset, ShardStream):
         if dataset.config.transforms and not PairRealism.handles(dataset.config.transforms):
             stream = dataset
