@@ -299,7 +299,9 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         "name": spec.name, "preset": spec.preset, "mode": spec.mode,
         "data": {"pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
                  "validation": f"vipc generate --procedural all:{DEMO_OBJECTS} --seed {DEMO_SEED} (test split)",
-                 "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0"},
+                 "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0",
+                 "shards": "vipc shard (--order shuffled); the steps before the switch that wall_sessions "
+                           "notes read one shard in sorted order, a category at a time"},
         "command": f"python tools/pretrain.py --model {'supervised' if spec.mode == 'supervised' else 'weak'}",
         "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
         "epoch": ckpt["epoch"], "step": ckpt["step"],
