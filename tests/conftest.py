@@ -31,6 +31,17 @@ def small_tree(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="session")
+def cli_tree(tmp_path_factory):
+    """Three chairs and three airplanes, 3 views at 64 px, 256 points: the xmfnet CLI tests'
+    data (each module shards it its own way)."""
+    root = tmp_path_factory.mktemp("cli_tree")
+    tasks = procedural_tasks([("chair", 3), ("airplane", 3)], seed=0)
+    generate(tasks, root, GenerateConfig(views=3, size=64, points=256), progress=False,
+             log=lambda m: None)
+    return root
+
+
 # A tree laid out like the public release where it matters to the protocol: GT files of
 # 3,500 points (our trees store 2,048), partials of more points than the network's input.
 RELEASE_LIKE = GenerateConfig(views=3, size=64, points=2500, complete_points=3500)

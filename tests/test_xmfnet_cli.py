@@ -15,12 +15,10 @@ from xmfnet.cli import main as xmf
 
 
 @pytest.fixture(scope="module")
-def shards(tmp_path_factory):
+def shards(cli_tree, tmp_path_factory):
     root = tmp_path_factory.mktemp("xmf_cli")
-    tasks = procedural_tasks([("chair", 3), ("airplane", 3)], seed=0)
-    generate(tasks, root / "data", GenerateConfig(views=3, size=64, points=256), progress=False,
-             log=lambda m: None)
-    shard_tree(root / "data", root / "shards", ShardConfig(image_size=0), workers=1, progress=False,
+    (root / "data").symlink_to(cli_tree, target_is_directory=True)  # tests read root / "data"
+    shard_tree(cli_tree, root / "shards", ShardConfig(image_size=0), workers=1, progress=False,
                log=lambda m: None)
     return root
 

@@ -14,7 +14,6 @@ sys.path.insert(0, str(Path(__file__).parent / "vipcdata"))  # helper modules by
 
 from _http import ShardServer
 
-from vipcdata.generation.generate import GenerateConfig, generate, procedural_tasks
 from vipcdata.storage.manifest import read_manifest
 from vipcdata.storage.shards import ShardConfig, shard_tree
 from xmfnet.cli import main as xmf
@@ -23,12 +22,9 @@ TRAIN = ["--preset", "small", "--batch-size", "4", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
-def shards(tmp_path_factory):
+def shards(cli_tree, tmp_path_factory):
     root = tmp_path_factory.mktemp("xmf_remote")
-    tasks = procedural_tasks([("chair", 3), ("airplane", 3)], seed=0)
-    generate(tasks, root / "data", GenerateConfig(views=3, size=64, points=256), progress=False,
-             log=lambda m: None)
-    shard_tree(root / "data", root / "shards", ShardConfig(image_size=0, maxcount=1), workers=1,
+    shard_tree(cli_tree, root / "shards", ShardConfig(image_size=0, maxcount=1), workers=1,
                progress=False, log=lambda m: None)
     return root / "shards"
 
