@@ -22,6 +22,12 @@ from vipcdata.generation.generate import GenerateConfig, generate, procedural_ta
 SMALL = GenerateConfig(views=4, size=112, points=256)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def verified_records(tmp_path_factory):
+    """The suite's records of verified shards (vipcdata.storage.verified), not the user's."""
+    os.environ["VIPC_VERIFIED_DIR"] = str(tmp_path_factory.mktemp("verified"))
+
+
 @pytest.fixture(scope="session")
 def small_tree(tmp_path_factory):
     """Two objects of each of three families, 4 views at 112 px, 256 points."""

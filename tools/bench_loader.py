@@ -23,7 +23,9 @@ all of them alike:
 * ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
 * ``shards-raw``, ``shards-raw-reference``: the same two over the raw shards;
 * ``shards-unverified``, ``shards-raw-unverified``: ``shards`` and ``shards-raw`` without the
-  size and sha256 checks (``ReadConfig(verify=False)``): the cost of verifying;
+  size and sha256 checks (``ReadConfig(verify=False)``): the cost of verifying. The records of
+  verified files (:mod:`vipcdata.storage.verified`) start empty in every run, so the first round
+  of a verified local loader hashes each shard once, as on a machine that never read them;
 * ``shards-http``, ``shards-raw-http``: ``shards`` and ``shards-raw`` with the manifest and
   shards over HTTP from 127.0.0.1 (Python's http.server in its own process, started here,
   sending files with ``sendfile`` as static servers and object stores' front ends do; verified
@@ -40,7 +42,7 @@ all of them alike:
 
 With ``--read``, instead: the CPU cost of reading alone (the tar reader over every train shard,
 no decoding), in CPU seconds of this process per MB, for local files verified (first read),
-local files already verified in this process, unverified, and HTTP verified and unverified;
+local files already verified, unverified, and HTTP verified and unverified;
 medians over ``--repeats``. CPU time, not wall time, so that other load on the machine does not
 move it.
 
@@ -179,7 +181,7 @@ def read_costs(work: Path, trees, repeats: int) -> None:
 
                 def cost(base, verify=True, fresh=False):
                     if fresh:
-                        fetch._VERIFIED.clear()
+                        fresh_records(work)
                     t = time.process_time()
                     for r in recs:
                         s = fetch.open_shard(f"{base}/{r['url']}", r["bytes"], r["sha256"],
@@ -206,6 +208,17 @@ def read_costs(work: Path, trees, repeats: int) -> None:
     finally:
         server.terminate()
         server.wait()
+
+
+def fresh_records(work: Path) -> None:
+    """No shard known as verified (vipcdata.storage.verified), in this process or on disk: the
+    next read of each pays the first verifying pass, as on a machine that never read it."""
+    from vipcdata.storage import verified
+
+    records = work / "verified-records"
+    shutil.rmtree(records, ignore_errors=True)
+    os.environ[verified.ENV] = str(records)  # the loader's workers inherit it
+    verified.forget_all()
 
 
 def cpu_seconds(loader) -> float:
@@ -342,8 +355,10 @@ def main(argv=None) -> None:
     ap.add_argument("--read", action="store_true",
                     help="Only the CPU cost of reading and verifying shards (see above).")
     args = ap.parse_args(argv)
+    fresh_records(args.work)  # shards made now are recorded there, not in the user's records
     trees = prepare(args.work, args.per_category, sys.stderr.isatty(),
                     tuple(args.trees.split(",")))
+    fresh_records(args.work)
     if args.read:
         return read_costs(args.work, trees, args.repeats)
     names = args.only.split(",") if args.only else [

@@ -327,9 +327,12 @@ def test_ddp_skip_keeps_ranks_in_lockstep_over_http(copy, tmp_path):
     assert len(seen) == 5
 
 
-def test_a_local_shard_changed_after_its_verified_read_is_checked_again(copy):
-    """Local files are hashed once per process and file version: rewritten in place (same
+def test_a_local_shard_changed_after_its_verified_read_is_checked_again(copy, monkeypatch):
+    """Local files are hashed once per machine and file version: rewritten in place (same
     size) after a verified epoch, the shard is caught on the next read."""
+    from vipcdata.storage import verified
+
+    monkeypatch.setattr(verified, "RACY_SECONDS", 0.0)  # the copy's versions are recorded
     config = cfg(mode="once", shuffle=False)
     assert len(pair_ids(run(copy / "train.json", config)[0])) == 24
     time.sleep(0.01)  # past the filesystem's timestamp granularity
@@ -367,9 +370,9 @@ def test_large_members_across_blocks_read_and_verify_alike(tmp_path):
             reader.close()
         return {k: bytes(v) for k, v in got[0].items() if k != "__key__"}
 
-    from vipcdata.storage import fetch
+    from vipcdata.storage import verified
 
-    fetch._VERIFIED.clear()
+    verified.forget_all()
     with ShardServer(tmp_path / "s") as server:
         urls = [str(path), f"{server.url}/{rec['url']}", "memory://vipc-big/big-000000.tar"]
         for url in urls:

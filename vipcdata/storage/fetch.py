@@ -9,10 +9,12 @@ Integrity: :func:`open_shard` hashes the bytes as the reader takes them (sha256 
 through, no second read) and compares size and digest with the manifest's when the shard ends
 (:meth:`ShardReader.finish`); a size that differs from the manifest's is refused before any
 sample is read. Remote bytes are verified on every read (each fetch may differ); a local file
-(a path, ``file://``, a cached shard) once per process and file version: it is hashed again
-when its size, modification or change time, device or inode differ from those of the verified
-read (so a file rewritten in place is checked again; later epochs over unchanged files do not
-pay the hash). Every failure is a :class:`vipcdata.storage.errors.ShardError` whose one-line
+(a path, ``file://``, a cached shard) once per machine and file version
+(:mod:`vipcdata.storage.verified`): it is hashed again when its size, modification or change
+time, device or inode differ from those of the verified read, so a file rewritten in place is
+checked again, while later epochs, other workers and ranks of the node and later runs over
+unchanged files do not pay the hash. ``vipc shard`` records the shards it wrote from the
+digest it took as it wrote them. Every failure is a :class:`vipcdata.storage.errors.ShardError` whose one-line
 message names the shard and what differs.
 
 Transient failures (connection reset or closed early, timeouts, HTTP 5xx/408/429) are retried
@@ -39,6 +41,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import verified
 from .errors import ShardError
 
 
@@ -330,15 +333,6 @@ def read_bytes(url: str, cfg: ReadConfig = ReadConfig()) -> bytes:
         reader.close()
 
 
-_VERIFIED: set = set()  # local files verified in this process: (path, stat fields, sha256)
-
-
-def _file_version(path: str, sha256: str) -> tuple:
-    st = os.stat(path)
-    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
-            st.st_ctime_ns, sha256)
-
-
 _BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
 
 
@@ -372,6 +366,12 @@ class ShardReader:
     @property
     def verifies(self) -> bool:
         return self._hash is not None or self.size is not None
+
+    @property
+    def hashes(self) -> bool:
+        """Whether this read takes the sha256 (False: unchecked, or this file version was
+        verified before)."""
+        return self._hash is not None
 
     @property
     def caching(self) -> bool:
@@ -434,7 +434,7 @@ class ShardReader:
                              f"{self.read_bytes} bytes as listed)")
         self.finished = True
         if self.version is not None and self._hash is not None:
-            _VERIFIED.add(self.version)
+            verified.remember(self.version)
         if self._tee is not None:
             self.cache.commit(self._tee, self.sha256)
             self._tee = None
@@ -482,8 +482,8 @@ def open_shard(url: str, size: int | None = None, sha256: str | None = None,
             actual = os.path.getsize(path)
             _size_check(url, actual, size)
             if sha256:
-                version = _file_version(path, sha256)
-                if version in _VERIFIED:  # this very file verified before: not hashed again
+                version = verified.version(path, sha256)
+                if verified.known(version):  # this very file verified before: not hashed again
                     sha256, version = None, None
             raw = MappedTar(path) if actual else open(path, "rb")
         elif is_http(url) or "://" in url:

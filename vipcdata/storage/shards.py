@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .. import layout
 from ..executors import Executor, map_objects
-from . import codec
+from . import codec, verified
 from .journal import Journal, check_options, finished_shards
 from .manifest import build_manifest, read_manifest
 from .remote import RemoteOutput, is_url
@@ -199,6 +199,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
     kept = finished_shards(prog_path, cfg.to_json(), out, log) if want_tar else []
     prog = Journal(prog_path, cfg.to_json(), kept) if want_tar else None
     records = list(kept)
+    written: list[dict] = []  # shards this run wrote (and hashed as it wrote them)
     for rec in kept:
         failures += rec.get("failures", [])
     h5 = HDF5Writer(out / h5_name, split) if h5_name else None
@@ -220,6 +221,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
             upload(out / rec["url"])
         prog.add(rec)
         records.append(rec)
+        written.append(rec)
         shard, shard_fail, shard_start = None, [], stop
 
     try:
@@ -273,6 +275,8 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
     layout.atomic_write_bytes(man_path, (json.dumps(doc, indent=1) + "\n").encode())
     if prog is not None:
         prog_path.unlink(missing_ok=True)
+    for rec in written:  # a reader on this machine need not hash them again (storage.verified)
+        verified.remember_file(out / rec["url"], rec["sha256"])
     summary.shards = len(records)
     summary.bytes = sum(r["bytes"] for r in records)
     summary.pairs = doc["pairs"]
