@@ -40,6 +40,9 @@ all of them alike:
   ``dataloader.ViPCDataLoader``, run unmodified from a temporary copy (tools/reference_code.py),
   through a DataLoader with the same batch size and workers.
 
+With ``--first-pass``, the records are emptied and the loaders built again (new workers) before
+every round: each round measures the first verifying pass.
+
 With ``--read``, instead: the CPU cost of reading alone (the tar reader over every train shard,
 no decoding), in CPU seconds of this process per MB, for local files verified (first read),
 local files already verified, unverified, and HTTP verified and unverified;
@@ -255,6 +258,10 @@ def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
     rates = {name: [] for name in names}
     cpu = {name: [] for name in names}
     for r in range(args.repeats):
+        if args.first_pass and r:  # every round a first verifying pass: no record, new workers
+            built.clear()  # the last round's workers end
+            fresh_records(args.work)
+            built = {name: make[name]() for name in names}
         for name in names[r % len(names):] + names[:r % len(names)]:  # rotate the order
             loader = built[name]
             for target in (loader, getattr(loader, "dataset", None)):
@@ -352,6 +359,9 @@ def main(argv=None) -> None:
     ap.add_argument("--trees", default="generated,release-like")
     ap.add_argument("--markdown", action="store_true", help="Print markdown tables too.")
     ap.add_argument("--reference-dir", help="A checkout of the authors' code: adds their loader.")
+    ap.add_argument("--first-pass", action="store_true",
+                    help="Forget verified shards and start new workers before every round, so "
+                         "that each round of a verified loader hashes every local shard.")
     ap.add_argument("--read", action="store_true",
                     help="Only the CPU cost of reading and verifying shards (see above).")
     args = ap.parse_args(argv)

@@ -387,3 +387,27 @@ def test_large_members_across_blocks_read_and_verify_alike(tmp_path):
             with pytest.raises(ShardError, match="corrupt"):
                 read_all(url)
     fs.rm("/vipc-big", recursive=True)
+
+
+def test_background_hash_is_sha256_of_the_blocks_in_order():
+    """The reader's threaded hash against hashlib over the same blocks (bytes and views, of
+    every size around hashlib's 2 KiB GIL threshold), more blocks than may wait at once; a hash
+    given up ends its thread."""
+    import hashlib
+
+    from vipcdata.storage.fetch import BackgroundHash
+
+    rng = np.random.default_rng(3)
+    data = rng.bytes(5 << 20)
+    cuts = np.sort(rng.choice(len(data), 300, replace=False))
+    blocks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)])]
+    bg = BackgroundHash(pending=2)
+    for i, block in enumerate(blocks):
+        bg.update(memoryview(block) if i % 2 else block)
+    assert bg.hexdigest() == hashlib.sha256(data).hexdigest()
+    assert bg.hexdigest() == hashlib.sha256(data).hexdigest()  # asked twice: the same
+    dropped = BackgroundHash()
+    dropped.update(data[:4096])
+    dropped.close()
+    dropped._thread.join(timeout=10)
+    assert not dropped._thread.is_alive()

@@ -6,7 +6,7 @@ fsspec (``s3://``, ``gs://``, ``az://``, ``memory://``: the user's backend, the 
 ``azure`` extras). Shard names in a manifest resolve relative to it (:func:`join_url`).
 
 Integrity: :func:`open_shard` hashes the bytes as the reader takes them (sha256 of what passes
-through, no second read) and compares size and digest with the manifest's when the shard ends
+through, no second read, on a thread beside the reader: :class:`BackgroundHash`) and compares size and digest with the manifest's when the shard ends
 (:meth:`ShardReader.finish`); a size that differs from the manifest's is refused before any
 sample is read. Remote bytes are verified on every read (each fetch may differ); a local file
 (a path, ``file://``, a cached shard) once per machine and file version
@@ -336,6 +336,43 @@ def read_bytes(url: str, cfg: ReadConfig = ReadConfig()) -> bytes:
 _BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
 
 
+class BackgroundHash:
+    """sha256 of the blocks given to :meth:`update`, in order, taken on a thread of its own
+    (hashlib lets go of the GIL for blocks of 2 KiB or more), so that a reader with a core to
+    spare does not wait for the hash. At most ``pending`` blocks wait; a reader that gets
+    ahead of the hash then waits for it, so the memory held stays bounded."""
+
+    def __init__(self, pending: int = 8):
+        import queue
+        import threading
+
+        self._sha = hashlib.sha256()
+        self._queue = queue.Queue(maxsize=pending)
+        self._thread = threading.Thread(target=self._run, name="shard-sha256", daemon=True)
+        self._thread.start()
+        self._digest = None
+
+    def _run(self) -> None:
+        while (block := self._queue.get()) is not None:
+            self._sha.update(block)
+
+    def update(self, block) -> None:
+        self._queue.put(block)
+
+    def hexdigest(self) -> str:
+        """The digest of every block given (waits for the thread, which then ends)."""
+        if self._digest is None:
+            self._queue.put(None)
+            self._thread.join()
+            self._digest = self._sha.hexdigest()
+        return self._digest
+
+    def close(self) -> None:
+        """End the thread without a digest (a read given up)."""
+        if self._digest is None and self._thread.is_alive():
+            self._queue.put(None)
+
+
 class ShardReader:
     """The bytes of one shard as :func:`vipcdata.storage.tar_reader.iter_tar` reads them, hashed
     on the way (``sha256``/``size`` None: not checked). ``finish()`` reads what is left, checks
@@ -354,7 +391,7 @@ class ShardReader:
                  cache: "ShardCache | None" = None, version: tuple | None = None):
         self.raw, self.url, self.size, self.sha256 = raw, url, size, sha256
         self.version = version  # a local file's: remembered once verified
-        self._hash = hashlib.sha256() if sha256 else None
+        self._hash = BackgroundHash() if sha256 else None
         self.read_bytes = 0
         self.cache = cache
         self._tee = cache.begin(sha256) if cache is not None else None
@@ -440,6 +477,8 @@ class ShardReader:
             self._tee = None
 
     def close(self) -> None:
+        if self._hash is not None:
+            self._hash.close()
         if self._tee is not None:
             self.cache.abort(self._tee)
             self._tee = None
