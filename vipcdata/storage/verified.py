@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -94,7 +95,7 @@ def remember(ver: tuple) -> None:
         return
     try:
         record.parent.mkdir(parents=True, exist_ok=True)
-        tmp = record.with_name(f".{record.name}.{os.getpid()}.tmp")
+        tmp = record.with_name(f".{record.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         tmp.write_text(f"{_stat_fields(ver)} {taken}")
         os.replace(tmp, record)  # readers see the old record or the new, never half of one
     except OSError:
