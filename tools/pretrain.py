@@ -63,22 +63,27 @@ class PretrainSpec:
     batch_size: int
     extra: tuple[str, ...] = ()
 
-    def train_args(self, shards: Path, val: Path, out: Path, workers: int) -> list[str]:
+    def train_args(self, shards: Path, val: Path, out: Path, workers: int,
+                   allow_changes: bool = False) -> list[str]:
         return ["train", "--shards", str(shards), "--val-shards", str(val), "--out", str(out),
                 "--mode", self.mode, "--preset", self.preset, "--epochs", str(self.epochs),
                 "--milestones", self.milestones, "--batch-size", str(self.batch_size),
                 "--workers", str(workers), "--save-every", "1", "--checkpoint-every", "100",
-                "--no-progress", *self.extra]
+                "--no-progress", *self.extra, *(["--allow-changes"] if allow_changes else [])]
 
 
+# Schedules that fit the issue's ~8 core-hours per model at the step costs measured on this
+# machine (docs/RESULTS.md section 5): lr / 10 for the last two epochs. Both runs began with 20
+# epochs and lr / 10 at epoch 16, and moved to these before their first milestone, so every
+# step they took had the lr these schedules give.
 MODELS = {
     # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
-    "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=20,
-                               milestones="16", batch_size=16, extra=("--dcd-weight", "2")),
+    "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=8,
+                               milestones="6", batch_size=16, extra=("--dcd-weight", "2")),
     # The paper's weakly supervised recipe: resampled partials, symmetric mixup, the rendering
     # loss; the network of the same size with 8 fusion blocks and 2048 decoder points.
-    "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weak", epochs=20,
-                         milestones="16", batch_size=16),
+    "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weak", epochs=7,
+                         milestones="5", batch_size=16),
 }
 
 
@@ -130,6 +135,9 @@ def main() -> None:
     ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
+    ap.add_argument("--allow-changes", action="store_true",
+                    help="continue a run from a checkpoint made with other MODELS settings "
+                         "(xmfnet train --allow-changes; recorded in metrics.jsonl).")
     args = ap.parse_args()
     if args.stage == "curves":
         memoriser = tuple(float(v) for v in args.memoriser.split(",")) if args.memoriser else None
@@ -205,7 +213,8 @@ def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str
         if (point / "metrics.json").is_file():
             continue
         t0 = time.time()
-        run([cli("xmfnet"), *spec.train_args(out / "shards", out / "demo-shards", run_dir, args.workers),
+        run([cli("xmfnet"), *spec.train_args(out / "shards", out / "demo-shards", run_dir, args.workers,
+                                              args.allow_changes),
              "--max-steps", str(stop)], env, log)
         with open(run_dir / "wall_time.jsonl", "a") as f:
             f.write(json.dumps({"until_step": stop, "seconds": round(time.time() - t0, 1),

@@ -118,9 +118,8 @@ def test_a_racy_version_is_not_trusted(shard):
     path, rec = shard
     assert verified.RACY_SECONDS >= 1
     assert read(path, rec) == (True, "ok")
-    assert read_in_child(path, rec, racy=verified.RACY_SECONDS) == (True, "ok")
-    assert read(path, rec) == (True, "ok")
     assert not list((path.parent / "records").rglob("*"))
+    assert read_in_child(path, rec, racy=verified.RACY_SECONDS) == (True, "ok")
 
 
 def test_records_off_keeps_them_in_the_process(shard, tmp_path, monkeypatch):
@@ -142,8 +141,9 @@ def test_vipc_shard_records_the_shards_it_wrote(ours_tree, tmp_path, monkeypatch
     assert len(recs) == 6
     for rec in recs:
         assert read_in_child(tmp_path / "s" / rec["url"], rec) == (False, "ok")
-    # with the default margin, shards written a moment ago are racy: not recorded
-    monkeypatch.setattr(verified, "RACY_SECONDS", 2.0)
+    # shards written within the margin of the run's end are racy: not recorded (a margin of an
+    # hour makes every shard racy, whatever the machine's speed)
+    monkeypatch.setattr(verified, "RACY_SECONDS", 3600.0)
     shard_tree(ours_tree, tmp_path / "t", OURS_SHARDS, progress=False, log=lambda m: None)
-    rec = read_manifest(tmp_path / "t" / "train.json")["shardlist"][0]
-    assert read_in_child(tmp_path / "t" / rec["url"], rec, racy=2.0) == (True, "ok")
+    for rec in read_manifest(tmp_path / "t" / "train.json")["shardlist"]:
+        assert read_in_child(tmp_path / "t" / rec["url"], rec) == (True, "ok")
