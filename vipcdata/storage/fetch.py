@@ -6,16 +6,17 @@ fsspec (``s3://``, ``gs://``, ``az://``, ``memory://``: the user's backend, the 
 ``azure`` extras). Shard names in a manifest resolve relative to it (:func:`join_url`).
 
 Integrity: :func:`open_shard` hashes the bytes as the reader takes them (sha256 of what passes
-through, no second read, on a thread beside the reader: :class:`BackgroundHash`) and compares size and digest with the manifest's when the shard ends
-(:meth:`ShardReader.finish`); a size that differs from the manifest's is refused before any
-sample is read. Remote bytes are verified on every read (each fetch may differ); a local file
-(a path, ``file://``, a cached shard) once per machine and file version
-(:mod:`vipcdata.storage.verified`): it is hashed again when its size, modification or change
-time, device or inode differ from those of the verified read, so a file rewritten in place is
-checked again, while later epochs, other workers and ranks of the node and later runs over
-unchanged files do not pay the hash. ``vipc shard`` records the shards it wrote from the
-digest it took as it wrote them. Every failure is a :class:`vipcdata.storage.errors.ShardError` whose one-line
-message names the shard and what differs.
+through, no second read, on a thread beside the reader: :class:`BackgroundHash`) and compares
+size and digest with the manifest's when the shard ends (:meth:`ShardReader.finish`); a size
+that differs from the manifest's is refused before any sample is read. Remote bytes are
+verified on every read (each fetch may differ); a local file (a path, ``file://``, a cached
+shard) once per machine and file version (:mod:`vipcdata.storage.verified`): it is hashed again
+when its size, modification or change time, device or inode differ from those of the verified
+read, so a file rewritten in place is checked again, while later epochs, other workers and
+ranks of the node and later runs over unchanged files do not pay the hash. ``vipc shard``
+records the shards it wrote from the digest it took as it wrote them. Every failure is a
+:class:`vipcdata.storage.errors.ShardError` whose one-line message names the shard and what
+differs.
 
 Transient failures (connection reset or closed early, timeouts, HTTP 5xx/408/429) are retried
 ``ReadConfig.retries`` times with doubling waits; the read goes on at the same byte (``Range``),
