@@ -33,6 +33,14 @@ def quiet(_msg):
     pass
 
 
+def corrupt(path: Path, seed: int = 0) -> None:
+    """64 random bytes written into the middle of the file, its size unchanged."""
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = np.random.default_rng(seed).bytes(64)
+    path.write_bytes(bytes(data))
+
+
 def make_ours(root: Path) -> Path:
     generate(procedural_tasks(OURS_SPEC, seed=0), root, OURS_CFG, workers=1, progress=False,
              log=quiet)

@@ -15,7 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
 from _http import Faults, ShardServer
-from _shards_data import ours_shards, ours_tree  # noqa: F401
+from _shards_data import corrupt, ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.storage.fetch import ReadConfig, join_url, open_shard, read_bytes, resolve_source
 from vipcdata.storage.errors import ShardError
@@ -51,14 +51,6 @@ def copy(ours_shards, tmp_path):
     out = tmp_path / "shards"
     shutil.copytree(ours_shards, out)
     return out
-
-
-def corrupt(path: Path, seed: int = 0) -> None:
-    """64 random bytes written into the middle of the file, its size unchanged."""
-    data = bytearray(path.read_bytes())
-    mid = len(data) // 2
-    data[mid:mid + 64] = np.random.default_rng(seed).bytes(64)
-    path.write_bytes(bytes(data))
 
 
 def test_join_and_resolve(tmp_path):

@@ -10,12 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
-from _shards_data import OURS_SHARDS, ours_shards, ours_tree  # noqa: F401
+from _shards_data import OURS_SHARDS, corrupt, ours_shards, ours_tree  # noqa: F401
 
 from vipcdata.storage import verified
 from vipcdata.storage.errors import ShardError
@@ -81,13 +80,6 @@ def shard(ours_shards, tmp_path, monkeypatch):
     shutil.copyfile(ours_shards / rec["url"], path)
     yield path, rec
     verified.forget_all()
-
-
-def corrupt(path: Path) -> None:
-    """64 random bytes written into the middle of the file, its size unchanged."""
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2:len(data) // 2 + 64] = np.random.default_rng(0).bytes(64)
-    path.write_bytes(bytes(data))
 
 
 def test_a_verified_file_is_not_hashed_again_here_or_by_another_process(shard, tmp_path, monkeypatch):
