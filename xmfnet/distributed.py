@@ -131,15 +131,15 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
-def all_reduce_mean(values: dict[str, float], ctx: DistContext) -> dict[str, float]:
-    """Mean of scalar metrics over ranks (identity when not distributed)."""
+def all_reduce_sum(values: dict[str, float], ctx: DistContext) -> dict[str, float]:
+    """Sum of scalar metrics over ranks (identity when not distributed); every rank must pass
+    the same keys."""
     if not ctx.distributed or not values:
         return dict(values)
     keys = sorted(values)
     backend_device = ctx.device if dist.get_backend() == "nccl" else torch.device("cpu")
     buf = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=backend_device)
     dist.all_reduce(buf)
-    buf /= ctx.world_size
     return dict(zip(keys, buf.tolist()))
 
 

@@ -43,7 +43,7 @@ from .checkpoints import atomic_torch_save
 from .config import TrainConfig, XMFnetConfig, _tupled
 from .distributed import (
     DistContext,
-    all_reduce_mean,
+    all_reduce_sum,
     barrier,
     broadcast_buffers,
     broadcast_object,
@@ -147,6 +147,14 @@ class Trainer:
         self.step = 0
         self.batch_in_epoch = 0
         self.pass_in_epoch = 0
+        # The running epoch's loss sums and step counts (0-d device tensors once a step adds to
+        # them; weak-mode terms exist on every other step) and its seconds before this process.
+        # A checkpoint holds them summed over ranks, so an epoch split by a resume still reports
+        # the means of all its steps.
+        self._epoch_sums: dict[str, Any] = defaultdict(float)
+        self._epoch_counts: dict[str, int] = defaultdict(int)
+        self._epoch_seconds = 0.0
+        self._epoch_started: float | None = None
 
     # ------------------------------------------------------------------ helpers
 
@@ -242,9 +250,8 @@ class Trainer:
         if max_steps is not None and self.step >= max_steps:
             return summary
         while self.epoch < epochs:
-            sums: dict[str, Any] = defaultdict(float)  # 0-d device tensors once a step adds to them
-            counts: dict[str, int] = defaultdict(int)  # weak-mode terms exist on every other step
-            t_epoch = time.perf_counter()
+            sums, counts = self._epoch_sums, self._epoch_counts
+            self._epoch_started = time.perf_counter()
             while self.pass_in_epoch < self.passes_per_epoch:
                 batches = data(self.data_epoch) if callable(data) else data
                 total = len(batches) + getattr(batches, "start_step", 0) if hasattr(batches, "__len__") else None
@@ -275,6 +282,7 @@ class Trainer:
                                    **values})
                     if max_steps is not None and self.step >= max_steps:
                         bar.close()
+                        self._epoch_seconds, self._epoch_started = self._seconds_in_epoch(), None
                         self.save_checkpoint()
                         return summary
                     if self.config.checkpoint_every and self.step % self.config.checkpoint_every == 0:
@@ -290,10 +298,13 @@ class Trainer:
                 warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
                 self.scheduler.step()
             self.epoch += 1
-            means = all_reduce_mean({k: float(v) / counts[k] for k, v in sums.items()}, self.ctx)
+            totals, steps = self._epoch_totals()
+            means = {k: v / steps[k] for k, v in totals.items() if steps[k]}
             summary = means
             record = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "lr": self.lr,
-                      "epoch_time_s": time.perf_counter() - t_epoch, **means}
+                      "epoch_time_s": self._seconds_in_epoch(), **means}
+            self._epoch_sums, self._epoch_counts = defaultdict(float), defaultdict(int)
+            self._epoch_seconds, self._epoch_started = 0.0, None
             if val_data is not None and eval_every > 0 and self.epoch % eval_every == 0:
                 record.update(self._validate(val_data))
             self._log(record)
@@ -345,6 +356,15 @@ class Trainer:
         with open(self.metrics_path, "a") as f:
             f.write(json.dumps(record) + "\n")
 
+    def _epoch_totals(self) -> tuple[dict[str, float], dict[str, float]]:
+        """The running epoch's loss sums and step counts over all ranks (collective under DDP)."""
+        return (all_reduce_sum({k: float(v) for k, v in self._epoch_sums.items()}, self.ctx),
+                all_reduce_sum({k: float(self._epoch_counts[k]) for k in self._epoch_sums}, self.ctx))
+
+    def _seconds_in_epoch(self) -> float:
+        started = self._epoch_started
+        return self._epoch_seconds + (0.0 if started is None else time.perf_counter() - started)
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume, as plain containers (``weights_only``-loadable).
 
@@ -357,6 +377,7 @@ class Trainer:
             dist.all_gather_object(states, gen_state)
         else:
             states = [gen_state]
+        sums, counts = self._epoch_totals()
         return {
             "version": CHECKPOINT_VERSION,
             "model": self.model.state_dict(),
@@ -367,6 +388,7 @@ class Trainer:
             "step": self.step,
             "batch_in_epoch": self.batch_in_epoch,
             "pass_in_epoch": self.pass_in_epoch,
+            "epoch_progress": {"sums": sums, "counts": counts, "seconds": self._seconds_in_epoch()},
             "model_config": self.model_config.to_dict(),
             "train_config": self.config.to_dict(),
             "world_size": self.ctx.world_size,
@@ -470,6 +492,14 @@ class Trainer:
             self._apply_schedule(ckpt["epoch"])
         self.epoch, self.step, self.batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
         self.pass_in_epoch = ckpt.get("pass_in_epoch", 0)
+        # Rank 0 carries the ranks' sums so far; the others start the same keys at zero, so
+        # every rank reduces the same terms at the epoch's end. (Older checkpoints have none:
+        # their resumed epochs average the steps after the resume.)
+        progress = ckpt.get("epoch_progress", {"sums": {}, "counts": {}, "seconds": 0.0})
+        keep = 1.0 if self.ctx.is_main else 0.0
+        self._epoch_sums = defaultdict(float, {k: keep * v for k, v in progress["sums"].items()})
+        self._epoch_counts = defaultdict(int, {k: int(keep * c) for k, c in progress["counts"].items()})
+        self._epoch_seconds, self._epoch_started = progress["seconds"], None
         rng = ckpt["rng"]
         torch.set_rng_state(rng["torch"])
         if rng["cuda"] and torch.cuda.is_available():

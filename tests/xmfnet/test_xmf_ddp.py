@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import torch
+from xmf_helpers import assert_same_epoch_means
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -58,6 +59,10 @@ def test_torchrun_two_processes_gloo_keeps_replicas_equal(tmp_path):
     assert (last["val_cd"], last["val_fscore"]) == (summary["mean"]["cd"], summary["mean"]["fscore"])
 
 
+def _records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
 def _ranks(out: Path, phase: str) -> list[dict]:
     return [torch.load(p, weights_only=True) for p in sorted((out / "ranks").glob(f"{phase}-rank*.pt"))]
 
@@ -92,6 +97,8 @@ def test_resume_on_two_nodes_when_only_rank0_has_the_checkpoint(tmp_path):
         for name, value in reference[rank]["state"].items():
             assert torch.equal(got["state"][name], value), (rank, name)
     assert not (node[1] / "checkpoints").exists()  # rank 1 never writes
+    # epoch 2, split by the stop, reports the means over both ranks and all its steps
+    assert_same_epoch_means(_records(full), _records(node[0]))
 
 
 def test_rank_killed_mid_epoch_resumes_from_the_step_checkpoint_bit_identical(tmp_path):
@@ -109,8 +116,9 @@ def test_rank_killed_mid_epoch_resumes_from_the_step_checkpoint_bit_identical(tm
     assert "exitcode: -9" in procs[0].stderr  # rank 1 was killed, and the restart finished
     got = {r["rank"]: r for r in _ranks(kill, "kill")}
     reference = {r["rank"]: r for r in _ranks(full, "full")}
-    records = [json.loads(line) for line in (kill / "metrics.jsonl").read_text().splitlines()]
+    records = _records(kill)
     assert [r["step"] for r in records if r["kind"] == "step"] == [1, 2, 3, 4, 5, 6]  # 5 redone once
+    assert_same_epoch_means(_records(full), records)
     assert got[0]["resumed_at"] == 4  # the mid-epoch step checkpoint, not epoch 1's (step 3)
     for rank in (0, 1):
         assert got[rank]["step"] == 6

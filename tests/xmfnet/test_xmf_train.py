@@ -1,12 +1,13 @@
 import json
 import math
 import re
+import time
 
 import cv2
 import numpy as np
 import pytest
 import torch
-from xmf_helpers import make_batch, simple_mixup, simple_resample
+from xmf_helpers import assert_same_epoch_means, make_batch, simple_mixup, simple_resample
 
 from xmfnet import LoopSpec, ModelSpec, RunSpec, TrainConfig, Trainer, get_config, run_training
 
@@ -150,6 +151,29 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
     assert torch.equal(seen["points"], seen["pred"][2:])
 
 
+def test_epoch_means_survive_a_stop_at_the_epochs_last_step(tmp_path):
+    """A run stopped by max_steps on an epoch's last batch finishes that epoch when resumed:
+    its record then has the means of the steps the first process took, and its seconds."""
+    data = [make_batch(2, seed=s, image_size=64) for s in range(3)]
+    cfg = TrainConfig(epochs=2, seed=3)
+    straight = Trainer(SMALL, cfg, tmp_path / "a", progress=False)
+    straight.fit(data)
+    first = Trainer(SMALL, cfg, tmp_path / "b", progress=False)
+    t0 = time.perf_counter()
+    first.fit(data, max_steps=3)  # the last batch of epoch 1, before its record
+    first_seconds = time.perf_counter() - t0
+    assert (first.epoch, first.batch_in_epoch) == (0, 3)
+    assert not [r for r in read_jsonl(tmp_path / "b" / "metrics.jsonl") if r["kind"] == "epoch"]
+    resumed = Trainer.from_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt", tmp_path / "b", progress=False)
+    resumed.fit(data)
+    recs = read_jsonl(tmp_path / "b" / "metrics.jsonl")
+    assert_same_epoch_means(read_jsonl(tmp_path / "a" / "metrics.jsonl"), recs)
+    epoch1 = next(r for r in recs if r["kind"] == "epoch" and r["epoch"] == 1)
+    steps = [r for r in recs if r["kind"] == "step" and r["step"] <= 3]
+    assert epoch1["loss"] == pytest.approx(sum(r["loss"] for r in steps) / 3)
+    assert epoch1["epoch_time_s"] > 0.5 * first_seconds  # the first process's time too
+
+
 def _params(model):
     return {k: v.clone() for k, v in model.state_dict().items()}
 
@@ -187,8 +211,11 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     for k in a:
         assert torch.equal(a[k], b[k]), k
     # the resumed log continues where the checkpoint left off, without duplicates
-    steps = [r["step"] for r in read_jsonl(tmp_path / "b" / "metrics.jsonl") if r["kind"] == "step"]
+    resumed_recs = read_jsonl(tmp_path / "b" / "metrics.jsonl")
+    steps = [r["step"] for r in resumed_recs if r["kind"] == "step"]
     assert steps == list(range(1, 7))
+    # and epoch 2, split by the resume, averages all three of its steps as the straight run's does
+    assert_same_epoch_means(recs, resumed_recs)
     # sanity: the weights did move during the last two steps
     assert any(not torch.equal(a[k], ckpt["model"][k]) for k in a)
 

@@ -1,4 +1,5 @@
-"""Test helpers for the xmfnet tests: synthetic batches and minimal weak-mode augmentations.
+"""Test helpers for the xmfnet tests: synthetic batches, minimal weak-mode augmentations and a
+comparison of metrics logs.
 
 These are NOT the project's augmentations (those live in vipcdata.augment); they only
 honour the callable contracts the trainer expects.
@@ -106,3 +107,16 @@ def simple_mixup(batch: dict, generator: torch.Generator) -> dict:
     if "image" in batch:
         out["image"] = lam * batch["image"] + (1 - lam) * batch["image"][other]
     return out
+
+
+def assert_same_epoch_means(straight: list[dict], resumed: list[dict]) -> None:
+    """The epoch records' loss means (not their times) equal an uninterrupted run's."""
+    def means(recs):
+        return {r["epoch"]: {k: v for k, v in r.items() if k not in ("epoch_time_s", "kind")}
+                for r in recs if r["kind"] == "epoch"}
+    a, b = means(straight), means(resumed)
+    assert a.keys() == b.keys() and a
+    for epoch in a:
+        assert a[epoch].keys() == b[epoch].keys(), epoch
+        for k, v in a[epoch].items():
+            assert math.isclose(b[epoch][k], v, rel_tol=1e-9), (epoch, k, b[epoch][k], v)
