@@ -73,13 +73,15 @@ class PretrainSpec:
 
 
 # Schedules that fit the issue's ~8 core-hours per model at the step costs measured on this
-# machine (docs/RESULTS.md section 5): lr / 10 for the last two epochs. Both runs began with 20
-# epochs and lr / 10 at epoch 16, and moved to these before their first milestone, so every
-# step they took had the lr these schedules give.
+# machine (docs/RESULTS.md section 5). Both runs began with 20 epochs and lr / 10 at epoch 16,
+# and moved to 8 epochs with lr / 10 at 6 (supervised) and 7 with lr / 10 at 5 (weak) before
+# their first milestone. The supervised run then went on from its epoch-8 state (lr 1e-4) with
+# lr 1e-3 again until epoch 12 (a warm restart: its F-score had flattened at 1e-4), and 1e-4 for
+# epoch 13.
 MODELS = {
     # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
-    "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=8,
-                               milestones="6", batch_size=16, extra=("--dcd-weight", "2")),
+    "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=13,
+                               milestones="12", batch_size=16, extra=("--dcd-weight", "2")),
     # The paper's weakly supervised recipe: resampled partials, symmetric mixup, the rendering
     # loss; the network of the same size with 8 fusion blocks and 2048 decoder points.
     "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weak", epochs=7,
