@@ -238,7 +238,8 @@ class Trainer:
                 (lets the loader reshuffle per epoch / shard per rank).
             epochs: total epochs to reach (counting those already done when resuming).
             max_steps: stop (and checkpoint) once this many optimizer steps are done,
-                possibly mid-epoch; a later ``fit`` continues from the same batch.
+                possibly mid-epoch; a later ``fit`` continues from the same batch. When the
+                stop falls on an epoch's last batch, that epoch is recorded first.
             val_data: optional evaluation data (``xmfnet.evaluate.evaluate_model`` on rank 0)
                 every ``eval_every`` epochs; its mean CD / F-score go to the metrics log.
 
@@ -247,9 +248,9 @@ class Trainer:
         """
         epochs = self.config.epochs if epochs is None else epochs
         summary: dict[str, float] = {}
-        if max_steps is not None and self.step >= max_steps:
-            return summary
         while self.epoch < epochs:
+            if max_steps is not None and self.step >= max_steps:
+                return summary
             sums, counts = self._epoch_sums, self._epoch_counts
             self._epoch_started = time.perf_counter()
             while self.pass_in_epoch < self.passes_per_epoch:
@@ -280,7 +281,10 @@ class Trainer:
                         self._log({"kind": "step", "epoch": self.epoch + 1, "step": self.step,
                                    "phase": self.phase(self.step - 1), "lr": self.lr, "samples_per_s": rate,
                                    **values})
-                    if max_steps is not None and self.step >= max_steps:
+                    # A stop on the epoch's last batch comes after the epoch's record and checkpoint.
+                    epoch_ends = (total is not None and self.batch_in_epoch == total
+                                  and self.pass_in_epoch == self.passes_per_epoch - 1)
+                    if max_steps is not None and self.step >= max_steps and not epoch_ends:
                         bar.close()
                         self._epoch_seconds, self._epoch_started = self._seconds_in_epoch(), None
                         self.save_checkpoint()

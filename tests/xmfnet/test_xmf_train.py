@@ -151,27 +151,47 @@ def test_rendering_term_uses_the_original_half_and_its_camera(monkeypatch):
     assert torch.equal(seen["points"], seen["pred"][2:])
 
 
-def test_epoch_means_survive_a_stop_at_the_epochs_last_step(tmp_path):
-    """A run stopped by max_steps on an epoch's last batch finishes that epoch when resumed:
-    its record then has the means of the steps the first process took, and its seconds."""
+def test_a_stop_at_an_epochs_last_step_records_the_epoch_first(tmp_path):
+    """max_steps on an epoch's last batch: the epoch's record (means, validation) and its
+    checkpoint come first, so the resumed run starts the next epoch."""
     data = [make_batch(2, seed=s, image_size=64) for s in range(3)]
+    val = [make_batch(2, seed=9, image_size=64)]
     cfg = TrainConfig(epochs=2, seed=3)
+    straight = Trainer(SMALL, cfg, tmp_path / "a", progress=False)
+    straight.fit(data, val_data=val)
+    first = Trainer(SMALL, cfg, tmp_path / "b", progress=False)
+    first.fit(data, max_steps=3, val_data=val)
+    assert (first.epoch, first.step, first.batch_in_epoch) == (1, 3, 0)
+    assert torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)["epoch"] == 1
+    assert first.fit(data, max_steps=3, val_data=val) == {}  # nothing left to do below max_steps
+    resumed = Trainer.from_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt", tmp_path / "b", progress=False)
+    resumed.fit(data, val_data=val)
+    recs = read_jsonl(tmp_path / "b" / "metrics.jsonl")
+    assert [r["epoch"] for r in recs if r["kind"] == "epoch"] == [1, 2]
+    assert_same_epoch_means(read_jsonl(tmp_path / "a" / "metrics.jsonl"), recs)
+
+
+def test_epoch_means_and_seconds_survive_a_mid_epoch_stop(tmp_path):
+    """An epoch split by a stop reports the means of all its steps and the time of both parts."""
+    data = [make_batch(2, seed=s, image_size=64) for s in range(3)]
+    cfg = TrainConfig(epochs=1, seed=3)
     straight = Trainer(SMALL, cfg, tmp_path / "a", progress=False)
     straight.fit(data)
     first = Trainer(SMALL, cfg, tmp_path / "b", progress=False)
     t0 = time.perf_counter()
-    first.fit(data, max_steps=3)  # the last batch of epoch 1, before its record
+    first.fit(data, max_steps=2)
     first_seconds = time.perf_counter() - t0
-    assert (first.epoch, first.batch_in_epoch) == (0, 3)
-    assert not [r for r in read_jsonl(tmp_path / "b" / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert (first.epoch, first.batch_in_epoch) == (0, 2)
     resumed = Trainer.from_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt", tmp_path / "b", progress=False)
+    t0 = time.perf_counter()
     resumed.fit(data)
+    resumed_seconds = time.perf_counter() - t0
     recs = read_jsonl(tmp_path / "b" / "metrics.jsonl")
     assert_same_epoch_means(read_jsonl(tmp_path / "a" / "metrics.jsonl"), recs)
-    epoch1 = next(r for r in recs if r["kind"] == "epoch" and r["epoch"] == 1)
-    steps = [r for r in recs if r["kind"] == "step" and r["step"] <= 3]
-    assert epoch1["loss"] == pytest.approx(sum(r["loss"] for r in steps) / 3)
-    assert epoch1["epoch_time_s"] > 0.5 * first_seconds  # the first process's time too
+    epoch1 = next(r for r in recs if r["kind"] == "epoch")
+    steps = [r["loss"] for r in recs if r["kind"] == "step"]
+    assert len(steps) == 3 and epoch1["loss"] == pytest.approx(sum(steps) / 3)
+    assert epoch1["epoch_time_s"] > 0.5 * first_seconds + 0.5 * resumed_seconds
 
 
 def _params(model):
