@@ -299,6 +299,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     with torch.no_grad():
         np.save(pretrained.probe_path(spec.name), model(*pretrained.probe_input(model.config)).numpy())
     walls = [json.loads(line) for line in (run_dir / "wall_time.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     evals = {}
     for split_name in ("demo-test", "untuned-test"):
         path = run_dir / f"eval-{split_name}" / "metrics.json"
@@ -316,6 +317,11 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         "command": f"python tools/pretrain.py --model {'supervised' if spec.mode == 'supervised' else 'weak'}",
         "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
         "epoch": ckpt["epoch"], "step": ckpt["step"],
+        # train_args are the last segment's; the options a resume changed, and the step from
+        # which each applied (the epochs a run was extended to are not compared, so not listed:
+        # docs/RESULTS.md section 5 has the whole schedule history)
+        "option_changes": [{"step": r["step"], "changes": r["changes"]} for r in records
+                           if r["kind"] == "override"],
         "wall_seconds": round(sum(w["seconds"] for w in walls), 1), "wall_sessions": walls,
         "cpu": cpu_name(), "torch": torch.__version__,
         "note": "wall time on a 2-core VM shared with other work (load average 6-9 for most of it): "
