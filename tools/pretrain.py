@@ -1,22 +1,29 @@
-"""Pretrain the bundled XMFnet weights on procedural shapes: one resumable command per model.
+"""Pretrain the bundled XMFnet weights: one resumable command per model.
 
 Usage:
     python tools/pretrain.py --model supervised [--out runs/pretrain] [--threads 1]
     python tools/pretrain.py --model weak
+    python tools/pretrain.py --model open-supervised [--debs DIR]   # on the open corpus
+    python tools/pretrain.py --model supervised --stage save      # commit-ready state, mid-run
     python tools/pretrain.py --model supervised --stage eval      # score the last checkpoint
     python tools/pretrain.py --model supervised --stage bundle    # copy it into xmfnet/pretrained/
     python tools/pretrain.py --stage curves [--memoriser CD,F]     # both models' learning curves
 
 Stages, each skipped when its output is complete, so the command resumes where it stopped:
 
-* data: ``vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED}`` with every object in
-  the train split (the pretraining tree), and the demo's own tree (``--procedural all:8 --seed
-  0``), whose test split validates every epoch and scores the card;
-* shards: ``vipc shard`` of both trees;
+* data of the procedural models: ``vipc generate --procedural all:{OBJECTS} --seed
+  {PRETRAIN_SEED}`` with every object in the train split (the pretraining tree), and the demo's
+  own tree (``--procedural all:8 --seed 0``), whose test split validates and scores the card;
+* data of the open models: ``vipc corpus``, ``vipc generate --meshes`` of it, shards of its
+  fixed train / val / test lists; val validates, test is scored only by the eval stage;
+* shards: ``vipc shard`` of the trees;
 * train: ``xmfnet train`` with the model's settings (``MODELS``); a rerun resumes exactly from
   ``last.pt`` (the run's config is frozen in its checkpoints);
-* eval: ``xmfnet eval --pairing aligned`` of ``last.pt`` on the demo's test split and on a split
-  nobody tuned on (``--procedural all:4 --seed {UNTUNED_SEED}``);
+* save: the run's resumable state into ``pretrain/<name>/`` (see bundle), for a run that goes
+  on in a later session;
+* eval: ``xmfnet eval`` of ``last.pt``: procedural models on the demo's test split and on a split
+  nobody tuned on (``--procedural all:4 --seed {UNTUNED_SEED}``), open models on the corpus's
+  val and test splits;
 * bundle: the weights (model state and config only) as ``xmfnet/pretrained/<name>.pt`` with a
   model card ``<name>.json`` (data, seeds, command, steps, wall time, machine, metrics, sha256),
   its training log and its output on a fixed probe input; and the run's resumable state
@@ -62,14 +69,27 @@ class PretrainSpec:
     milestones: str
     batch_size: int
     extra: tuple[str, ...] = ()
+    # "procedural" (the procedural pretraining tree) or "open" (the open corpus's train split;
+    # docs/CORPUS.md), validated on the demo's test split or on the corpus's val split.
+    data: str = "procedural"
+    # A bundled model to start from (xmfnet train --init-from), or "".
+    init_from: str = ""
+
+    @property
+    def val_split(self) -> str:
+        return "val" if self.data == "open" else "test"
 
     def train_args(self, shards: Path, val: Path, out: Path, workers: int,
                    allow_changes: bool = False) -> list[str]:
-        return ["train", "--shards", str(shards), "--val-shards", str(val), "--out", str(out),
-                "--mode", self.mode, "--preset", self.preset, "--epochs", str(self.epochs),
-                "--milestones", self.milestones, "--batch-size", str(self.batch_size),
-                "--workers", str(workers), "--save-every", "1", "--checkpoint-every", "100",
-                "--no-progress", *self.extra, *(["--allow-changes"] if allow_changes else [])]
+        from xmfnet import pretrained
+
+        init = ["--init-from", str(pretrained.weights_path(self.init_from))] if self.init_from else []
+        return ["train", "--shards", str(shards), "--val-shards", str(val), "--val-split",
+                self.val_split, "--out", str(out), "--mode", self.mode, "--preset", self.preset,
+                "--epochs", str(self.epochs), "--milestones", self.milestones,
+                "--batch-size", str(self.batch_size), "--workers", str(workers), "--save-every", "1",
+                "--checkpoint-every", "100", "--no-progress", *self.extra, *init,
+                *(["--allow-changes"] if allow_changes else [])]
 
 
 # Schedules that fit the issue's ~8 core-hours per model at the step costs measured on this
@@ -86,6 +106,14 @@ MODELS = {
     # loss; the network of the same size with 8 fusion blocks and 2048 decoder points.
     "weak": PretrainSpec("procedural-small-2048in-weak", "small-2048in", "weak", epochs=7,
                          milestones="5", batch_size=16),
+    # The same recipes on the open corpus's real meshes (train split), each starting from its
+    # procedural model: the procedural data enters as pretraining (docs/RESULTS.md section 6).
+    "open-supervised": PretrainSpec("open-small-2048in", "small-2048in", "supervised", epochs=40,
+                                    milestones="30", batch_size=16, extra=("--dcd-weight", "2"),
+                                    data="open", init_from="procedural-small-2048in"),
+    "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=40,
+                              milestones="30", batch_size=16, data="open",
+                              init_from="procedural-small-2048in-weak"),
 }
 
 
@@ -118,6 +146,22 @@ def make_shards(tree: Path, shards: Path, split: str, workers: int, env: dict[st
             env, log)
 
 
+def make_open_data(out: Path, debs: Path | None, workers: int, env: dict[str, str], log: Path) -> Path:
+    """The open corpus, its generated tree and its shards (train, val, test from the corpus's
+    fixed lists); each step resumes. Returns the shards' folder."""
+    corpus, tree, shards = out / "corpus", out / "open-data", out / "open-shards"
+    if not (corpus / "corpus.json").is_file():
+        run([cli("vipc"), "corpus", "--out", str(corpus), *(["--debs", str(debs)] if debs else []),
+             "--no-progress"], env, log)
+    run([cli("vipc"), "generate", "--meshes", str(corpus), "--train-fraction", "1", "--out", str(tree),
+         "--workers", str(workers), "--no-progress"], env, log)
+    if not (shards / "test.json").is_file():
+        lists = ",".join(f"{s}={corpus / 'splits' / f'{s}_list.txt'}" for s in ("train", "val", "test"))
+        run([cli("vipc"), "shard", "--src", str(tree), "--out", str(shards), "--split-lists", lists,
+             "--workers", str(workers)], env, log)
+    return shards
+
+
 def sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -130,13 +174,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", choices=sorted(MODELS))
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "pretrain")
-    ap.add_argument("--stage", choices=("train", "eval", "bundle", "curves"), default="train",
-                    help="train: data, shards and training (resumes); eval / bundle / curves: see above.")
+    ap.add_argument("--stage", choices=("train", "save", "eval", "bundle", "curves"), default="train",
+                    help="train: data, shards and training (resumes); save / eval / bundle / curves: "
+                         "see above.")
     ap.add_argument("--memoriser", help="CD,F of a memoriser on the validation split, drawn as a level "
                                         "(tools/completion_ceilings.py).")
     ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
+    ap.add_argument("--debs", type=Path, help="open models: folder of the corpus's Debian packages "
+                                               "(vipc corpus --debs).")
     ap.add_argument("--allow-changes", action="store_true",
                     help="continue a run from a checkpoint made with other MODELS settings "
                          "(xmfnet train --allow-changes; recorded in metrics.jsonl).")
@@ -152,31 +199,40 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     log = out / f"{args.model}.log"
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "GOMP_SPINCOUNT": "10000"}
-    data, demo, untuned = out / "data", out / "demo-data", out / "untuned-data"
-    make_tree(data, PRETRAIN_SEED, OBJECTS, 1.0, args.workers, env, log)
-    make_tree(demo, DEMO_SEED, DEMO_OBJECTS, 0.8, args.workers, env, log)
-    make_shards(data, out / "shards", "train", args.workers, env, log)
-    make_shards(demo, out / "demo-shards", "test", args.workers, env, log)
+    if spec.data == "open":
+        train_shards = val_shards = make_open_data(out, args.debs, args.workers, env, log)
+        # the test split is scored here only, once training is over (docs/CORPUS.md)
+        evals = {"open-test": (train_shards, "test"), "open-val": (val_shards, "val")}
+    else:
+        data, demo, untuned = out / "data", out / "demo-data", out / "untuned-data"
+        make_tree(data, PRETRAIN_SEED, OBJECTS, 1.0, args.workers, env, log)
+        make_tree(demo, DEMO_SEED, DEMO_OBJECTS, 0.8, args.workers, env, log)
+        train_shards, val_shards = out / "shards", out / "demo-shards"
+        make_shards(data, train_shards, "train", args.workers, env, log)
+        make_shards(demo, val_shards, "test", args.workers, env, log)
+        evals = {"demo-test": (val_shards, "test"), "untuned-test": (out / "untuned-shards", "test")}
     run_dir = out / spec.name
     if args.stage == "train":
-        train(spec, out, run_dir, args, env, log)
+        train(spec, train_shards, val_shards, run_dir, args, env, log)
         return
     last = run_dir / "checkpoints" / "last.pt"
     if not last.is_file():
         sys.exit(f"{last} does not exist: run --stage train first")
+    if args.stage == "save":
+        save_state(spec, run_dir, last)
+        return
     if args.stage == "eval":
-        make_tree(untuned, UNTUNED_SEED, 4, 0.0, args.workers, env, log)
-        make_shards(untuned, out / "untuned-shards", "test", args.workers, env, log)
-        for split_name, shards in (("demo-test", out / "demo-shards"), ("untuned-test", out / "untuned-shards")):
-            run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split", "test",
+        if spec.data == "procedural":
+            make_tree(untuned, UNTUNED_SEED, 4, 0.0, args.workers, env, log)
+            make_shards(untuned, out / "untuned-shards", "test", args.workers, env, log)
+        for split_name, (shards, split) in evals.items():
+            run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split", split,
                  "--workers", str(args.workers), "--out", str(run_dir / f"eval-{split_name}")],
                 env, log)
         # the same evaluation as the curve's: a point at last.pt's step when training stopped between two
-        import torch
-
-        point = run_dir / "curve" / f"step-{torch.load(last, weights_only=True)['step']:06d}"
+        point = run_dir / "curve" / f"step-{_step(last):06d}"
         if not point.exists():
-            shutil.copytree(run_dir / "eval-demo-test", point)
+            shutil.copytree(run_dir / ("eval-open-val" if spec.data == "open" else "eval-demo-test"), point)
         return
     bundle(spec, run_dir, last)
 
@@ -194,9 +250,10 @@ def curve_steps(total: int) -> list[int]:
 STATE = ROOT / "pretrain"
 
 
-def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str], log: Path) -> None:
+def train(spec: PretrainSpec, train_shards: Path, val_shards: Path, run_dir: Path, args,
+          env: dict[str, str], log: Path) -> None:
     """Train in segments that end at ``curve_steps``; after each, ``xmfnet eval`` of the checkpoint
-    on the validation split (the demo's test split) into ``run_dir/curve/step-N``. A segment resumes
+    on the validation split (``spec.val_split`` of ``val_shards``) into ``run_dir/curve/step-N``. A segment resumes
     exactly where the last one stopped (``xmfnet train`` resumes from ``last.pt``, mid-epoch too);
     a run folder that does not exist yet starts from the committed state (``pretrain/<name>``)."""
     if not run_dir.exists() and (STATE / spec.name / "last.pt").is_file():
@@ -208,14 +265,14 @@ def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str
                 shutil.copytree(src, run_dir / item)
             elif src.is_file():
                 shutil.copy(src, run_dir / item)
-    pairs = json.loads((out / "shards" / "train.json").read_text())["pairs"]
+    pairs = json.loads((train_shards / "train.json").read_text())["pairs"]
     total = spec.epochs * (pairs // spec.batch_size)
     for stop in curve_steps(total):
         point = run_dir / "curve" / f"step-{stop:06d}"
         if (point / "metrics.json").is_file():
             continue
         t0 = time.time()
-        run([cli("xmfnet"), *spec.train_args(out / "shards", out / "demo-shards", run_dir, args.workers,
+        run([cli("xmfnet"), *spec.train_args(train_shards, val_shards, run_dir, args.workers,
                                               args.allow_changes),
              "--max-steps", str(stop)], env, log)
         with open(run_dir / "wall_time.jsonl", "a") as f:
@@ -223,7 +280,7 @@ def train(spec: PretrainSpec, out: Path, run_dir: Path, args, env: dict[str, str
                                 "threads": args.threads, "machine": platform.processor() or platform.machine(),
                                 "cpus": os.cpu_count()}) + "\n")
         run([cli("xmfnet"), "eval", "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
-             "--shards", str(out / "demo-shards"), "--split", "test", "--workers", str(args.workers),
+             "--shards", str(val_shards), "--split", spec.val_split, "--workers", str(args.workers),
              "--out", str(point)], env, log)
 
 
@@ -280,6 +337,19 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def open_data_card(corpus: Path, spec: PretrainSpec) -> dict:
+    """What an open model's card says of its data: the commands, the packages with their versions
+    and licences, the models per split, and the procedural model it started from."""
+    manifest = json.loads((corpus / "corpus.json").read_text())
+    counts = {s: sum(m["split"] == s for m in manifest["models"]) for s in ("train", "val", "test")}
+    licences = sorted({(m["package"], m["licence"]) for m in manifest["models"] if m["split"] == "train"})
+    return {"corpus": "vipc corpus (docs/CORPUS.md)", "packages": manifest["packages"],
+            "models": counts, "train_licences": [f"{p}: {lic}" for p, lic in licences],
+            "generate": "vipc generate --meshes CORPUS --train-fraction 1 (defaults otherwise)",
+            "shards": "vipc shard --split-lists train=,val=,test= the corpus's splits/*_list.txt",
+            "validation": "the corpus's val split", "init_from": spec.init_from}
+
+
 def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     """Weights and model card into the package (``xmfnet/pretrained``)."""
     import numpy as np
@@ -301,7 +371,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     walls = [json.loads(line) for line in (run_dir / "wall_time.jsonl").read_text().splitlines()]
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     evals = {}
-    for split_name in ("demo-test", "untuned-test"):
+    for split_name in ("demo-test", "untuned-test", "open-val", "open-test"):
         path = run_dir / f"eval-{split_name}" / "metrics.json"
         if path.is_file():
             summary = json.loads(path.read_text())
@@ -309,12 +379,13 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
                                                          "per_category", "gt_selection") if k in summary}
     card = {
         "name": spec.name, "preset": spec.preset, "mode": spec.mode,
-        "data": {"pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
-                 "validation": f"vipc generate --procedural all:{DEMO_OBJECTS} --seed {DEMO_SEED} (test split)",
-                 "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0",
-                 "shards": "vipc shard (--order shuffled); the steps before the switch that wall_sessions "
-                           "notes read one shard in sorted order, a category at a time"},
-        "command": f"python tools/pretrain.py --model {'supervised' if spec.mode == 'supervised' else 'weak'}",
+        "data": open_data_card(run_dir.parent / "corpus", spec) if spec.data == "open" else {
+            "pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
+            "validation": f"vipc generate --procedural all:{DEMO_OBJECTS} --seed {DEMO_SEED} (test split)",
+            "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0",
+            "shards": "vipc shard (--order shuffled); the steps before the switch that wall_sessions "
+                      "notes read one shard in sorted order, a category at a time"},
+        "command": f"python tools/pretrain.py --model {next(k for k, v in MODELS.items() if v == spec)}",
         "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
         "epoch": ckpt["epoch"], "step": ckpt["step"],
         # train_args are the last segment's; the options a resume changed, and the step from
@@ -331,6 +402,14 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     }
     (dest / f"{spec.name}.json").write_text(json.dumps(card, indent=1) + "\n")
     shutil.copy(run_dir / "metrics.jsonl", dest / f"{spec.name}.metrics.jsonl")
+    save_state(spec, run_dir, last)
+    print(f"bundled {weights} ({weights.stat().st_size / 1e6:.1f} MB), card {dest / (spec.name + '.json')}")
+
+
+def save_state(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
+    """The run's resumable state (``last.pt`` with the optimizer, the logs, the curve's
+    evaluations) into ``pretrain/<name>/``, from which ``--stage train`` goes on on a fresh
+    clone. Commit it once per session: every version stays in the clone's history."""
     state = STATE / spec.name
     shutil.rmtree(state, ignore_errors=True)
     state.mkdir(parents=True)
@@ -340,7 +419,13 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     for point in sorted((run_dir / "curve").glob("step-*/metrics.json")):
         (state / "curve" / point.parent.name).mkdir(parents=True, exist_ok=True)
         shutil.copy(point, state / "curve" / point.parent.name / "metrics.json")
-    print(f"bundled {weights} ({weights.stat().st_size / 1e6:.1f} MB), card {dest / (spec.name + '.json')}")
+    print(f"saved the state of {spec.name} (step {_step(last)}) in {state}")
+
+
+def _step(checkpoint: Path) -> int:
+    import torch
+
+    return torch.load(checkpoint, map_location="cpu", weights_only=True)["step"]
 
 
 if __name__ == "__main__":

@@ -321,5 +321,44 @@ def inspect_cmd(path, sheet, samples, no_verify):
         sys.exit(1)
 
 
+@main.command()
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Where the corpus tree, its manifest and its split lists go.")
+@click.option("--debs", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder of the Debian packages (default: OUT/.debs; fetched with apt-get "
+                   "download when absent).")
+@click.option("--views", default=24, show_default=True, type=int,
+              help="Views per object in the split lists (as vipc generate --views).")
+@click.option("--no-progress", is_flag=True)
+def corpus(out, debs, views, no_progress):
+    """Build the open real-mesh corpus: openly licensed models from Debian packages, in the
+    ShapeNetCore v2 layout, with a fixed test split (docs/CORPUS.md).
+
+    Then: vipc generate --meshes OUT --train-fraction 1 ... and vipc shard --split-lists
+    train=OUT/splits/train_list.txt,... (docs/CORPUS.md gives the whole recipe).
+    """
+    from .generation.corpus import CorpusError, build_corpus
+
+    try:
+        build_corpus(out, debs, views=views, progress=not no_progress,
+                     log=lambda m: click.echo(m, err=True))
+    except CorpusError as e:
+        raise click.ClickException(str(e)) from None
+
+
+@main.command("corpus-sheets")
+@click.argument("corpus_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("tree", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder of the sheets, one <category>.png each.")
+def corpus_sheets(corpus_dir, tree, out):
+    """Contact sheets of a corpus per category, from TREE (what vipc generate made of it): the
+    picture on which the category table is reviewed."""
+    from .generation.corpus import category_sheets
+
+    for path in category_sheets(corpus_dir, tree, out):
+        click.echo(path)
+
+
 if __name__ == "__main__":
     main()

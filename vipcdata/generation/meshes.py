@@ -77,7 +77,8 @@ def _source_for(path: Path, category: str | None) -> MeshSource:
     if path.name == "model.obj" and _is_synset(path.parent.parent.name):
         return MeshSource(path, category_synset(category) if category else
                           path.parent.parent.name, path.parent.name)
-    if path.name == "model_normalized.obj" and path.parent.name == "models":
+    # Any mesh format named model_normalized under models/ (the open corpus writes .glb there).
+    if path.stem == "model_normalized" and path.parent.name == "models":
         model_dir = path.parent.parent
         return MeshSource(path, category_synset(category) if category else
                           model_dir.parent.name, model_dir.name)
