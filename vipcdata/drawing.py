@@ -15,16 +15,19 @@ BG = 235  # light grey: tiles stay readable over black renders
 
 
 def draw_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                radius: int = 1) -> np.ndarray:
+                radius: int = 1, colors: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 picture of (N, 3) camera-frame points, near points drawn over far ones,
-    coloured by depth."""
+    coloured by depth, or with (N, 3) uint8 RGB ``colors`` shaded by depth (far points darker)."""
     uv, z = project(points_cam, K, np.eye(3), np.zeros(3))
     img = np.full((height, width, 3), BG, np.uint8)
     if len(z) == 0:
         return img
     zn = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
-    colors = cv2.applyColorMap(np.round(255 * (1 - zn)).astype(np.uint8)[:, None],
-                               cv2.COLORMAP_VIRIDIS)[:, 0, ::-1]
+    if colors is None:
+        colors = cv2.applyColorMap(np.round(255 * (1 - zn)).astype(np.uint8)[:, None],
+                                   cv2.COLORMAP_VIRIDIS)[:, 0, ::-1]
+    else:
+        colors = np.round(np.asarray(colors, np.float64) * (1 - 0.45 * zn[:, None])).astype(np.uint8)
     order = np.argsort(-z)  # far first, near painted last
     cols = np.round(uv[order, 0]).astype(int)
     rows = np.round(uv[order, 1]).astype(int)
@@ -77,15 +80,52 @@ def to_rgb(img: np.ndarray) -> np.ndarray:
                                                       "black"), 0, -1))
 
 
-def comparison_picture(partial: np.ndarray, completed: np.ndarray, size: int = 320) -> np.ndarray:
-    """(size, 2 size, 3) uint8 RGB: the (N, 3) partial (left) and the (M, 3) completion (right)
-    seen from the same three-quarter camera, each captioned with its point count."""
-    view = make_view(45.0, 25.0, 0.8, CameraSampling(), size, size)
-    panels = []
-    for name, pts in (("partial", partial), ("completion", completed)):
-        cam = np.asarray(pts, np.float64) @ view.R.T + view.t
-        img = draw_points(cam, view.K, size, size, radius=2)
-        cv2.putText(img, f"{name} ({len(pts)})", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (20, 20, 20), 1, cv2.LINE_AA)
-        panels.append(img)
-    return np.concatenate(panels, axis=1)
+KEPT, ADDED, TRUTH = (70, 110, 170), (235, 120, 20), (60, 150, 80)  # RGB of the picture's points
+
+
+def nearest_distances(a: np.ndarray, b: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """(N,) float distance from each of the (N, 3) points ``a`` to its nearest of the (M, 3)
+    points ``b`` (exact; in chunks of ``chunk`` rows to bound memory)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    out = np.empty(len(a))
+    for i in range(0, len(a), chunk):
+        d2 = ((a[i:i + chunk, None, :] - b[None, :, :]) ** 2).sum(-1)
+        out[i:i + chunk] = np.sqrt(d2.min(axis=1))
+    return out
+
+
+def added_points(partial: np.ndarray, completed: np.ndarray) -> np.ndarray:
+    """(M,) bool: the points of the (M, 3) ``completed`` cloud that are not on the (N, 3)
+    ``partial``: farther from it than twice the partial's median point spacing."""
+    partial = np.asarray(partial, np.float64)
+    d2 = ((partial[:, None, :] - partial[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    spacing = float(np.median(np.sqrt(d2.min(axis=1)))) if len(partial) > 1 else 0.0
+    return nearest_distances(completed, partial) > 2 * spacing
+
+
+def comparison_picture(partial: np.ndarray, completed: np.ndarray, gt: np.ndarray | None = None,
+                       size: int = 240, azimuths: tuple[float, ...] = (45.0, 165.0, 285.0)
+                       ) -> np.ndarray:
+    """(len(azimuths) size, 2 or 3 size, 3) uint8 RGB, one row per view (azimuth in degrees,
+    25 degrees up): the (N, 3) partial, the (M, 3) completion with the points the network added
+    (:func:`added_points`) in orange over the kept ones in blue, and the (K, 3) ground truth in
+    green when it is known. All in the partial's frame, captioned with their point counts."""
+    added = added_points(partial, completed)
+    clouds = [("partial", np.asarray(partial), np.tile(KEPT, (len(partial), 1))),
+              (f"completion: {int(added.sum())} added", np.asarray(completed),
+               np.where(added[:, None], ADDED, KEPT))]
+    if gt is not None:
+        clouds.append(("ground truth", np.asarray(gt), np.tile(TRUTH, (len(gt), 1))))
+    rows = []
+    for azimuth in azimuths:
+        view = make_view(azimuth, 25.0, 0.8, CameraSampling(), size, size)
+        panels = []
+        for name, pts, colors in clouds:
+            cam = np.asarray(pts, np.float64) @ view.R.T + view.t
+            img = draw_points(cam, view.K, size, size, radius=2, colors=colors)
+            cv2.putText(img, f"{name} ({len(pts)})", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (20, 20, 20), 1, cv2.LINE_AA)
+            panels.append(img)
+        rows.append(np.concatenate(panels, axis=1))
+    return np.concatenate(rows, axis=0)

@@ -251,6 +251,46 @@ def test_ac_polygons_only_keeps_exactly_the_polygons():
         corpus.ac_polygons_only("numsurf 2\nSURF 0x10\nrefs 3\n0 0 0\n")
 
 
+def ac_textured(parts: int) -> str:
+    """``parts`` quads on one texture, side by side, and one quad in a plain colour."""
+    objects = []
+    for k in range(parts + 1):
+        texture = 'texture "skin.png"\n' if k < parts else ""
+        objects.append(f'OBJECT poly\nname "p{k}"\n{texture}numvert 4\n'
+                       + "".join(f"{x + 3 * k} {y} 0\n" for x, y in ((0, 0), (2, 0), (2, 1), (0, 1)))
+                       + f"numsurf 1\nSURF 0x10\nmat {int(k == parts)}\nrefs 4\n"
+                       "0 0 0\n1 1 0\n2 1 1\n3 0 1\nkids 0\n")
+    return ("AC3Db\n"
+            'MATERIAL "white" rgb 1 1 1  amb 0.2 0.2 0.2  emis 0 0 0  spec 0 0 0  shi 10  trans 0\n'
+            'MATERIAL "blue" rgb 0 0 1  amb 0.2 0.2 0.2  emis 0 0 0  spec 0 0 0  shi 10  trans 0\n'
+            f"OBJECT world\nkids {parts + 1}\n" + "".join(objects))
+
+
+def test_ac3d_parts_on_one_texture_become_one_mesh_with_a_bounded_texture(tmp_path, monkeypatch):
+    from PIL import Image
+
+    root = tmp_path / "root"
+    folder = root / "pkg" / "plane"
+    folder.mkdir(parents=True)
+    (folder / "plane.ac").write_text(ac_textured(5))
+    Image.new("RGB", (64, 32), (200, 10, 10)).save(folder / "skin.png")
+    monkeypatch.setattr(corpus, "MAX_TEXTURE", 16)
+    c = corpus.Candidate(key="pkg/plane/plane", name="plane", package="pkg", library="plane",
+                         model_id="plane", file="pkg/plane/plane.ac")
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    corpus.write_ac_model(c, root, dest)
+    scene = trimesh.load(dest / "model_normalized.glb", force="scene")
+    meshes = list(scene.geometry.values())
+    assert len(meshes) == 2  # the five textured parts merged, the blue one apart
+    textured = [m for m in meshes if isinstance(m.visual, trimesh.visual.TextureVisuals)]
+    assert len(textured) == 1 and len(textured[0].faces) == 10
+    assert textured[0].visual.material.baseColorTexture.size == (16, 8)
+    plain = [m for m in meshes if m not in textured][0]
+    assert tuple(plain.visual.face_colors[0][:3]) == (0, 0, 255)
+    assert sum(m.area for m in meshes) == pytest.approx(12.0)
+
+
 def test_catalog_rotation_matches_matrix_product():
     R = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
     rng = np.random.default_rng(3)

@@ -25,9 +25,12 @@ import numpy as np
 from .. import layout
 from ..layout import ObjectKey
 from .debs import DebError, extract_data, fetch_deb
-from .meshes import MESH_SUFFIXES
+from .meshes import MAX_TEXTURE, MESH_SUFFIXES
 
 SCHEMA_VERSION = 1
+# Bumped whenever write_sh3f_model or write_ac_model writes other bytes, so a rebuild redoes
+# the models an older converter wrote.
+CONVERTER_VERSION = 2
 MAPPING_FILE = Path(__file__).with_name("corpus_categories.tsv")
 # Every model of these two Sweet Home 3D libraries is the test split, whatever its category.
 TEST_LIBRARIES = ("BlendSwap-CC-0", "BlendSwap-CC-BY")
@@ -302,6 +305,21 @@ def ac_polygons_only(text: str) -> str:
     return "".join(out)
 
 
+def _read_texture(path: Path):
+    """A texture as an RGBA PIL image no larger than the renderer takes (``MAX_TEXTURE``), or
+    None when Pillow cannot read it (the parts then keep their material's colour)."""
+    from PIL import Image
+
+    try:
+        image = Image.open(path).convert("RGBA")
+    except (OSError, ValueError):
+        return None
+    if max(image.size) > MAX_TEXTURE:
+        f = MAX_TEXTURE / max(image.size)
+        image = image.resize((max(1, round(image.width * f)), max(1, round(image.height * f))))
+    return image
+
+
 def write_ac_model(c: Candidate, root: Path, dest: Path) -> None:
     """Convert an AC3D model with Assimp (the ``assimp-py`` package) into
     ``dest/model_normalized.glb``, with its diffuse colours and the textures Pillow can read."""
@@ -311,7 +329,6 @@ def write_ac_model(c: Candidate, root: Path, dest: Path) -> None:
         raise CorpusError("AC3D models need the assimp-py package: pip install "
                           "'vipc-toolkit[corpus]'") from None
     import trimesh
-    from PIL import Image
 
     path = root / c.file
     # The binding refuses a whole file that has one line among its surfaces, so the lines go
@@ -327,7 +344,10 @@ def write_ac_model(c: Candidate, root: Path, dest: Path) -> None:
         scene = assimp_py.import_file(str(polygons), flags)
     except Exception as e:  # the binding raises bare RuntimeErrors for bad files
         raise CorpusError(f"{c.file}: Assimp cannot read it ({e})") from None
-    meshes, images = [], {}
+    # One mesh per texture or colour: aircraft have a hundred parts on one atlas, and a part
+    # each would make the renderer upload the atlas a hundred times.
+    groups: dict[tuple, list] = {}
+    images = {}
     for m in scene.meshes:
         if m.num_indices != 3 * m.num_faces or m.num_faces == 0:
             continue  # lines and points: no surface
@@ -335,18 +355,26 @@ def write_ac_model(c: Candidate, root: Path, dest: Path) -> None:
         f = np.asarray(m.indices, np.int64).reshape(-1, 3)
         mat = scene.materials[m.material_index] if scene.materials else {}
         colour = np.clip(np.array(list(mat.get("COLOR_DIFFUSE", [0.7] * 3))[:3] + [1.0]), 0, 1)
-        visual = trimesh.visual.ColorVisuals(
-            face_colors=np.tile(np.round(255 * colour).astype(np.uint8), (len(f), 1)))
+        key, uv = ("colour", tuple(np.round(255 * colour).astype(int))), None
         tex = (mat.get("TEXTURES", {}).get(assimp_py.TextureType_DIFFUSE) or [None])[0]
         if tex and m.texcoords and m.num_uv_components[0] == 2:
             if tex not in images:
-                try:
-                    images[tex] = Image.open(path.parent / tex).convert("RGBA")
-                except (OSError, ValueError):
-                    images[tex] = None
+                images[tex] = _read_texture(path.parent / tex)
+            uv = np.asarray(m.texcoords[0], np.float64).reshape(len(v), -1)[:, :2]
             if images[tex] is not None:
-                uv = np.asarray(m.texcoords[0], np.float64).reshape(-1, 2)
-                visual = trimesh.visual.TextureVisuals(uv=uv, image=images[tex])
+                key = ("texture", tex)
+        groups.setdefault(key, []).append((v, f, uv))
+    meshes = []
+    for (kind, value), items in groups.items():
+        offsets = np.cumsum([0] + [len(v) for v, _, _ in items])
+        v = np.concatenate([v for v, _, _ in items])
+        f = np.concatenate([f + o for (_, f, _), o in zip(items, offsets)])
+        if kind == "texture":
+            visual = trimesh.visual.TextureVisuals(
+                uv=np.concatenate([uv for _, _, uv in items]), image=images[value])
+        else:
+            visual = trimesh.visual.ColorVisuals(
+                face_colors=np.tile(np.array([*value], np.uint8), (len(f), 1)))
         meshes.append(trimesh.Trimesh(v, f, visual=visual, process=False))
     if not meshes:
         raise CorpusError(f"{c.file}: no triangles (only lines or points)")
@@ -446,10 +474,10 @@ def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FI
                                            if k in ("key", "name", "package", "library",
                                                     "licence", "creator")},
                       "source_file": c.file + (f"!{c.member}" if c.member else "")}
-            record["sha256"] = digest
+            record.update(sha256=digest, converter=CONVERTER_VERSION)
             existing = final.parent / "source.json"
             previous = json.loads(existing.read_text()) if existing.is_file() else None
-            if previous is None or previous.get("sha256") != digest:  # new, or a new version
+            if previous is None or any(previous.get(k) != record[k] for k in ("sha256", "converter")):
                 staging = work / c.model_id / "models"
                 staging.mkdir(parents=True)
                 try:

@@ -15,6 +15,8 @@ import trimesh
 from ..layout import SYNSETS, category_id
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+# Largest texture side the renderer gets: views are a few hundred pixels wide.
+MAX_TEXTURE = 1024
 MAX_EXTENT = 1e6   # bounding-box diagonal limits, in the file's own units
 MIN_EXTENT = 1e-9
 
@@ -206,12 +208,50 @@ def load_parts(path: Path) -> list[trimesh.Trimesh]:
         name = _FORMAT_NAMES.get(path.suffix.lower(), path.suffix)
         raise MeshError(f"{path}: truncated or corrupt {name} data ({type(e).__name__}: {e})") from None
     geometry = loaded.dump(concatenate=False)
-    parts = [g for g in geometry if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    parts = [_without_unmapped_texture(g) for g in geometry
+             if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    _fit_textures(parts)
     if not parts:
         if geometry:
             raise MeshError(f"{path}: no faces (only points or lines)")
         raise MeshError(f"{path}: empty (no geometry)")
     return parts
+
+
+def _without_unmapped_texture(part: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A part whose material has a texture but which has no texture coordinates for it (real
+    OBJ files have them) gets one flat colour, the texture's mean: the renderer's shader would
+    need the coordinates."""
+    visual = part.visual
+    if not isinstance(visual, trimesh.visual.TextureVisuals):
+        return part
+    image = getattr(visual.material, "image", None) or getattr(visual.material, "baseColorTexture", None)
+    if image is None or (visual.uv is not None and len(visual.uv) == len(part.vertices)):
+        return part
+    rgba = np.asarray(image.convert("RGBA"), np.float64).reshape(-1, 4).mean(axis=0)
+    part = part.copy()
+    part.visual = trimesh.visual.ColorVisuals(
+        part, face_colors=np.tile(np.round(rgba).astype(np.uint8), (len(part.faces), 1)))
+    return part
+
+
+def _fit_textures(parts: list[trimesh.Trimesh], max_side: int = MAX_TEXTURE) -> None:
+    """Shrink, in place, every texture larger than ``max_side`` pixels (aspect kept; one
+    shrunk copy per image, so parts that share an image still share it). The renderer uploads a
+    texture per part: dozens of parts with one 4096-pixel atlas took gigabytes and minutes per
+    object, for views of a few hundred pixels."""
+    shrunk = {}
+    for part in parts:
+        material = getattr(part.visual, "material", None)
+        for attr in ("image", "baseColorTexture"):
+            image = getattr(material, attr, None)
+            if image is None or max(image.size) <= max_side:
+                continue
+            if id(image) not in shrunk:
+                f = max_side / max(image.size)
+                shrunk[id(image)] = (image, image.resize(
+                    (max(1, round(image.width * f)), max(1, round(image.height * f)))))
+            setattr(material, attr, shrunk[id(image)][1])
 
 
 def prepare_object(parts: list[trimesh.Trimesh], name: str) -> Object3D:
