@@ -13,7 +13,7 @@ from .executors import EXECUTORS, Executor, start
 from .generation import procedural
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
-from .storage.codec import IMAGE_FORMATS
+from .storage.codec import IMAGE_FORMATS, IMAGE_LAYOUTS
 from .storage.shards import ORDERS
 
 
@@ -211,6 +211,11 @@ def preview(target, out, views, objects):
               type=click.Choice(IMAGE_FORMATS),
               help="png, or raw uint8 arrays: no decoding when loading, ~4.7x the bytes "
                    "(WebDataset only).")
+@click.option("--image-layout", default="planar", show_default=True,
+              type=click.Choice(IMAGE_LAYOUTS),
+              help="PNG images: planar (each view's RGB(A) planes cropped and stacked in one "
+                   "greyscale PNG: the fast path) or standard (plain per-view RGBA PNGs that "
+                   "any viewer and WebDataset's own decoders read; slower to load).")
 @click.option("--depth", is_flag=True,
               help="Also store every view's depth map (trees of `vipc generate` only): for "
                    "sensor partials at load time (xmfnet train/eval --sensor).")
@@ -223,9 +228,13 @@ def preview(target, out, views, objects):
 @click.option("--no-progress", is_flag=True)
 @executor_options
 def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, maxcount,
-          image_size, image_format, depth, order, seed, workers, no_progress, executor_kind,
-          ray_address, ray_cpus_per_task):
-    """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split."""
+          image_size, image_format, image_layout, depth, order, seed, workers, no_progress,
+          executor_kind, ray_address, ray_cpus_per_task):
+    """Pack a tree into WebDataset shards and/or HDF5, one sample per object, per split.
+
+    \b
+    Layout: <split>-NNNNNN.tar (a sample per object) + <split>.json; docs/FORMAT.md
+    """
     from .storage.remote import is_url
     from .storage.shards import ShardConfig, parse_size, shard_tree
     from .storage.tree import SplitSpec, default_split, resolve_categories, split_name
@@ -249,7 +258,7 @@ def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, m
         formats = ("webdataset", "hdf5") if fmt == "both" else (fmt,)
         cfg = ShardConfig(formats=formats, maxsize=parse_size(maxsize), maxcount=maxcount,
                           image_size=image_size, image_format=image_format, split=spec,
-                          depth=depth, order=order)
+                          depth=depth, order=order, image_layout=image_layout)
         if staging and not is_url(out):
             raise ValueError("--staging is for an fsspec URL --out")
         executor = _executor(executor_kind, workers, ray_address, ray_cpus_per_task)
@@ -263,7 +272,8 @@ def shard(src, out, staging, fmt, split_lists, by_object, categories, maxsize, m
 
 @main.command("repair-pickles")
 @click.argument("tree", type=click.Path(exists=True, file_okay=False, path_type=Path))
-def repair_pickles(tree):
+@click.option("--no-progress", is_flag=True)
+def repair_pickles(tree, no_progress):
     """Make a tree's .dat pickles loadable under numpy 1.x too.
 
     Trees written by earlier versions under numpy >= 2 name numpy._core, which numpy < 1.26
@@ -276,7 +286,7 @@ def repair_pickles(tree):
     if not files:
         raise click.UsageError(f"{tree}: no .dat files under {layout.PARTIAL_DIR}/ or {layout.GT_DIR}/")
     fixed = failed = 0
-    for path in tqdm(files, desc="repair", unit="file"):
+    for path in tqdm(files, desc="repair", unit="file", disable=no_progress):
         try:
             fixed += layout.repair_dat(path)
         except OSError as e:

@@ -286,13 +286,15 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
 @click.option("--seed", default=0, show_default=True, type=int,
               help="View pairing seed (fixed: the table is deterministic).")
 @click.option("--device", default=None)
+@click.option("--no-progress", is_flag=True)
 @realism_options
 @reading_options
 @click.option("--sensor", default="none", show_default=True,
               help=SENSOR_HELP + " The noise is the generation's: the scores equal those on "
                                  "a `vipc generate --sensor` tree.")
 def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size, workers, seed,
-             device, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size, sensor):
+             device, no_progress, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size,
+             sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
     (seeded: the same perturbations for every model); --sensor on sensor partials.
@@ -320,7 +322,8 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size
     except SpecError as e:
         raise _usage_error(e) from None
     with _data_errors(on_corrupt):
-        report = evaluate_model(model, loader, device=device, progress=ctx.is_main, gt=gt)
+        report = evaluate_model(model, loader, device=device,
+                                progress=ctx.is_main and not no_progress, gt=gt)
     if ctx.distributed:
         report = EvalReport(gather_lists(report.samples, ctx), report.threshold, gt=report.gt)
     if ctx.is_main:

@@ -46,6 +46,9 @@ def describe_sample(sample: codec.ObjectSample) -> list[str]:
     if sample.raw:  # as stored: RGB(A) planes, bit-packed silhouettes
         lines.append(f"    {'images':<13} {fmt:<8} {tuple(img.shape)} x {sample.views} "
                      f"(uint8 {channels} planes)")
+    elif sample.standard:
+        lines.append(f"    {'image_VV':<13} {fmt:<8} {img.shape[1:] + img.shape[:1]} x "
+                     f"{sample.views} (uint8 {channels}, plain PNGs: the standard layout)")
     else:
         lines.append(f"    {'image_VV':<13} {fmt:<8} {tuple(img.shape)} x {sample.views} "
                      f"(uint8 {channels} planes, each PNG its nonzero box)")

@@ -26,12 +26,17 @@ from ..images import decode_depth
 
 SCHEMA_VERSION = 4  # PNG planes (the default, ``vipc shard --image-format png``)
 RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
-SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION)
+STANDARD_SCHEMA_VERSION = 5  # plain per-view RGB(A) PNGs (``--image-layout standard``)
+SCHEMA_VERSIONS = (SCHEMA_VERSION, RAW_SCHEMA_VERSION, STANDARD_SCHEMA_VERSION)
 RESHARD = "re-run `vipc shard` to write schema 4"
 RETIRED_SCHEMAS = {1: f"PNG images in BGR(A) pixel order; {RESHARD}",
                    2: "raw images in (V, S, S, C) BGR(A) pixel order; re-run "
                       "`vipc shard --image-format raw` to write schema 3"}
 IMAGE_FORMATS = ("png", "raw")
+# How a PNG sample stores a view's image: ``planar`` (the default: the RGB(A) planes cropped to
+# their nonzero box, stacked in one greyscale PNG, the loaders' fast path) or ``standard`` (one
+# plain S x S RGB(A) PNG that any viewer and WebDataset's own decoders read as the image).
+IMAGE_LAYOUTS = ("planar", "standard")
 RAW_IMAGES = "images.npy"  # (V, C, S, S) uint8 RGB(A) planes, straight alpha
 RAW_SILHOUETTES = "silhouettes.npy"  # (V, S, ceil(S / 8)) uint8: np.packbits of {0, 1} rows
 # Decoding is the loaders' largest cost. A view's image is stored as its RGB(A) planes, cropped
@@ -229,8 +234,8 @@ def decode_png(data, what: str) -> np.ndarray:
     return img
 
 
-def encode_object(obj, image_format: str = "png",
-                  generation_seed: int | None = None) -> list[tuple[str, bytes]]:
+def encode_object(obj, image_format: str = "png", generation_seed: int | None = None,
+                  image_layout: str = "planar") -> list[tuple[str, bytes]]:
     """Fields of one object sample in a fixed order (tar member order).
 
     Args:
@@ -243,16 +248,24 @@ def encode_object(obj, image_format: str = "png",
             bytes (docs/BENCHMARKS.md), no decoding at load time).
         generation_seed: the tree's ``vipc generate --seed``, recorded with depth maps (the
             seed of its sensor streams, :func:`vipcdata.sensors.sensor_key`).
+        image_layout: with ``png``: ``planar`` (schema 4, above) or ``standard`` (schema 5: per
+            view a plain S x S RGB(A) PNG, straight alpha, ``meta["image_layout"]`` says so).
     Returns:
         [(field, payload)], ``meta.json`` first, then arrays, cameras, images, silhouettes,
         depth maps.
     """
     if image_format not in IMAGE_FORMATS:
         raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+    if image_layout not in IMAGE_LAYOUTS:
+        raise ValueError(f"image_layout must be one of {IMAGE_LAYOUTS}, got {image_layout!r}")
     raw = image_format == "raw"
+    standard = image_layout == "standard"
+    if raw and standard:
+        raise ValueError("image_layout 'standard' is for PNG images (image_format 'png')")
     views = len(obj.images)
     meta = {
-        "schema_version": RAW_SCHEMA_VERSION if raw else SCHEMA_VERSION,
+        "schema_version": RAW_SCHEMA_VERSION if raw else
+        STANDARD_SCHEMA_VERSION if standard else SCHEMA_VERSION,
         "synset": obj.key.synset, "model": obj.key.model,
         "category": obj.category, "views": views, "listed_views": list(obj.listed_views),
         "partial_counts": [len(p) for p in obj.partials], "gt_counts": [len(g) for g in obj.gts],
@@ -263,6 +276,9 @@ def encode_object(obj, image_format: str = "png",
     }
     if raw:
         meta["image_format"] = "raw"
+    elif standard:
+        meta["image_layout"] = "standard"
+        encoded = [(png_bytes(img), None) for img in obj.images]  # cv2 order: an RGB(A) PNG
     else:
         encoded = [plane_png(to_planes(img)) for img in obj.images]
         meta["image_boxes"] = [box for _, box in encoded]
@@ -310,8 +326,8 @@ class ObjectSample:
         metadata: (V, 5) float64 rows az, el, inplane, distance ratio, fov (degrees).
         K, R, t: (V, 3, 3), (V, 3, 3), (V, 3) float64 world->camera, or None (public release:
             derived at load time, see :class:`vipcdata.storage.tree.ReleaseCameras`).
-        images: V PNG payloads (uint8 BGR or BGRA once decoded), or V (C, S, S) uint8 RGB(A)
-            planes (raw samples).
+        images: V PNG payloads (the planar crops of schema 4, or plain S x S RGB(A) PNGs of
+            schema 5), or V (C, S, S) uint8 RGB(A) planes (raw samples).
         silhouettes: V PNG payloads (uint8 0/255), V (S, ceil(S / 8)) bit-packed uint8 rows
             (raw samples), or None.
         source: where the sample came from (shard URL or HDF5 path), for error messages.
@@ -343,6 +359,11 @@ class ObjectSample:
     def raw(self) -> bool:
         """Images and silhouettes are arrays (``image_format`` raw), not PNG payloads."""
         return self.meta.get("image_format", "png") == "raw"
+
+    @property
+    def standard(self) -> bool:
+        """Images are plain per-view RGB(A) PNGs (``image_layout`` standard, schema 5)."""
+        return self.meta.get("image_layout", "planar") == "standard"
 
     @property
     def listed_views(self) -> list[int]:
@@ -388,10 +409,18 @@ class ObjectSample:
 
     def plane_crop(self, v: int) -> tuple[np.ndarray, tuple[int, int]]:
         """View v's RGB(A) planes inside the box outside which every value is 0, as stored:
-        (3|4, h, w) uint8 and the box's corner (y0, x0) (raw samples: the whole image)."""
+        (3|4, h, w) uint8 and the box's corner (y0, x0) (raw and standard samples: the whole
+        image)."""
         if self.raw:
             return self.images[v], (0, 0)
         what = f"{self.source}: {self.key}.{image_field(v)}"
+        if self.standard:
+            img = decode_png(self.images[v], what)
+            size, c = int(self.meta["image_size"]), int(self.meta["image_channels"])
+            if img.shape != (size, size, c) or img.dtype != np.uint8:
+                raise SampleError(f"{what}: PNG is {img.shape} {img.dtype}, expected "
+                                  f"{(size, size, c)} uint8")
+            return to_planes(img), (0, 0)
         y0, x0, h, w = self.meta["image_boxes"][v]
         c = int(self.meta["image_channels"])
         crop = _png_pixels(self.images[v], what, bilevel=False)

@@ -56,6 +56,9 @@ class ShardConfig:
         image_size: side of the stored images; 137x137 release images are resized (0: keep).
         image_format: ``png`` (default) or ``raw`` (uint8 arrays: no decoding when loading,
             several times the bytes; WebDataset only), see docs/FORMAT.md.
+        image_layout: with ``png``: ``planar`` (default: cropped planes, the fast path) or
+            ``standard`` (plain per-view RGB(A) PNGs that viewers and other pipelines read as
+            the image; slower to load, docs/BENCHMARKS.md).
         split: which objects/views go into which split.
         depth: also store every view's depth map (trees of `vipc generate` only; for sensor
             partials at load time, ``PairConfig.sensor``).
@@ -74,6 +77,7 @@ class ShardConfig:
     split: SplitSpec = field(default_factory=SplitSpec)
     depth: bool = False
     order: str = "shuffled"
+    image_layout: str = "planar"
 
     def __post_init__(self):
         bad = set(self.formats) - {"webdataset", "hdf5"}
@@ -86,6 +90,11 @@ class ShardConfig:
                              f"{self.image_format!r}")
         if self.order not in ORDERS:
             raise ValueError(f"order must be one of {ORDERS}, got {self.order!r}")
+        if self.image_layout not in codec.IMAGE_LAYOUTS:
+            raise ValueError(f"image_layout must be one of {codec.IMAGE_LAYOUTS}, got "
+                             f"{self.image_layout!r}")
+        if self.image_layout == "standard" and self.image_format == "raw":
+            raise ValueError("image_layout 'standard' is for PNG images (image_format 'png')")
         if self.image_format == "raw" and "hdf5" in self.formats:
             raise ValueError("image_format 'raw' is for WebDataset shards only (HDF5 keeps PNG)")
 
@@ -97,8 +106,10 @@ class ShardConfig:
             del d["depth"]
         if self.order == "listed":  # absent, as in shards made before the order was chosen
             del d["order"]
+        if self.image_layout == "planar":  # absent, as in shards made before the choice
+            del d["image_layout"]
         # Sample layouts have changed: shards of another one are not resumed.
-        d["sample_schema_version"] = sample_schema(self.image_format)
+        d["sample_schema_version"] = sample_schema(self.image_format, self.image_layout)
         return d
 
 
@@ -116,9 +127,11 @@ def shuffled_order(split: str, items: list) -> list:
     return sorted(items, key=rank)
 
 
-def sample_schema(image_format: str) -> int:
-    """The object-sample schema version that ``image_format`` writes."""
-    return codec.RAW_SCHEMA_VERSION if image_format == "raw" else codec.SCHEMA_VERSION
+def sample_schema(image_format: str, image_layout: str = "planar") -> int:
+    """The object-sample schema version that ``image_format`` and ``image_layout`` write."""
+    if image_format == "raw":
+        return codec.RAW_SCHEMA_VERSION
+    return codec.STANDARD_SCHEMA_VERSION if image_layout == "standard" else codec.SCHEMA_VERSION
 
 
 def shard_name(split: str, index: int) -> str:
@@ -128,10 +141,10 @@ def shard_name(split: str, index: int) -> str:
 
 def _encode_task(args):
     """Worker: read + encode one object; returns (index, key, fields | None, reason)."""
-    index, root, key, listed, image_size, image_format, seed = args
+    index, root, key, listed, image_size, image_format, seed, image_layout = args
     try:
         obj = read_object(root, key, listed, image_size, depth=seed is not None)
-        return index, key, codec.encode_object(obj, image_format, seed), \
+        return index, key, codec.encode_object(obj, image_format, seed, image_layout), \
             len(obj.listed_views), ""
     except TreeError as e:
         return index, key, None, 0, str(e)
@@ -231,7 +244,8 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
                     for sample in iter_tar(f, rec["url"]):
                         key = sample.pop("__key__")
                         h5.add(key, list(sample.items()))
-        tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format, seed)
+        tasks = [(i, str(src), key, listed, cfg.image_size, cfg.image_format, seed,
+                  cfg.image_layout)
                  for i, (key, listed) in enumerate(items) if i >= start]
         results = map_objects(_encode_task, tasks, executor, ordered=True)  # deterministic
         for index, key, fields, pairs, reason in results:
