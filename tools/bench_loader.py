@@ -11,8 +11,10 @@ Makes (once, cached under --work) two trees and their shards:
   3D-R2N2 scale, fov 25 in the metadata), so the file-by-file reader resizes every image as it
   must on the real release.
 
-Each tree is sharded twice: ``<tree>-shards`` (PNG images, the default, plus HDF5) and
-``<tree>-shards-raw`` (``--image-format raw``: uint8 image arrays, no decoding when loading).
+Each tree is sharded three times: ``<tree>-shards`` (PNG images, the default planar layout, plus
+HDF5), ``<tree>-shards-raw`` (``--image-format raw``: uint8 image arrays, no decoding when
+loading) and ``<tree>-shards-standard`` (``--image-layout standard``: a plain RGB(A) PNG per
+view, decoded by libpng).
 
 For each tree it times one epoch of the train split per round for each loader, the loaders built
 once (persistent workers) and interleaved round by round so that load from other processes hits
@@ -22,6 +24,8 @@ all of them alike:
   view, 2048 random points, black background) through :func:`vipcdata.loaders.make_loader`;
 * ``shards-reference``: the same with ``PairConfig.reference()`` (3,500 points, alpha dropped);
 * ``shards-raw``, ``shards-raw-reference``: the same two over the raw shards;
+* ``shards-standard``, ``shards-standard-reference``: the same two over the standard-layout
+  shards;
 * ``shards-unverified``, ``shards-raw-unverified``: ``shards`` and ``shards-raw`` without the
   size and sha256 checks (``ReadConfig(verify=False)``): the cost of verifying. The records of
   verified files (:mod:`vipcdata.storage.verified`) start empty in every run, so the first round
@@ -99,6 +103,9 @@ def prepare(work: Path, per_category: int, progress: bool,
         shard_tree(tree, Path(f"{tree}-shards-raw"),
                    ShardConfig(maxcount=16, image_format="raw"), workers=workers,
                    progress=progress)
+        shard_tree(tree, Path(f"{tree}-shards-standard"),
+                   ShardConfig(maxcount=16, image_layout="standard"), workers=workers,
+                   progress=progress)
     return trees
 
 
@@ -155,6 +162,9 @@ def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = No
         "shards-raw": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw")),
         "shards-raw-reference": lambda: stream(PairConfig.reference(),
                                                Path(f"{tree}-shards-raw")),
+        "shards-standard": lambda: stream(PairConfig(), Path(f"{tree}-shards-standard")),
+        "shards-standard-reference": lambda: stream(PairConfig.reference(),
+                                                    Path(f"{tree}-shards-standard")),
         "shards-unverified": lambda: stream(PairConfig(), read=ReadConfig(verify=False)),
         "shards-raw-unverified": lambda: stream(PairConfig(), Path(f"{tree}-shards-raw"),
                                                 ReadConfig(verify=False)),
@@ -296,6 +306,15 @@ def bench(tree: Path, names, args, http: str | None = None) -> list[tuple]:
                       f"{rounds:.3f} (per-round median), {first:.3f} (first round); CPU per "
                       f"pair {other} / {checked}: {cmed:.3f} (medians), {cfirst:.3f} "
                       f"(first round)")
+    for name in names:  # the standard image layout against the planar one, same rounds
+        base = name.replace("-standard", "")
+        if base != name and base in rates:
+            med = statistics.median(rates[base]) / statistics.median(rates[name])
+            rounds = statistics.median(a / b for a, b in zip(rates[base], rates[name]))
+            cmed = statistics.median(cpu[name]) / statistics.median(cpu[base])
+            print(f"{tree.name}: {base} (planar) / {name}: pairs/s {med:.3f} (medians), "
+                  f"{rounds:.3f} (per-round median); CPU per pair {name} / {base}: "
+                  f"{cmed:.3f} (medians)")
     for name in names:
         print(f"{tree.name} {name}: CPU ms per pair (loader processes): median "
               f"{statistics.median(cpu[name]):.3f}, rounds " +
