@@ -25,7 +25,7 @@ def check_options(path: Path, record: dict, options: dict) -> None:
     """
     old = record.get("config", {})
     if old != options:
-        diff = sorted(k for k in options if old.get(k) != options[k])
+        diff = sorted(k for k in set(options) | set(old) if old.get(k) != options.get(k))
         raise ValueError(f"{path} was written with other options ({', '.join(diff)} differ); "
                          f"use another --out or the same options")
 
