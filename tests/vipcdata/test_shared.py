@@ -86,7 +86,7 @@ SHARED = {"layout", "cameras", "geometry", "fps_kernel", "images", "drawing", "e
           "sensor_kernel"}
 ALLOWED = {"shared": {"shared"}, "generation": {"shared", "generation"},
            "storage": {"shared", "storage"}, "streaming": {"shared", "storage", "streaming"}}
-TOP = {"cli", "loaders", "pairs", "augment", "__init__"}
+TOP = {"cli", "loaders", "pairs", "augment", "wds", "__init__"}
 
 
 def _group(parts: list[str]) -> str:
@@ -125,14 +125,16 @@ def test_package_layout_has_no_back_edges():
 
 
 def test_stable_public_names_are_the_implementations():
-    from vipcdata import augment, loaders, pairs
+    from vipcdata import augment, loaders, pairs, wds
     from vipcdata.streaming import augment as s_augment
     from vipcdata.streaming import collate, contract, hdf5_dataset, shardlist, stream, transport
     from vipcdata.streaming import loaders as s_loaders
     from vipcdata.streaming import pairs as s_pairs
+    from vipcdata.streaming import wds as s_wds
 
     homes = ((loaders, (stream, shardlist, hdf5_dataset, transport, s_loaders)),
-             (pairs, (s_pairs, collate, contract)), (augment, (s_augment,)))
+             (pairs, (s_pairs, collate, contract)), (augment, (s_augment,)),
+             (wds, (s_wds,)))
     for public, impls in homes:
         assert public.__all__
         for name in public.__all__:
