@@ -11,5 +11,6 @@ The subpackages follow the data, and each imports only the shared modules and ea
   processes or Ray).
 * :mod:`.generation` (`vipc generate`), :mod:`.storage` (`vipc shard`, `vipc inspect`,
   `vipc preview`), :mod:`.streaming` (loaders, pairing, augmentations).
-* Stable public names: :mod:`vipcdata.loaders`, :mod:`vipcdata.pairs`, :mod:`vipcdata.augment`.
+* Stable public names: :mod:`vipcdata.loaders`, :mod:`vipcdata.pairs`, :mod:`vipcdata.augment`,
+  :mod:`vipcdata.wds` (our shards in webdataset, wids and Hugging Face pipelines).
 """
