@@ -145,7 +145,11 @@ def test_unknown_schema_and_bad_raw_payloads_are_refused(raw_ours):
     path = raw_ours / "train-000000.tar"
     raw = next(iter_tar(open(path, "rb"), str(path)))
     meta = json.loads(raw["meta.json"])
-    with pytest.raises(codec.SampleError, match="schema_version 5 is not one of"):
+    with pytest.raises(codec.SampleError, match="schema_version 6 is not one of"):
+        codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 6})
+                             .encode()})
+    # A known version whose layout is another: raw images under the standard layout's 5.
+    with pytest.raises(codec.SampleError, match="schema_version 5 with the images of schema 3"):
         codec.decode_sample({**raw, "meta.json": json.dumps({**meta, "schema_version": 5})
                              .encode()})
     # Schema 2 (interleaved BGR(A) raw images) is refused with what to do about it.

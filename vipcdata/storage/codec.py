@@ -534,6 +534,11 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
         if version not in SCHEMA_VERSIONS:
             raise SampleError(f"{where}: schema_version {version} is not one of "
                               f"{SCHEMA_VERSIONS}")
+        expected = RAW_SCHEMA_VERSION if meta.get("image_format", "png") == "raw" else \
+            STANDARD_SCHEMA_VERSION if meta.get("image_layout") == "standard" else SCHEMA_VERSION
+        if version != expected:
+            raise SampleError(f"{where}: schema_version {version} with the images of schema "
+                              f"{expected} (meta.json's image_format / image_layout)")
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
         cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
                 if name in fields}
