@@ -23,6 +23,7 @@ from test_raw_images import assert_same, raw_ours  # noqa: F401
 from vipcdata import layout
 from vipcdata import wds as vwds
 from vipcdata.loaders import ShardStream, StreamConfig
+from vipcdata.storage import codec
 from vipcdata.storage.codec import SampleError
 from vipcdata.storage.manifest import read_manifest
 from vipcdata.streaming.pairs import PairConfig, PreparedObject
@@ -164,6 +165,16 @@ def test_decode_sample_refuses_images_decoded_by_the_reader(ours_shards):  # noq
         vwds.decode_sample(sample)
 
 
+def test_webdataset_lower_cased_camera_fields_are_not_lost(ours_shards):  # noqa: F811
+    """webdataset hands K.npy over as k.npy: our own decoder refuses a sample of cameras.json
+    without it (rather than deriving other cameras), decode_sample maps the names back."""
+    sample = next(iter(webdataset.WebDataset(urls(ours_shards), shardshuffle=False)))
+    assert "k.npy" in sample and "K.npy" not in sample
+    with pytest.raises(SampleError, match="missing field 'K.npy'"):
+        codec.decode_sample(sample)
+    assert np.array_equal(vwds.decode_sample(sample)["K"], stream_objects(ours_shards)[0].K)
+
+
 @pytest.fixture(scope="module")
 def hf_datasets(tmp_path_factory):
     """Hugging Face datasets, with its caches in a temporary folder and the Hub offline."""
@@ -230,3 +241,30 @@ def test_format_md_snippets_run_and_agree(ours_shards, hf_datasets, tmp_path, mo
         assert np.array_equal(img, first["image"][v]) and np.array_equal(part,
                                                                          first["partial"][v])
     assert np.array_equal(plain["silhouette"], first["silhouette"][0])
+
+
+def test_decode_sample_gives_depth_maps_of_depth_shards(ours_tree, tmp_path):  # noqa: F811
+    """`vipc shard --depth` at another image size: camera z of every view (the tree's codes
+    decoded) with the depth maps' own intrinsics, which differ from the images'."""
+    from vipcdata.images import decode_depth
+    from vipcdata.storage.shards import ShardConfig
+
+    shard(ours_tree, tmp_path, ShardConfig(maxcount=4, image_size=32, depth=True))
+    got = list(webdataset.WebDataset(urls(tmp_path), shardshuffle=False).map(vwds.decode_sample))
+    objs = stream_objects(tmp_path)
+    assert got and len(got) == len(objs)
+    for g, obj in zip(got, objs):
+        assert_is_stream_object(g, obj)
+        assert g["image"].shape[1:3] == (32, 32) and g["depth"].shape[1:] == (64, 64)
+        assert g["depth"].dtype == np.float32 and g["depth_K"].dtype == np.float64
+        key = layout.ObjectKey(obj.synset, obj.model)
+        for v in range(obj.views):
+            code = cv2.imread(str(key.dir(ours_tree, layout.VIEW_DIR) / "depth" /
+                                  f"{v:02d}.png"), cv2.IMREAD_UNCHANGED)
+            assert np.array_equal(g["depth"][v], decode_depth(code, *obj.depth_range(v)))
+            assert np.array_equal(g["depth_K"][v], obj.depth_camera(v))
+            assert not np.array_equal(g["depth_K"][v], g["K"][v])
+    sample = next(iter(webdataset.WebDataset(urls(tmp_path), shardshuffle=False)))
+    del sample["depth_k.npy"]  # lost: the depth maps must not take the images' K
+    with pytest.raises(SampleError, match="missing field 'depth_K.npy'"):
+        vwds.decode_sample(sample)

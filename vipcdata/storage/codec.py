@@ -540,6 +540,12 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
             raise SampleError(f"{where}: schema_version {version} with the images of schema "
                               f"{expected} (meta.json's image_format / image_layout)")
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
+        # Stored cameras are not to be replaced by derived ones, nor the depth maps' by K.
+        needed = CAMERA_FIELDS if meta.get("cameras") == "cameras.json" else ()
+        if "depth_boxes" in meta and meta.get("depth_size") != meta.get("image_size"):
+            needed += (DEPTH_K,)
+        for name in needed:
+            _need(fields, name, where)
         cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
                 if name in fields}
     except SampleError:

@@ -35,8 +35,9 @@ NPY_DTYPES = {"partial.npy": np.float32, "gt.npy": np.float32, "metadata.npy": n
               codec.DEPTH_K: np.float64, codec.RAW_IMAGES: np.uint8,
               codec.RAW_SILHOUETTES: np.uint8}
 _BYTES = (bytes, bytearray, memoryview)
-# webdataset lower-cases field names by default: K.npy arrives as k.npy.
-_CANONICAL = {name.lower(): name for name in codec.CAMERA_FIELDS}
+# webdataset lower-cases field names by default: K.npy arrives as k.npy, depth_K.npy as
+# depth_k.npy.
+_CANONICAL = {name.lower(): name for name in codec.CAMERA_FIELDS + (codec.DEPTH_K,)}
 
 
 def sample_fields(sample: dict) -> dict:
