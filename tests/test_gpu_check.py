@@ -123,7 +123,7 @@ def test_checks_refuse_a_payload_over_the_limit(checkout, monkeypatch):
 def test_the_device_call_fits_the_tool():
     call = payload.call()
     assert len(call["command"]) <= payload.COMMAND_LIMIT
-    assert payload.STAGE_BUDGET_S < call["timeout_s"] <= 600
+    assert 0 < payload.stage_budget() < call["timeout_s"] <= 600
     ignored = subprocess.run(["git", "check-ignore", *call["carry"]], cwd=ROOT, capture_output=True, text=True)
     assert ignored.stdout.split() == call["carry"]  # carried, so not sent twice nor committed
     install = payload.PARTS["install"]
@@ -138,6 +138,7 @@ def _run_script(tmp_path, budget: int) -> Path:
     env = {**os.environ, "OUT": str(out), "TMPDIR": str(tmp), "GPU_CHECK_BUDGET": str(budget),
            "PY": sys.executable, "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": str(ROOT)}
     env.pop("GPU_CHECK_KEEP", None)
+    env.pop("GPU_CHECK_SCALE", None)
     got = subprocess.run(["bash", str(SCRIPT), "run"], env=env, capture_output=True, text=True, timeout=120)
     assert got.returncode == 0, got.stderr
     assert list(tmp.iterdir()) == []  # the work folder is gone

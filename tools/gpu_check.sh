@@ -12,7 +12,7 @@
 #
 # run: CUDA checks first, EGL rendering last; every stage runs on its own under a timeout, a
 # failing stage does not stop the others, and no stage starts once GPU_CHECK_BUDGET seconds
-# (default 300) are spent. Without CUDA the CUDA stages are skipped and say so; training and
+# (default 300, the script's BUDGET line) are spent. Without CUDA the CUDA stages are skipped and say so; training and
 # evaluation then run on the CPU. The stages work in a scratch folder; $OUT (default gpu_check)
 # gets three files: summary.json, summary.md and stages.log (the device tool returns 8 at most).
 set -uo pipefail
@@ -26,7 +26,10 @@ esac
 
 PY=${PY:-python3}
 OUT=${OUT:-gpu_check}
-BUDGET=${GPU_CHECK_BUDGET:-300}
+# The stages' time limits and the budget are the device's, times GPU_CHECK_SCALE (the dry run's
+# CPU stand-in on a shared machine of 2 cores is slower; a skipped CUDA stage costs nothing).
+SCALE=${GPU_CHECK_SCALE:-1}
+BUDGET=$((${GPU_CHECK_BUDGET:-300} * SCALE))  # tools/gpu_payload.py reads this default for the call's timeout
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/gpu_check.XXXXXX")  # data, runs, logs; kept with GPU_CHECK_KEEP=1
 [ -n "${GPU_CHECK_KEEP:-}" ] || trap 'rm -rf "$WORK"' EXIT
 mkdir -p "$OUT"
@@ -42,7 +45,7 @@ echo "gpu_check: device ${DEV}, budget ${BUDGET}s, work folder $WORK" >&2
 # its output in WORK/NAME.log, one line in WORK/stages.tsv (name, exit code, seconds, note: the
 # NOTE variable); --cuda: skipped without CUDA
 stage() {
-  local name=$1 limit=$2 left=$((deadline - SECONDS))
+  local name=$1 limit=$(($2 * SCALE)) left=$((deadline - SECONDS))
   shift 2
   if [ "$1" = --cuda ]; then
     shift

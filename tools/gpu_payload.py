@@ -18,8 +18,9 @@ for one, every requirement of a carried wheel is carried or already on the devic
 `carry` does), makes a Python 3.12 venv that holds tools/gpu_device_has.txt and nothing else
 (torch: PyPI's build, which runs without a GPU), and runs the call's command there with no GPU
 visible: the same pip line installs the wheels into a scratch --target folder with that folder
-and the checkout on PYTHONPATH, then every stage runs, the CUDA ones skipped and saying so. Only
-the debs are not unpacked (that writes into /). Standard library and pip only: it runs with any
+and the checkout on PYTHONPATH, then every stage runs, the CUDA ones skipped and saying so, under
+stage limits and a budget DRY_SCALE times the device's (GPU_CHECK_SCALE). Only the debs are not
+unpacked (that writes into /): this machine's own GL libraries render instead. Standard library and pip only: it runs with any
 python3 that has pip.
 """
 
@@ -55,8 +56,18 @@ DEVICE_MARKERS = {"python_version": "3.12", "python_full_version": "3.12.3", "sy
 DRY_PYTHON = "/root/.pyenv/versions/3.12.1/bin/python"  # a Python 3.12 here (override: --python)
 DRY_TORCH = "torch==2.13.0"
 DRY_VENV = Path.home() / ".cache" / "vipc-toolkit" / "gpu-dryrun-venv"  # 5 GB, kept between runs
-STAGE_BUDGET_S = 300  # the stages' own deadline (tools/gpu_check.sh run stops starting stages)
-TIMEOUT_S = STAGE_BUDGET_S + 90  # install and summary on top; 15 device minutes hold a rerun
+SCRIPT = ROOT / "tools" / "gpu_check.sh"
+DRY_SCALE = 4  # the dry run's stage limits and budget: the device's times this (GPU_CHECK_SCALE)
+
+
+def stage_budget() -> int:
+    """The seconds after which tools/gpu_check.sh run starts no stage: its BUDGET line's default."""
+    found = re.search(r"^BUDGET=\$\(\(\$\{GPU_CHECK_BUDGET:-(\d+)\}", SCRIPT.read_text(), flags=re.M)
+    if found is None:
+        raise SystemExit(f"{SCRIPT}: no BUDGET=$((${{GPU_CHECK_BUDGET:-N}} ... line to read the budget from")
+    return int(found.group(1))
+
+
 SITE = "${TMPDIR:-/tmp}/vipc-site"  # the scratch --target folder
 EGL_VENDOR = "/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json"  # the driver's, not in glvnd's path
 PARTS = {
@@ -64,8 +75,9 @@ PARTS = {
            f"[ -f {EGL_VENDOR} ] && export __EGL_VENDOR_LIBRARY_FILENAMES={EGL_VENDOR}"),
     "install": (f"python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade "
                 f"--target {SITE} {WHEELS}/*.whl && export PYTHONPATH={SITE}:$PWD || exit"),
-    "stages": f"PYTHONUNBUFFERED=1 GPU_CHECK_BUDGET={STAGE_BUDGET_S} bash tools/gpu_check.sh run",
+    "stages": "PYTHONUNBUFFERED=1 bash tools/gpu_check.sh run",
 }
+TIMEOUT_OVER_BUDGET_S = 90  # the install, the last stage's end and the summary; 15 device minutes hold a rerun
 
 
 def normalize(name: str) -> str:
@@ -218,7 +230,7 @@ def command() -> str:
 
 def call() -> dict:
     """The device tool's `run` arguments."""
-    return {"command": command(), "carry": [WHEELS, DEBS], "timeout_s": TIMEOUT_S}
+    return {"command": command(), "carry": [WHEELS, DEBS], "timeout_s": stage_budget() + TIMEOUT_OVER_BUDGET_S}
 
 
 def stand_in_venv(python: str, venv: Path) -> Path:
@@ -261,7 +273,7 @@ def dry_run(python: str, venv: Path, keep: Path | None) -> int:
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("PYTHON", "PIP_", "VIRTUAL_ENV", "CONDA"))}
     env.update(PATH=f"{py.parent}:{env['PATH']}", CUDA_VISIBLE_DEVICES="", OUT=str(out), TMPDIR=str(tmp),
-               PIP_CONFIG_FILE=os.devnull)
+               PIP_CONFIG_FILE=os.devnull, GPU_CHECK_SCALE=str(DRY_SCALE))
     # Everything but unpacking the debs, which writes into / (here, this machine's own GL stays).
     script = "; ".join(v for k, v in PARTS.items() if k != "gl")
     print(f"dry run in {clone} (payload {sizes['payload_mib']} MiB): {script}", file=sys.stderr)
