@@ -63,7 +63,7 @@ stage() {
   ((limit > left)) && limit=$left
   echo "== $name (at most ${limit}s)" >&2
   local t0=$SECONDS
-  timeout "$limit" "$@" > "$WORK/$name.log" 2>&1
+  timeout -k 10 "$limit" "$@" > "$WORK/$name.log" 2>&1  # -k: a stage that ignores TERM still ends
   local rc=$?
   printf '%s\t%s\t%s\t%s\n' "$name" "$rc" "$((SECONDS - t0))" "${NOTE:-}" >> "$WORK/stages.tsv"
   tail -n 5 "$WORK/$name.log" >&2

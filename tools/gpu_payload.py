@@ -239,8 +239,11 @@ def stand_in_venv(python: str, venv: Path) -> Path:
     if not (venv / "bin" / "python3").exists():
         subprocess.run([python, "-m", "venv", str(venv)], check=True)
     py = venv / "bin" / "python3"
-    subprocess.run([str(py), "-m", "pip", "install", "-q", DRY_TORCH, "-r", str(DEVICE_HAS)], check=True,
-                   stderr=subprocess.DEVNULL)
+    got = subprocess.run([str(py), "-m", "pip", "install", "-q", DRY_TORCH, "-r", str(DEVICE_HAS)],
+                         capture_output=True, text=True)
+    if got.returncode != 0:
+        said = [line for line in got.stderr.splitlines() if not line.startswith("WARNING")]
+        raise SystemExit(f"{venv}: pip could not install {DEVICE_HAS.name}: " + "\n".join(said[-10:]))
     listed = subprocess.run([str(py), "-m", "pip", "list", "--format", "json"], check=True,
                             capture_output=True, text=True).stdout
     extra = sorted({normalize(d["name"]) for d in json.loads(listed)} - device_has())
