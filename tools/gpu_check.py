@@ -64,8 +64,8 @@ def stage_env() -> dict:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # as vipcdata's renderer, before OpenGL loads
     import torch
 
-    out = {"python": platform.python_version(), "pyopengl_platform": os.environ["PYOPENGL_PLATFORM"], "torch": torch.__version__, "torch_cuda": torch.version.cuda,
-           "cuda_available": torch.cuda.is_available()}
+    out = {"python": platform.python_version(), "pyopengl_platform": os.environ["PYOPENGL_PLATFORM"],
+           "torch": torch.__version__, "torch_cuda": torch.version.cuda, "cuda_available": torch.cuda.is_available()}
     modules = {}
     for name in CARRIED_MODULES:
         try:

@@ -20,8 +20,8 @@ for one, every requirement of a carried wheel is carried or already on the devic
 visible: the same pip line installs the wheels into a scratch --target folder with that folder
 and the checkout on PYTHONPATH, then every stage runs, the CUDA ones skipped and saying so, under
 stage limits and a budget DRY_SCALE times the device's (GPU_CHECK_SCALE). Only the debs are not
-unpacked (that writes into /): this machine's own GL libraries render instead. Standard library and pip only: it runs with any
-python3 that has pip.
+unpacked (that writes into /): this machine's own GL libraries render instead. Standard library
+and pip only: it runs with any python3 that has pip.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "tools" / "gpu_check.sh"
 CARRIED = ROOT / "tools" / "gpu_carried.txt"
 DEVICE_HAS = ROOT / "tools" / "gpu_device_has.txt"
 WHEELS = ".whl"
@@ -53,21 +54,11 @@ PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x
 DEVICE_MARKERS = {"python_version": "3.12", "python_full_version": "3.12.3", "sys_platform": "linux",
                   "platform_system": "Linux", "platform_machine": "x86_64", "os_name": "posix",
                   "implementation_name": "cpython", "platform_python_implementation": "CPython"}
-DRY_PYTHON = "/root/.pyenv/versions/3.12.1/bin/python"  # a Python 3.12 here (override: --python)
+DRY_PYTHON = next((p for p in ("/root/.pyenv/versions/3.12.1/bin/python",) if Path(p).exists()),
+                  "python3.12")  # a Python 3.12 here (override: --python)
 DRY_TORCH = "torch==2.13.0"
 DRY_VENV = Path.home() / ".cache" / "vipc-toolkit" / "gpu-dryrun-venv"  # 5 GB, kept between runs
-SCRIPT = ROOT / "tools" / "gpu_check.sh"
 DRY_SCALE = 4  # the dry run's stage limits and budget: the device's times this (GPU_CHECK_SCALE)
-
-
-def stage_budget() -> int:
-    """The seconds after which tools/gpu_check.sh run starts no stage: its BUDGET line's default."""
-    found = re.search(r"^BUDGET=\$\(\(\$\{GPU_CHECK_BUDGET:-(\d+)\}", SCRIPT.read_text(), flags=re.M)
-    if found is None:
-        raise SystemExit(f"{SCRIPT}: no BUDGET=$((${{GPU_CHECK_BUDGET:-N}} ... line to read the budget from")
-    return int(found.group(1))
-
-
 SITE = "${TMPDIR:-/tmp}/vipc-site"  # the scratch --target folder
 EGL_VENDOR = "/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json"  # the driver's, not in glvnd's path
 PARTS = {
@@ -78,6 +69,14 @@ PARTS = {
     "stages": "PYTHONUNBUFFERED=1 bash tools/gpu_check.sh run",
 }
 TIMEOUT_OVER_BUDGET_S = 90  # the install, the last stage's end and the summary; 15 device minutes hold a rerun
+
+
+def stage_budget() -> int:
+    """The seconds after which tools/gpu_check.sh run starts no stage: its BUDGET line's default."""
+    found = re.search(r"^BUDGET=\$\(\(\$\{GPU_CHECK_BUDGET:-(\d+)\}", SCRIPT.read_text(), flags=re.M)
+    if found is None:
+        raise SystemExit(f"{SCRIPT}: no BUDGET=$((${{GPU_CHECK_BUDGET:-N}} ... line to read the budget from")
+    return int(found.group(1))
 
 
 def normalize(name: str) -> str:
