@@ -2,7 +2,9 @@
 
 Accepts a shard folder (every ``<split>.json`` manifest and ``.h5`` file in it), a manifest, a
 single ``.tar`` shard or an ``.h5`` file. Shards listed in a manifest are checked against its
-size and sha256; a lone tar is read through to count its samples.
+size and sha256; a lone tar is read through to count its samples. A manifest's fields and shard
+names are checked as every reader checks them (:func:`vipcdata.storage.manifest.read_manifest`):
+shards outside its folder are a problem unless ``allow_foreign_shards``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from . import codec
 from .errors import ShardError
+from .fetch import ReadConfig, local_path, shard_location
 from .manifest import read_manifest
 from .tar_reader import iter_tar
 
@@ -75,17 +78,24 @@ def _categories(table: dict) -> list[str]:
             for syn, c in table.items()]
 
 
-def _inspect_manifest(path: Path, report: Report, verify: bool, want: int) -> None:
-    m = read_manifest(path)
+def _inspect_manifest(path: Path, report: Report, verify: bool, want: int,
+                      allow_foreign: bool) -> None:
+    m = read_manifest(path, ReadConfig(allow_foreign_shards=allow_foreign))
     report.lines += [f"{path}: split {m['name']}, manifest schema {m['schema_version']}, sample "
                      f"schema {m['sample_schema_version']}",
                      f"  {m['samples']} samples, {m['pairs']} pairs, {len(m['shardlist'])} "
                      f"shards" + (f", HDF5 {m['hdf5']}" if m.get("hdf5") else "")]
     report.lines += _categories(m["categories"])
     bad = 0
+    present = []  # shards whose samples may be shown, as files that exist
     for rec in m["shardlist"]:
-        p = path.parent / rec["url"]
-        if not p.is_file():
+        url = shard_location(str(path), rec["url"], allow_foreign)
+        p = Path(local_path(url)) if local_path(url) is not None else None
+        if p is not None and p.is_file():
+            present.append(p)
+        if p is None:
+            report.problems.append(f"{url}: not a local file (vipc inspect checks local shards)")
+        elif not p.is_file():
             report.problems.append(f"{p}: missing")
         elif p.stat().st_size != rec["bytes"]:
             report.problems.append(f"{p}: {p.stat().st_size} bytes, manifest says {rec['bytes']}")
@@ -98,7 +108,6 @@ def _inspect_manifest(path: Path, report: Report, verify: bool, want: int) -> No
         report.lines.append(f"  shards: {len(m['shardlist']) - bad} ok, {bad} bad"
                             + (" (sha256 verified)" if verify else " (sizes only)"))
     target = len(report.samples) + want
-    present = [path.parent / r["url"] for r in m["shardlist"] if (path.parent / r["url"]).is_file()]
     for k, shard in enumerate(present):
         if k and len(report.samples) >= target:
             break
@@ -154,7 +163,8 @@ def _inspect_hdf5(path: Path, report: Report, want: int) -> None:
             report.problems.append(str(e))
 
 
-def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
+def inspect_path(path, samples: int = 4, verify: bool = True,
+                 allow_foreign_shards: bool = ReadConfig.allow_foreign_shards) -> Report:
     """Inspect shards / HDF5 at ``path``; see the module docstring."""
     path = Path(path)
     report = Report()
@@ -170,7 +180,7 @@ def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
         want = max(0, samples - len(report.samples))
         try:
             if t.suffix == ".json":
-                _inspect_manifest(t, report, verify, want)
+                _inspect_manifest(t, report, verify, want, allow_foreign_shards)
             elif t.suffix in (".h5", ".hdf5"):
                 _inspect_hdf5(t, report, want)
             elif t.suffix == ".tar":

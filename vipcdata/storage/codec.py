@@ -54,6 +54,79 @@ class SampleError(ValueError):
     """A sample lacks a field or holds an undecodable payload (message names both)."""
 
 
+# A sample may come from anyone: meta.json's numbers are held to these bounds before any is
+# used (far above ShapeNet-ViPC's 24 views, 3,500 points and 224 px), so that no field can make
+# a reader allocate more than a legitimate sample would.
+MAX_VIEWS = 1024
+MAX_POINTS = 1 << 20  # per view and cloud
+MAX_IMAGE_SIZE = 4096
+
+
+def _int_in(value, low: int, high: int) -> bool:
+    return type(value) is int and low <= value <= high
+
+
+def _boxes_ok(boxes, views: int, size: int) -> bool:
+    """``views`` boxes [y0, x0, h, w] of at least 1 x 1 inside a ``size`` square."""
+    return isinstance(boxes, list) and len(boxes) == views and all(
+        isinstance(b, list) and len(b) == 4 and all(type(x) is int for x in b)
+        and b[0] >= 0 and b[1] >= 0 and b[2] >= 1 and b[3] >= 1
+        and b[0] + b[2] <= size and b[1] + b[3] <= size for b in boxes)
+
+
+def check_meta(meta, where: str) -> None:
+    """Refuse a ``meta.json`` whose fields are not what :func:`encode_object` writes, or whose
+    numbers pass the bounds above (``where`` names the sample).
+
+    Raises:
+        SampleError: one line naming the sample and the field.
+    """
+    if not isinstance(meta, dict):
+        raise SampleError(f"{where}: meta.json is not an object")
+    views = meta.get("views")
+    size = meta.get("image_size")
+    checks = [
+        ("views", _int_in(views, 1, MAX_VIEWS)),
+        ("synset", isinstance(meta.get("synset"), str)),
+        ("model", isinstance(meta.get("model"), str)),
+        ("category", isinstance(meta.get("category"), str)),
+        ("image_size", _int_in(size, 1, MAX_IMAGE_SIZE)),
+        ("image_channels", meta.get("image_channels") in (3, 4)
+         and type(meta.get("image_channels")) is int),
+        ("image_format", meta.get("image_format", "png") in IMAGE_FORMATS),
+        ("silhouettes", isinstance(meta.get("silhouettes"), bool)),
+        ("cameras", isinstance(meta.get("cameras"), str)),
+        ("source_image_size", _int_in(meta.get("source_image_size"), 1, MAX_IMAGE_SIZE)),
+    ]
+    for name, ok in checks:
+        if not ok:
+            raise SampleError(f"{where}: meta.json {name} is {meta.get(name)!r}")
+    for name in ("partial_counts", "gt_counts"):
+        counts = meta.get(name)
+        if not (isinstance(counts, list) and len(counts) == views
+                and all(_int_in(n, 1, MAX_POINTS) for n in counts)):
+            raise SampleError(f"{where}: meta.json {name} is not {views} counts in "
+                              f"[1, {MAX_POINTS}]")
+    listed = meta.get("listed_views")
+    if not (isinstance(listed, list) and all(_int_in(v, 0, views - 1) for v in listed)):
+        raise SampleError(f"{where}: meta.json listed_views is not a list of views below {views}")
+    if meta.get("image_format", "png") == "png" and not _boxes_ok(meta.get("image_boxes"),
+                                                                  views, size):
+        raise SampleError(f"{where}: meta.json image_boxes are not {views} boxes inside "
+                          f"{size} x {size}")
+    if "depth_boxes" in meta:
+        dsize = meta.get("depth_size")
+        ranges = meta.get("depth_range")
+        if not (_int_in(dsize, 1, MAX_IMAGE_SIZE) and _boxes_ok(meta["depth_boxes"], views, dsize)
+                and type(meta.get("generation_seed")) is int
+                and isinstance(ranges, list) and len(ranges) == views
+                and all(isinstance(r, list) and len(r) == 2
+                        and all(type(x) in (int, float) and math.isfinite(x) for x in r)
+                        for r in ranges)):
+            raise SampleError(f"{where}: meta.json depth fields (depth_boxes, depth_size, "
+                              f"depth_range, generation_seed) disagree or pass their bounds")
+
+
 def _escape(s: str, chars: str) -> str:
     s = s.replace("%", "%25")
     for c in chars:
@@ -156,9 +229,11 @@ def png_rows(data) -> np.ndarray | None:
             break
         pos += 12 + n
     stride = (width * depth + 7) // 8 + 1  # a filter-type byte, then the row
-    inflate = zlib.decompressobj()
-    raw = b"".join([inflate.decompress(chunk) for chunk in idat])  # one chunk: no copy
-    if not inflate.eof or len(raw) != height * stride:
+    inflate, want, parts = zlib.decompressobj(), height * stride, []
+    for chunk in idat:  # never more than the header's size plus one byte (a zlib bomb stops)
+        parts.append(inflate.decompress(chunk, want + 1 - sum(map(len, parts))))
+    raw = parts[0] if len(parts) == 1 else b"".join(parts)  # one chunk: no copy
+    if not inflate.eof or len(raw) != want:
         raise ValueError("PNG image data is truncated or has the wrong size")
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
     if rows[:, 0].any():
@@ -394,7 +469,7 @@ class ObjectSample:
         what = f"{self.source}: {self.key}.{image_field(v)}"
         y0, x0, h, w = self.meta["image_boxes"][v]
         c = int(self.meta["image_channels"])
-        crop = _png_pixels(self.images[v], what, bilevel=False)
+        crop = _png_pixels(self.images[v], what, bilevel=False, shape=(c * h, w))
         if crop.shape != (c * h, w):
             raise SampleError(f"{what}: PNG is {crop.shape}, its box needs {(c * h, w)}")
         return crop.reshape(c, h, w), (y0, x0)
@@ -415,8 +490,8 @@ class ObjectSample:
         if self.raw:
             return self.silhouettes[v]
         what = f"{self.source}: {self.key}.{silhouette_field(v)}"
-        bits = _png_pixels(self.silhouettes[v], what, bilevel=True)
         size = int(self.meta["image_size"])
+        bits = _png_pixels(self.silhouettes[v], what, bilevel=True, shape=(size, size))
         if bits.shape != (size, -(-size // 8)):
             raise SampleError(f"{what}: silhouette is {bits.shape} packed, expected "
                               f"{(size, -(-size // 8))}")
@@ -436,6 +511,7 @@ class ObjectSample:
             raise SampleError(f"{self.source}: sample {self.key} has no depth maps (re-shard "
                               f"the tree with `vipc shard --depth`)")
         y0, x0, h, w = self.meta["depth_boxes"][v]
+        _png_shape(self.depths[v], what, (h, w))
         try:
             code = png_rows(self.depths[v])
         except (ValueError, zlib.error) as e:
@@ -466,9 +542,23 @@ class ObjectSample:
         return decode_depth(full, *self.depth_range(v))
 
 
-def _png_pixels(data, what: str, bilevel: bool) -> np.ndarray:
+def _png_shape(data, what: str, shape: tuple[int, int]) -> None:
+    """Refuse a payload that is not a PNG of ``shape`` (H, W) pixels by its header, before
+    anything is decoded (a header may claim any size)."""
+    view = memoryview(data)
+    if len(view) < 33 or bytes(view[:8]) != PNG_SIGNATURE or bytes(view[12:16]) != b"IHDR":
+        raise SampleError(f"{what}: not a PNG")
+    got = int.from_bytes(view[20:24], "big"), int.from_bytes(view[16:20], "big")
+    if got != tuple(shape):
+        raise SampleError(f"{what}: PNG header says {got[0]} x {got[1]} px (H x W), "
+                          f"meta.json needs {shape[0]} x {shape[1]}")
+
+
+def _png_pixels(data, what: str, bilevel: bool, shape: tuple[int, int]) -> np.ndarray:
     """A greyscale PNG's pixels: (H, W) uint8, or for ``bilevel`` its (H, ceil(W / 8)) packed
-    rows; through :func:`png_rows` when the PNG allows, else cv2."""
+    rows; through :func:`png_rows` when the PNG allows, else cv2. ``shape``: the (H, W) the
+    header must give."""
+    _png_shape(data, what, shape)
     try:
         rows = png_rows(data)
     except (ValueError, zlib.error) as e:
@@ -499,12 +589,13 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
     where = f"{source}: sample {key}" if source else f"sample {key}"
     try:
         meta = json.loads(bytes(_need(fields, "meta.json", where)))
-        version = meta.get("schema_version")
+        version = meta.get("schema_version") if isinstance(meta, dict) else None
         if version in RETIRED_SCHEMAS:
             raise SampleError(f"{where}: schema_version {version} ({RETIRED_SCHEMAS[version]})")
         if version not in SCHEMA_VERSIONS:
             raise SampleError(f"{where}: schema_version {version} is not one of "
                               f"{SCHEMA_VERSIONS}")
+        check_meta(meta, where)
         arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
         cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
                 if name in fields}
@@ -556,15 +647,17 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
          and len(partial) == sum(meta["partial_counts"]), "partial.npy shape/dtype"),
         (gt.ndim == 2 and gt.shape[1] == 3 and gt.dtype == np.float32
          and len(gt) == sum(meta["gt_counts"]), "gt.npy shape/dtype"),
-        (metadata.shape == (views, 5), "metadata.npy shape"),
+        (metadata.shape == (views, 5) and metadata.dtype.kind == "f", "metadata.npy shape/dtype"),
         (len(meta["partial_counts"]) == views and len(meta["gt_counts"]) == views,
          "per-view counts"),
-        (K is None or (K.shape == (views, 3, 3) and R.shape == (views, 3, 3)
-                       and t.shape == (views, 3)), "camera shapes"),
+        (K is None or (K.shape == (views, 3, 3) and R is not None and R.shape == (views, 3, 3)
+                       and t is not None and t.shape == (views, 3)
+                       and all(a.dtype.kind == "f" for a in (K, R, t))), "camera shapes/dtypes"),
         (len(images) == views, "image count"),
         (depths is None or (len(depths) == views and K is not None
                             and len(meta.get("depth_boxes", ())) == views), "depth maps"),
-        (depth_K is None or depth_K.shape == (views, 3, 3), "depth_K shape"),
+        (depth_K is None or (depth_K.shape == (views, 3, 3) and depth_K.dtype.kind == "f"),
+         "depth_K shape/dtype"),
     ]
     for ok, what in checks:
         if not ok:

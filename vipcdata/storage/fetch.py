@@ -5,6 +5,13 @@ that loses its connection resumes at the byte it reached); any other ``scheme://
 fsspec (``s3://``, ``gs://``, ``az://``, ``memory://``: the user's backend, the ``s3``, ``gcs``,
 ``azure`` extras). Shard names in a manifest resolve relative to it (:func:`join_url`).
 
+Trust (docs/CLUSTER.md, "Shards from someone else"): a manifest is data its publisher wrote, so
+:func:`shard_location` is the one place its shard names become locations. A name must be
+relative to the manifest and stay inside its folder (so on the same scheme and host); ``pipe:``
+commands, absolute paths, other schemes or hosts and ``..`` that climbs out are refused in one
+line naming the entry, unless ``ReadConfig.allow_foreign_shards``. ``pipe:`` stays available
+for what the user names (``--shards``, a ``shard_url`` template).
+
 Integrity: :func:`open_shard` hashes the bytes as the reader takes them (sha256 of what passes
 through, no second read, on a thread beside the reader: :class:`BackgroundHash`) and compares
 size and digest with the manifest's when the shard ends (:meth:`ShardReader.finish`); a size
@@ -59,6 +66,9 @@ class ReadConfig:
         timeout: seconds a connection or a read may wait for the server.
         cache_dir: keep verified remote shards here (None: no cache).
         cache_bytes: the most the cache holds; least recently used shards go first.
+        allow_foreign_shards: let a manifest name shards outside its own folder (other hosts
+            and schemes, absolute paths, ``pipe:`` commands); never the default (module
+            docstring).
     """
 
     verify: bool = True
@@ -68,6 +78,7 @@ class ReadConfig:
     timeout: float = 60.0
     cache_dir: str | None = None
     cache_bytes: int = 50 * 10 ** 9
+    allow_foreign_shards: bool = False
 
     def __post_init__(self):
         if self.retries < 0 or self.backoff < 0 or self.max_backoff < 0 or self.timeout <= 0:
@@ -98,6 +109,66 @@ def join_url(base: str, name: str) -> str:
     if "://" not in base:
         return str(Path(base).parent / name)
     return base.rsplit("/", 1)[0] + "/" + name
+
+
+_SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:")  # pipe:, file:, http:, s3:, c: ...
+FOREIGN_HINT = "--allow-foreign-shards if you trust its publisher"
+
+
+def shard_location(manifest: str, name, allow_foreign: bool = False,
+                   template: str | None = None) -> str:
+    """Where the manifest at ``manifest`` says shard ``name`` is: :func:`join_url`, or
+    ``template.format(name=...)`` (the name shell-quoted in a ``pipe:`` template).
+
+    Unless ``allow_foreign``, ``name`` must be a relative path that stays inside the manifest's
+    folder (for a local manifest also once symlinks are followed): no scheme (``pipe:``,
+    ``file:``, ``http:``, ...), no leading ``/``, no ``..`` that climbs out (also when
+    percent-encoded), no backslash or control character.
+
+    Raises:
+        ShardError: one line naming the manifest and the entry.
+    """
+    where = f"{local_path(manifest) or manifest}: shard entry {name!r}"
+    if not isinstance(name, str) or not name:
+        raise ShardError(f"{where}: not a shard name")
+    if not allow_foreign:
+        why = _foreign(name)
+        if why is None and local_path(manifest) is not None and template is None:
+            folder = os.path.realpath(Path(local_path(manifest)).parent)
+            real = os.path.realpath(Path(folder) / name)
+            if os.path.commonpath([folder, real]) != folder:
+                why = "a symlink that leads outside the manifest's folder"
+        if why is not None:
+            raise ShardError(f"{where}: refused, {why} ({FOREIGN_HINT})")
+    if template is None:
+        return join_url(manifest, name)
+    if template.startswith("pipe:"):
+        import shlex
+
+        return template.format(name=shlex.quote(name))
+    return template.format(name=name)
+
+
+def _foreign(name: str) -> str | None:
+    """Why a manifest's shard name leaves the manifest's folder, or None when it does not."""
+    if name.startswith("pipe:"):
+        return "a command (pipe:)"
+    if _SCHEME.match(name) or "://" in name:
+        return "a URL of its own (another scheme or host)"
+    if name.startswith("/"):
+        return "an absolute path"
+    if "\\" in name or any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return "a backslash or control character in the name"
+    for form in (name, urllib.parse.unquote(name)):
+        parts = []
+        for part in form.split("/"):
+            if part == "..":
+                if not parts:
+                    return "a path that climbs above the manifest's folder"
+                parts.pop()
+            elif part not in ("", "."):
+                parts.append(part)
+    return None
 
 
 def resolve_source(spec: str, split: str):
@@ -334,6 +405,7 @@ def read_bytes(url: str, cfg: ReadConfig = ReadConfig()) -> bytes:
         reader.close()
 
 
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 _BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
 
 
@@ -518,7 +590,8 @@ def open_shard(url: str, size: int | None = None, sha256: str | None = None,
     try:
         if path is not None:
             if not os.path.isfile(path):
-                raise ShardError(f"{url}: missing (no such file)")
+                raise ShardError(f"{url}: " + ("not a regular file" if os.path.exists(path)
+                                              else "missing (no such file)"))
             actual = os.path.getsize(path)
             _size_check(url, actual, size)
             if sha256:
@@ -554,6 +627,10 @@ class ShardCache:
         self.root, self.max_bytes = Path(root), int(max_bytes)
 
     def path(self, sha256: str) -> Path:
+        """``root/<sha256>.tar``; a digest that is not 64 hex digits names no file (it could
+        climb out of ``root``)."""
+        if not isinstance(sha256, str) or not _SHA256.fullmatch(sha256):
+            raise ShardError(f"cache {self.root}: {sha256!r} is not a sha256 (64 hex digits)")
         return self.root / f"{sha256}.tar"
 
     def lookup(self, sha256: str, size: int | None) -> str | None:
@@ -567,6 +644,7 @@ class ShardCache:
         return str(p)
 
     def begin(self, sha256: str):
+        self.path(sha256)  # the digest checked before it names a file
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".{sha256}.{os.getpid()}.{time.monotonic_ns()}.tmp"
         return open(tmp, "wb")

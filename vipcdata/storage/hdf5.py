@@ -128,6 +128,8 @@ class HDF5Objects:
                 metas = [json.loads(m) for m in f["meta"][()]]
         except OSError as e:
             raise codec.SampleError(f"{self.path}: unreadable HDF5 ({e})") from None
+        for key, meta in zip(self.keys, metas):
+            codec.check_meta(meta, f"{self.path}: object {key}")
         self.metas = metas  # parsed once: an item then costs only its array reads
         self.listed_views = [m["listed_views"] for m in metas]
         self.synsets = [m["synset"] for m in metas]

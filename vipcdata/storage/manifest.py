@@ -5,18 +5,30 @@ A manifest is a wids shard index (``__kind__``, ``wids_version``, ``name``, ``sh
 vipc extras: schema and version, the object-sample schema, sample and pair counts per split,
 shard and category, each shard's size and sha256 (checked as it streams), the HDF5 file if any,
 the source tree and the options of the run (a rerun with others is refused).
+
+A manifest may come from anyone (a lab's server, a dataset hub), so :func:`read_manifest`
+checks every field a reader uses before any shard is opened: types, counts within
+``MAX_COUNT``, sizes within ``MAX_SHARD_BYTES``, 64-hex-digit digests, categories that are
+folder names and either known or recorded as custom ones, and each shard name against the trust
+rule of :func:`vipcdata.storage.fetch.shard_location`.
 """
 
 from __future__ import annotations
 
 import json
+import re
 
 from .. import layout
 from .errors import ShardError
-from .fetch import ReadConfig, local_path, read_bytes
+from .fetch import ReadConfig, local_path, read_bytes, shard_location
 
 MANIFEST_SCHEMA = "vipc-shards"
 MANIFEST_VERSION = 1
+# Bounds of a manifest's numbers: far above any real dataset (ShapeNet-ViPC: 38k objects, 0.9M
+# pairs, shards of ~1 GB), low enough that no count or size can make a reader allocate for it.
+MAX_COUNT = 10 ** 9
+MAX_SHARD_BYTES = 1 << 40
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def read_manifest(path, read=None) -> dict:
@@ -25,11 +37,17 @@ def read_manifest(path, read=None) -> dict:
     retries of ``read`` (a :class:`vipcdata.storage.fetch.ReadConfig`, default its defaults).
 
     Raises:
-        ShardError: unreadable, not a vipc shard manifest, or of another schema version.
+        ShardError: unreadable, not a vipc shard manifest, of another schema version, or a
+            field that is not what a manifest holds (one line naming the field, module
+            docstring); a shard name the trust rule refuses unless
+            ``read.allow_foreign_shards``.
     """
     where = local_path(path) or str(path)
+    read = read or ReadConfig()
     try:
-        m = json.loads(read_bytes(str(path), read or ReadConfig()))
+        m = json.loads(read_bytes(str(path), read))
+    except RecursionError:
+        raise ShardError(f"{where}: unreadable manifest (nested too deeply)") from None
     except ValueError as e:
         if isinstance(e, ShardError):
             raise ShardError(f"{where}: unreadable manifest ({str(e).partition(': ')[2]})") \
@@ -40,7 +58,83 @@ def read_manifest(path, read=None) -> dict:
     if m.get("schema_version") != MANIFEST_VERSION:
         raise ShardError(f"{where}: manifest schema_version {m.get('schema_version')} is not "
                          f"{MANIFEST_VERSION}")
+    check_fields(m, str(path), read.allow_foreign_shards)
     return m
+
+
+def _count(value, what: str, where: str) -> int:
+    if type(value) is not int or not 0 <= value <= MAX_COUNT:  # bool is not a count
+        raise ShardError(f"{where}: {what} is {value!r}, not an integer in [0, {MAX_COUNT}]")
+    return value
+
+
+def _synset(syn, where: str) -> None:
+    try:
+        ok = isinstance(syn, str) and bool(layout.category_id(syn))
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ShardError(f"{where}: category {syn!r} cannot name a category folder")
+
+
+def check_fields(m: dict, path: str, allow_foreign: bool = False) -> None:
+    """Check every field of manifest ``m`` (read from ``path``) that a reader uses (module
+    docstring).
+
+    Raises:
+        ShardError: one line naming the manifest and the field.
+    """
+    where = local_path(path) or path
+    for key, kind in (("name", str), ("config", dict), ("categories", dict),
+                      ("shardlist", list)):
+        if not isinstance(m.get(key), kind):
+            raise ShardError(f"{where}: field {key!r} is missing or not a {kind.__name__}")
+    if m.get("hdf5") is not None and not isinstance(m["hdf5"], str):
+        raise ShardError(f"{where}: field 'hdf5' is not a file name")
+    _count(m.get("samples"), "samples", where)
+    _count(m.get("pairs"), "pairs", where)
+    _count(m.get("sample_schema_version"), "sample_schema_version", where)
+    for syn, c in m["categories"].items():
+        _synset(syn, f"{where}: categories")
+        here = f"{where}: categories[{syn!r}]"
+        if not isinstance(c, dict):
+            raise ShardError(f"{here} is not a record")
+        known = layout.CATEGORY_NAMES.get(syn, syn)  # a custom category records its folder
+        if c.get("name") != known:
+            raise ShardError(f"{here}: name {c.get('name')!r} is not {known!r}")
+        _count(c.get("samples"), "samples", here)
+        _count(c.get("pairs"), "pairs", here)
+    names = set()
+    for k, rec in enumerate(m["shardlist"]):
+        here = f"{where}: shardlist[{k}]"
+        if not isinstance(rec, dict):
+            raise ShardError(f"{here} is not a record")
+        if not isinstance(rec.get("url"), str):
+            raise ShardError(f"{here}: url {rec.get('url')!r} is not a string")
+        here = f"{here} ({rec['url']!r})"
+        if rec["url"] in names:
+            raise ShardError(f"{here}: listed twice")
+        names.add(rec["url"])
+        _count(rec.get("nsamples"), "nsamples", here)
+        _count(rec.get("pairs"), "pairs", here)
+        size = rec.get("bytes")
+        if type(size) is not int or not 0 <= size <= MAX_SHARD_BYTES:
+            raise ShardError(f"{here}: bytes is {size!r}, not an integer in "
+                             f"[0, {MAX_SHARD_BYTES}]")
+        if not isinstance(rec.get("sha256"), str) or not _SHA256.fullmatch(rec["sha256"]):
+            raise ShardError(f"{here}: sha256 {rec.get('sha256')!r} is not 64 hex digits")
+        cats = rec.get("categories")
+        if not isinstance(cats, dict):
+            raise ShardError(f"{here}: categories is not a record")
+        for syn, c in cats.items():
+            if syn not in m["categories"]:
+                raise ShardError(f"{here}: category {syn!r} is not in the manifest's "
+                                 f"categories")
+            if not (isinstance(c, list) and len(c) == 2):
+                raise ShardError(f"{here}: categories[{syn!r}] is not [samples, pairs]")
+            _count(c[0], f"categories[{syn!r}] samples", here)
+            _count(c[1], f"categories[{syn!r}] pairs", here)
+        shard_location(path, rec["url"], allow_foreign)
 
 
 def category_table(records) -> dict:

@@ -15,6 +15,15 @@ from .errors import ShardError
 
 BLOCK = tarfile.BLOCKSIZE
 _ZERO_BLOCK = bytes(BLOCK)
+# A shard may come from anyone: members are refused rather than passed over when they are not
+# what `vipc shard` writes (links, devices, names that climb out, repeats), and no header can
+# make the reader hold more than one member of MAX_MEMBER_BYTES (far above a raw sample's
+# images: 24 views x 4 x 224^2 bytes is 4.8 MB) or a name record of MAX_NAME_BYTES.
+MAX_MEMBER_BYTES = 1 << 30
+MAX_NAME_BYTES = 1 << 16
+_KINDS = {b"1": "a hard link", b"2": "a symbolic link", b"K": "a link", b"3": "a device",
+          b"4": "a device", b"6": "a FIFO"}
+_PASSED = (b"5", b"g")  # folders and global pax headers hold no payload of a sample
 
 
 def _read_exact(stream, n: int) -> bytes:
@@ -46,15 +55,23 @@ def _pax_path(payload: bytes) -> str | None:
     return None
 
 
+def _refused(url: str, key: str, name: str, at: int, why: str) -> ShardError:
+    return ShardError(f"{url}: sample {key}: member {name!r} (at byte {at}) refused: {why}")
+
+
 def iter_tar(stream, url: str):
     """Samples ({field: bytes, "__key__": key}) of a tar stream, grouped by key (module
     docstring). Member ``<dir>/<stem>.<suffix>`` has key ``<dir>/<stem>`` and field
     ``<suffix>`` (WebDataset's rule: the first dot).
 
     Raises:
-        ShardError: the tar is truncated or a header is corrupt (names ``url``).
+        ShardError: the tar is truncated or a header is corrupt (names ``url``); a member is
+            a link, a device, a FIFO or of another unknown type, has an absolute or ``..``
+            name, repeats a member of its sample or a key seen before, or is larger than
+            ``MAX_MEMBER_BYTES`` (names ``url``, the sample and the member).
     """
     current: dict = {}
+    seen: set = set()  # keys of the samples yielded
     long_name = None
     offset = 0
     while True:
@@ -71,20 +88,22 @@ def iter_tar(stream, url: str):
             ok = False
         if not ok:
             raise ShardError(f"{url}: corrupt shard (bad tar header at byte {offset})")
+        kind = header[156:157]
+        limit = MAX_NAME_BYTES if kind in (b"x", b"L", b"g") else MAX_MEMBER_BYTES
+        if size > limit:
+            raise ShardError(f"{url}: member at byte {offset} claims {size} bytes (more than "
+                             f"{limit})")
         payload = _read_exact(stream, size)
         pad = _read_exact(stream, -size % BLOCK)
         if len(payload) < size or len(pad) < -size % BLOCK:
             raise ShardError(f"{url}: truncated shard (member at byte {offset} cut short)")
+        at = offset
         offset += BLOCK + size + len(pad)
-        kind = header[156:157]
         if kind == b"x":
             long_name = _pax_path(payload)
             continue
         if kind == b"L":
             long_name = payload.rstrip(b"\0").decode("utf-8", "replace")
-            continue
-        if kind not in (b"0", b"\0", b"7"):  # directories, links, global headers
-            long_name = None
             continue
         name = long_name
         long_name = None
@@ -94,12 +113,23 @@ def iter_tar(stream, url: str):
                 name = header[345:500].rstrip(b"\0").decode("utf-8", "replace") + "/" + name
         prefix, _, base = name.rpartition("/")
         stem, dot, suffix = base.partition(".")
+        key = f"{prefix}/{stem}" if prefix else stem
+        if kind in _PASSED:
+            continue
+        if kind not in (b"0", b"\0", b"7"):
+            raise _refused(url, key, name, at, _KINDS.get(kind, f"member type {kind!r}"))
+        if name[:1] == "/" or ("." in name and ".." in name.split("/")) or "\0" in name:
+            raise _refused(url, key, name, at, "an absolute or '..' name")
         if not dot:
             continue
-        key = f"{prefix}/{stem}" if prefix else stem
         if current and current["__key__"] != key:
+            seen.add(current["__key__"])
             yield current
             current = {}
+        if key in seen:
+            raise _refused(url, key, name, at, "a duplicate key (its sample appeared before)")
+        if suffix in current:
+            raise _refused(url, key, name, at, "a duplicate member")
         current["__key__"] = key
         current[suffix] = payload
     if current:

@@ -14,12 +14,17 @@ What differs between the two and how it is handled (docs/FORMAT.md, "Reading tre
   :class:`ReleaseCameras` turns them into K, R, t at load time (unverified, overridable).
 
 Bad objects (missing view, unreadable file, refused pickle) raise :class:`TreeError` naming the
-file, so a caller can report and skip them.
+file, so a caller can report and skip them. A tree may come from someone else, so every file is
+opened only once it is known to be a regular file inside the tree: a symlink that leads out of
+it (which would pack a file of this machine into the shards) or a FIFO or device (which could
+block the read) is refused with the reason.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,8 +114,25 @@ class TreeObject:
     depth_K: np.ndarray | None = None
 
 
-def _read_png(path: Path, mask: bool = False) -> np.ndarray:
-    if not path.is_file():
+def _in_tree(root: Path, path: Path) -> bool:
+    """Whether ``path`` exists; raise TreeError if it leads outside ``root`` (symlinks
+    followed) or is not a regular file."""
+    real = os.path.realpath(path)
+    top = os.path.realpath(root)
+    if os.path.commonpath([top, real]) != top:
+        raise TreeError(f"{path}: refused, a symlink that leads outside the tree ({real})")
+    try:
+        mode = os.stat(real).st_mode
+    except FileNotFoundError:
+        return False
+    if not stat.S_ISREG(mode):
+        raise TreeError(f"{path}: refused, not a regular file (a folder, FIFO, socket or "
+                        f"device)")
+    return True
+
+
+def _read_png(root: Path, path: Path, mask: bool = False) -> np.ndarray:
+    if not _in_tree(root, path):
         raise TreeError(f"{path}: missing")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -130,8 +152,8 @@ def _read_png(path: Path, mask: bool = False) -> np.ndarray:
     return img
 
 
-def _read_cloud(path: Path) -> np.ndarray:
-    if not path.is_file():
+def _read_cloud(root: Path, path: Path) -> np.ndarray:
+    if not _in_tree(root, path):
         raise TreeError(f"{path}: missing")
     try:
         pts = layout.read_dat(path)
@@ -148,7 +170,7 @@ def _views_and_cameras(root: Path, key: ObjectKey):
     if not vdir.is_dir():
         raise TreeError(f"{vdir}: missing (object not in the tree)")
     cam_path = vdir / layout.EXTRA_FILES["cameras"]
-    if cam_path.is_file():
+    if _in_tree(root, cam_path):
         try:
             views = json.loads(cam_path.read_text())["views"]
             meta = np.array([[v["azimuth"], v["elevation"], v["inplane"], v["distance_ratio"],
@@ -162,7 +184,7 @@ def _views_and_cameras(root: Path, key: ObjectKey):
             raise TreeError(f"{cam_path}: unreadable cameras ({type(e).__name__}: {e})") from None
         return meta, (K, R, t, width, ranges)
     meta_path = layout.rendering_dir(root, key) / "rendering_metadata.txt"
-    if not meta_path.is_file():
+    if not _in_tree(root, meta_path):
         raise TreeError(f"{meta_path}: missing (and no {layout.EXTRA_FILES['cameras']})")
     try:
         rows = layout.read_rendering_metadata(meta_path)
@@ -173,8 +195,8 @@ def _views_and_cameras(root: Path, key: ObjectKey):
     return np.array(rows, dtype=np.float64), None
 
 
-def _read_depth(path: Path, size: int) -> np.ndarray:
-    if not path.is_file():
+def _read_depth(root: Path, path: Path, size: int) -> np.ndarray:
+    if not _in_tree(root, path):
         raise TreeError(f"{path}: missing")
     code = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if code is None or code.dtype != np.uint16 or code.shape != (size, size):
@@ -200,9 +222,9 @@ def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224,
     if listed and listed[-1] >= views:
         raise TreeError(f"{key.dir(root, layout.VIEW_DIR)}: list names view {listed[-1]:02d} "
                         f"but the object has {views} views")
-    partials = [_read_cloud(layout.partial_path(root, key, v)) for v in range(views)]
-    gts = [_read_cloud(layout.gt_path(root, key, v)) for v in range(views)]
-    raw = [_read_png(layout.image_path(root, key, v)) for v in range(views)]
+    partials = [_read_cloud(root, layout.partial_path(root, key, v)) for v in range(views)]
+    gts = [_read_cloud(root, layout.gt_path(root, key, v)) for v in range(views)]
+    raw = [_read_png(root, layout.image_path(root, key, v)) for v in range(views)]
     src_size = raw[0].shape[0]
     for v, img in enumerate(raw):
         if img.shape[:2] != raw[0].shape[:2] or img.shape[2] != raw[0].shape[2]:
@@ -216,7 +238,7 @@ def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224,
         silhouettes = []
         for v in range(views):
             path = sil_dir / f"{layout.view_name(v)}.png"
-            sil = _read_png(path, mask=True)
+            sil = _read_png(root, path, mask=True)
             if sil.shape[0] != src_size:
                 raise TreeError(f"{path}: size {sil.shape[0]} differs from the image's {src_size}")
             if size != src_size:
@@ -240,7 +262,7 @@ def read_object(root, key: ObjectKey, listed_views=None, image_size: int = 224,
         if any(near is None or far is None for near, far in ranges):
             raise TreeError(f"{vdir / layout.EXTRA_FILES['cameras']}: views lack depth_near / "
                             f"depth_far")
-        codes = [_read_depth(vdir / "depth" / f"{layout.view_name(v)}.png", src_size)
+        codes = [_read_depth(root, vdir / "depth" / f"{layout.view_name(v)}.png", src_size)
                  for v in range(views)]
     else:
         ranges = depth_K = None

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import layout
-from ..storage.fetch import ReadConfig, join_url
+from ..storage.fetch import ReadConfig, shard_location
 from ..storage.manifest import read_manifest
 
 
@@ -39,19 +39,22 @@ def shards_from_manifest(path, shard_url: str | None = None,
 
     Args:
         shard_url: template for the shard URLs, e.g. ``pipe:aws s3 cp s3://b/vipc/{name} -``;
-            default: next to the manifest (relative to its URL).
+            default: next to the manifest (relative to its URL). Either way the manifest's
+            names pass :func:`vipcdata.storage.fetch.shard_location`'s trust rule.
         keep: synsets to keep: counts are those of the kept samples, shards without any left
             out (never fetched).
         manifest: the manifest already read from ``path`` (not read again).
-        read: retries for reading the manifest.
+        read: retries for reading the manifest, and whether it may name shards outside its
+            folder (``allow_foreign_shards``).
     """
+    read = read or ReadConfig()
     m = manifest if manifest is not None else read_manifest(path, read)
     if keep is not None:
         layout.missing_categories(keep, m["categories"], str(path))
     base = str(path)
     out = []
     for rec in m["shardlist"]:
-        url = shard_url.format(name=rec["url"]) if shard_url else join_url(base, rec["url"])
+        url = shard_location(base, rec["url"], read.allow_foreign_shards, shard_url)
         check = dict(bytes=rec.get("bytes"), sha256=rec.get("sha256"))
         if keep is None:
             out.append(ShardInfo(url, rec["nsamples"], rec.get("pairs"), **check))

@@ -231,7 +231,8 @@ class ShardStream(IterableDataset):
             else None
         if isinstance(source, (str, Path)):
             manifest = read_manifest(source, config.read)
-            self.shards = shards_from_manifest(source, shard_url, self.keep, manifest)
+            self.shards = shards_from_manifest(source, shard_url, self.keep, manifest,
+                                               config.read)
             check_depth(manifest["config"], source, config.pairs)
         else:
             self.shards = [s if isinstance(s, ShardInfo) else ShardInfo(str(s)) for s in source]
@@ -324,21 +325,21 @@ class ShardStream(IterableDataset):
             yield from self._read(self.shards[j], a, b, epoch)
 
     def _read(self, info: ShardInfo, start: int, stop: int | None, epoch: int):
-        warn = self.config.errors == "warn"
+        skip = self.config.errors == "warn"
         if (epoch, info.url) in self._bad:  # exact mode's further rounds: known bad, not refetched
             return
         got = 0
         try:
-            for raw in read_segment(info, start, stop, self.keep, self.config.read, hold=warn):
+            for raw in read_segment(info, start, stop, self.keep, self.config.read, hold=skip):
                 got += 1
                 try:
                     yield decode_sample(raw, info.url)
                 except SampleError as e:
-                    if not warn:
+                    if not skip:
                         raise
                     warn(f"skipped: {e}")
         except ShardError as e:
-            if not warn:
+            if not skip:
                 raise
             self._bad.add((epoch, info.url))
             self._skipped(info, start, stop, got, e, epoch)
