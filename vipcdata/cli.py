@@ -14,6 +14,7 @@ from .generation import procedural
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
 from .storage.codec import IMAGE_FORMATS
+from .storage.fetch import FOREIGN_HELP
 from .storage.shards import ORDERS
 
 
@@ -296,14 +297,16 @@ def repair_pickles(tree):
 @click.option("--samples", default=4, show_default=True, type=int,
               help="Samples on the contact sheet (0: none).")
 @click.option("--no-verify", is_flag=True, help="Check shard sizes only, not sha256.")
-def inspect_cmd(path, sheet, samples, no_verify):
+@click.option("--allow-foreign-shards", is_flag=True, help=FOREIGN_HELP)
+def inspect_cmd(path, sheet, samples, no_verify, allow_foreign_shards):
     """Schema, counts and sha256 check of shards or an HDF5 file, plus a contact sheet."""
     from .drawing import write_sheet
     from .storage.check import inspect_path
     from .streaming.sheets import pair_sheet
 
     try:
-        report = inspect_path(path, samples=samples, verify=not no_verify)
+        report = inspect_path(path, samples=samples, verify=not no_verify,
+                              allow_foreign_shards=allow_foreign_shards)
     except (ValueError, FileNotFoundError) as e:
         raise click.UsageError(str(e)) from None
     for line in report.lines:

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from vipcdata.sensors import SENSOR_CHOICES
+from vipcdata.storage.fetch import FOREIGN_HELP
 
 from . import pretrained
 from .config import AMP_MODES, INIT_MODES, MODES, PRESETS, RECIPES, canonical_mode
@@ -23,7 +24,9 @@ SHARD_HELP = ("A split manifest (<split>.json) or a folder holding one (the spli
 
 
 def reading_options(fn):
-    """``--on-corrupt``, ``--cache-dir``, ``--cache-size`` (vipcdata.storage.fetch)."""
+    """``--on-corrupt``, ``--cache-dir``, ``--cache-size``, ``--allow-foreign-shards``
+    (vipcdata.storage.fetch)."""
+    fn = click.option("--allow-foreign-shards", is_flag=True, help=FOREIGN_HELP)(fn)
     fn = click.option("--cache-size", default=50.0, show_default=True, type=float,
                       help="With --cache-dir: the most it holds, in GB (least recently used "
                            "shards are removed first).")(fn)
@@ -214,7 +217,7 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
           steps_per_epoch,
           max_steps, resume, allow_changes, device, amp, image_weights, seed, save_every,
           checkpoint_every, no_progress, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size,
-          silhouette_source, sensor, sensor_noise):
+          allow_foreign_shards, silhouette_source, sensor, sensor_noise):
     """Train XMFnet (supervised, or weakly supervised with the rendering loss).
 
     Runs as is on one device, or under `torchrun --nproc_per_node=N` with
@@ -228,7 +231,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
                       categories=_categories(categories), pairing=pairing, realism=realism,
                       backgrounds_dir=backgrounds_dir, silhouette_source=silhouette_source,
                       sensor=sensor, sensor_noise=sensor_noise, steps_per_epoch=steps_per_epoch,
-                      workers=workers, on_corrupt=on_corrupt, cache_dir=cache_dir, cache_gb=cache_size),
+                      workers=workers, on_corrupt=on_corrupt, cache_dir=cache_dir, cache_gb=cache_size,
+                      allow_foreign_shards=allow_foreign_shards),
         model=ModelSpec(preset=preset or "paper", unimodal=unimodal, init=init, init_from=init_from,
                         image_weights=image_weights),
         recipe=RecipeSpec(mode=mode, name=recipe, dcd_weight=dcd_weight),
@@ -292,7 +296,8 @@ def train(shards, split, val_shards, val_split, out, mode, preset, unimodal, ini
               help=SENSOR_HELP + " The noise is the generation's: the scores equal those on "
                                  "a `vipc generate --sensor` tree.")
 def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size, workers, seed,
-             device, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size, sensor):
+             device, realism, backgrounds_dir, on_corrupt, cache_dir, cache_size, allow_foreign_shards,
+             sensor):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
     (seeded: the same perturbations for every model); --sensor on sensor partials.
@@ -313,7 +318,8 @@ def evaluate(checkpoint, shards, split, out, categories, pairing, gt, batch_size
     model = _load_model(checkpoint, device)
     data = DataSpec(shards=shards, split=split, categories=_categories(categories), pairing=pairing,
                     realism=realism, backgrounds_dir=backgrounds_dir, sensor=sensor, workers=workers,
-                    on_corrupt=on_corrupt, cache_dir=cache_dir, cache_gb=cache_size)
+                    on_corrupt=on_corrupt, cache_dir=cache_dir, cache_gb=cache_size,
+                    allow_foreign_shards=allow_foreign_shards)
     try:
         loader = eval_loader(data, model.config, batch_size=batch_size, seed=seed, device=device,
                              stored_points=model.config.output_points)

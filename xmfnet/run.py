@@ -25,6 +25,7 @@ import torch
 
 from vipcdata.loaders import StreamConfig, make_loader
 from vipcdata.pairs import PairConfig
+from vipcdata.storage.fetch import ReadConfig
 from vipcdata.streaming.source import SourceError, open_stream, read_config
 
 from .config import RECIPES, TrainConfig, XMFnetConfig, get_config, weak_preset
@@ -67,6 +68,8 @@ class DataSpec:
     workers: loader processes per loader.
     on_corrupt: "fail" (stop) or "skip" (warn, log and go on) on a shard that differs from its
         manifest; cache_dir, cache_gb: a local cache of verified remote shards and its size.
+    allow_foreign_shards: let a manifest name shards outside its own folder (other hosts,
+        absolute paths, ``pipe:`` commands; ``vipcdata.storage.fetch.shard_location``).
     """
 
     shards: str | None = None
@@ -85,6 +88,7 @@ class DataSpec:
     on_corrupt: str = "fail"
     cache_dir: str | None = None
     cache_gb: float = 50.0
+    allow_foreign_shards: bool = ReadConfig.allow_foreign_shards
 
 
 @dataclass(frozen=True)
@@ -247,7 +251,7 @@ def realism(data: DataSpec, silhouettes: bool = True) -> tuple:
 def _stream(data: DataSpec, source_field: str, split: str, stream: StreamConfig):
     """``open_stream`` with the reading options of ``data``, its refusals as SpecErrors."""
     try:
-        read = read_config(data.cache_dir, data.cache_gb)
+        read = read_config(data.cache_dir, data.cache_gb, data.allow_foreign_shards)
         return open_stream(getattr(data, source_field), split, dataclasses.replace(
             stream, categories=data.categories, read=read,
             errors="warn" if data.on_corrupt == "skip" else "raise"))

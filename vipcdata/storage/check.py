@@ -114,6 +114,17 @@ def _inspect_manifest(path: Path, report: Report, verify: bool, want: int,
         _read_tar(shard, report, target - len(report.samples), count=False, describe=k == 0)
 
 
+def _decode_views(sample: codec.ObjectSample) -> None:
+    """Decode every view's image, silhouette and depth map: a sample the contact sheet shows
+    is whole (else a SampleError naming its member, reported like the other problems)."""
+    for v in range(sample.views):
+        sample.plane_crop(v)
+        if sample.silhouettes is not None:
+            sample.silhouette_bits(v)
+        if sample.has_depth:
+            sample.depth_codes(v)
+
+
 def _read_tar(path: Path, report: Report, want: int, count: bool = True,
               describe: bool = True) -> None:
     """Keep ``want`` samples (and describe the first); ``count``: read to the end, report n."""
@@ -127,6 +138,7 @@ def _read_tar(path: Path, report: Report, want: int, count: bool = True,
                     if describe and desc is None:
                         desc = describe_sample(sample)
                     if kept < want:
+                        _decode_views(sample)
                         report.samples.append(sample)
                         kept += 1
                 if not count and kept >= want and (desc or not describe):

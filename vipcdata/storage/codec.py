@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..images import decode_depth
+from .errors import shown
 
 SCHEMA_VERSION = 4  # PNG planes (the default, ``vipc shard --image-format png``)
 RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
@@ -66,6 +67,12 @@ def _int_in(value, low: int, high: int) -> bool:
     return type(value) is int and low <= value <= high
 
 
+def _name_ok(value) -> bool:
+    """A name a message or a contact sheet may print: a short string without control
+    characters."""
+    return isinstance(value, str) and 0 < len(value) <= 256 and value.isprintable()
+
+
 def _boxes_ok(boxes, views: int, size: int) -> bool:
     """``views`` boxes [y0, x0, h, w] of at least 1 x 1 inside a ``size`` square."""
     return isinstance(boxes, list) and len(boxes) == views and all(
@@ -87,9 +94,9 @@ def check_meta(meta, where: str) -> None:
     size = meta.get("image_size")
     checks = [
         ("views", _int_in(views, 1, MAX_VIEWS)),
-        ("synset", isinstance(meta.get("synset"), str)),
-        ("model", isinstance(meta.get("model"), str)),
-        ("category", isinstance(meta.get("category"), str)),
+        ("synset", _name_ok(meta.get("synset"))),
+        ("model", _name_ok(meta.get("model"))),
+        ("category", _name_ok(meta.get("category"))),
         ("image_size", _int_in(size, 1, MAX_IMAGE_SIZE)),
         ("image_channels", meta.get("image_channels") in (3, 4)
          and type(meta.get("image_channels")) is int),
@@ -100,7 +107,7 @@ def check_meta(meta, where: str) -> None:
     ]
     for name, ok in checks:
         if not ok:
-            raise SampleError(f"{where}: meta.json {name} is {meta.get(name)!r}")
+            raise SampleError(f"{where}: meta.json {name} is {shown(meta.get(name))}")
     for name in ("partial_counts", "gt_counts"):
         counts = meta.get(name)
         if not (isinstance(counts, list) and len(counts) == views
@@ -229,9 +236,12 @@ def png_rows(data) -> np.ndarray | None:
             break
         pos += 12 + n
     stride = (width * depth + 7) // 8 + 1  # a filter-type byte, then the row
-    inflate, want, parts = zlib.decompressobj(), height * stride, []
+    inflate, want, parts, got = zlib.decompressobj(), height * stride, [], 0
     for chunk in idat:  # never more than the header's size plus one byte (a zlib bomb stops)
-        parts.append(inflate.decompress(chunk, want + 1 - sum(map(len, parts))))
+        parts.append(inflate.decompress(chunk, want + 1 - got))
+        got += len(parts[-1])
+        if got > want:  # (a max_length of 0 would mean no limit)
+            break
     raw = parts[0] if len(parts) == 1 else b"".join(parts)  # one chunk: no copy
     if not inflate.eof or len(raw) != want:
         raise ValueError("PNG image data is truncated or has the wrong size")
@@ -543,8 +553,9 @@ class ObjectSample:
 
 
 def _png_shape(data, what: str, shape: tuple[int, int]) -> None:
-    """Refuse a payload that is not a PNG of ``shape`` (H, W) pixels by its header, before
-    anything is decoded (a header may claim any size)."""
+    """Refuse a payload that is not a greyscale PNG of ``shape`` (H, W) pixels by its header,
+    before anything is decoded (a header may claim any size: decoding then holds at most
+    2 H W bytes)."""
     view = memoryview(data)
     if len(view) < 33 or bytes(view[:8]) != PNG_SIGNATURE or bytes(view[12:16]) != b"IHDR":
         raise SampleError(f"{what}: not a PNG")
@@ -552,6 +563,9 @@ def _png_shape(data, what: str, shape: tuple[int, int]) -> None:
     if got != tuple(shape):
         raise SampleError(f"{what}: PNG header says {got[0]} x {got[1]} px (H x W), "
                           f"meta.json needs {shape[0]} x {shape[1]}")
+    if view[25] != 0 or view[24] not in (1, 8, 16):  # what png_bytes writes: one grey channel
+        raise SampleError(f"{what}: PNG header says colour type {view[25]}, bit depth "
+                          f"{view[24]}; the sample's PNGs are greyscale of 1, 8 or 16 bits")
 
 
 def _png_pixels(data, what: str, bilevel: bool, shape: tuple[int, int]) -> np.ndarray:
@@ -596,13 +610,13 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
             raise SampleError(f"{where}: schema_version {version} is not one of "
                               f"{SCHEMA_VERSIONS}")
         check_meta(meta, where)
-        arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
-        cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
-                if name in fields}
     except SampleError:
         raise
     except Exception as e:
-        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+        raise SampleError(f"{where}: unreadable meta.json ({type(e).__name__}: {e})") from None
+    arrays = {name: _array(fields, name, where) for name in ARRAY_FIELDS}
+    cams = {name: _array(fields, name, where) for name in CAMERA_FIELDS + (DEPTH_K,)
+            if name in fields}
     views = int(meta["views"])
     if meta.get("image_format", "png") == "raw":
         images, sils = _raw_views(fields, meta, where)
@@ -617,17 +631,21 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
                        cams.get("t.npy"), images, sils, source, depths, cams.get(DEPTH_K))
 
 
-def _raw_views(fields: dict, meta: dict, where: str):
-    """Per-view (read-only) arrays of a raw sample's ``images.npy`` / ``silhouettes.npy``."""
-    views, size = int(meta["views"]), int(meta["image_size"])
+def _array(fields: dict, name: str, where: str) -> np.ndarray:
+    """Member ``name`` of a sample as an array (:func:`npy_array`), its failure naming it."""
     try:
-        images = npy_array(_need(fields, RAW_IMAGES, where))
-        sils = npy_array(_need(fields, RAW_SILHOUETTES, where)) if meta.get("silhouettes") \
-            else None
+        return npy_array(_need(fields, name, where))
     except SampleError:
         raise
     except Exception as e:
-        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+        raise SampleError(f"{where}: unreadable {name} ({type(e).__name__}: {e})") from None
+
+
+def _raw_views(fields: dict, meta: dict, where: str):
+    """Per-view (read-only) arrays of a raw sample's ``images.npy`` / ``silhouettes.npy``."""
+    views, size = int(meta["views"]), int(meta["image_size"])
+    images = _array(fields, RAW_IMAGES, where)
+    sils = _array(fields, RAW_SILHOUETTES, where) if meta.get("silhouettes") else None
     if images.dtype != np.uint8 or images.shape != (views, int(meta["image_channels"]), size,
                                                     size):
         raise SampleError(f"{where}: inconsistent {RAW_IMAGES} shape/dtype")
@@ -642,11 +660,12 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
     """Build an :class:`ObjectSample` and check that its arrays agree with ``meta``."""
     where = f"{source}: sample {key}" if source else f"sample {key}"
     views = int(meta["views"])
+    for name, arr in (("partial", partial), ("gt", gt)):
+        want = (sum(meta[f"{name}_counts"]), 3)
+        if arr.shape != want or arr.dtype != np.float32:
+            raise SampleError(f"{where}: inconsistent {name}.npy: {arr.dtype} {arr.shape}, "
+                              f"meta.json {name}_counts need float32 {want}")
     checks = [
-        (partial.ndim == 2 and partial.shape[1] == 3 and partial.dtype == np.float32
-         and len(partial) == sum(meta["partial_counts"]), "partial.npy shape/dtype"),
-        (gt.ndim == 2 and gt.shape[1] == 3 and gt.dtype == np.float32
-         and len(gt) == sum(meta["gt_counts"]), "gt.npy shape/dtype"),
         (metadata.shape == (views, 5) and metadata.dtype.kind == "f", "metadata.npy shape/dtype"),
         (len(meta["partial_counts"]) == views and len(meta["gt_counts"]) == views,
          "per-view counts"),

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import verified
-from .errors import ShardError
+from .errors import ShardError, shown
 
 
 @dataclass(frozen=True)
@@ -111,11 +111,23 @@ def join_url(base: str, name: str) -> str:
     return base.rsplit("/", 1)[0] + "/" + name
 
 
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def is_sha256(value) -> bool:
+    """Whether ``value`` is a sha256 as manifests hold it: 64 lowercase hex digits."""
+    return isinstance(value, str) and _SHA256.fullmatch(value) is not None
+
+
 _SCHEME = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:")  # pipe:, file:, http:, s3:, c: ...
 FOREIGN_HINT = "--allow-foreign-shards if you trust its publisher"
+FOREIGN_HELP = ("Let a manifest name shards outside its own folder: pipe: commands, absolute "
+                "paths, file://, other schemes or hosts, '..' above it. Refused by default; "
+                "only for a publisher you trust (docs/CLUSTER.md, \"Shards from someone "
+                "else\").")  # the --allow-foreign-shards help of `vipc` and `xmfnet`
 
 
-def shard_location(manifest: str, name, allow_foreign: bool = False,
+def shard_location(manifest: str, name, allow_foreign: bool,
                    template: str | None = None) -> str:
     """Where the manifest at ``manifest`` says shard ``name`` is: :func:`join_url`, or
     ``template.format(name=...)`` (the name shell-quoted in a ``pipe:`` template).
@@ -128,11 +140,11 @@ def shard_location(manifest: str, name, allow_foreign: bool = False,
     Raises:
         ShardError: one line naming the manifest and the entry.
     """
-    where = f"{local_path(manifest) or manifest}: shard entry {name!r}"
+    where = f"{local_path(manifest) or manifest}: shard entry {shown(name)}"
     if not isinstance(name, str) or not name:
         raise ShardError(f"{where}: not a shard name")
     if not allow_foreign:
-        why = _foreign(name)
+        why = foreign_reason(name)
         if why is None and local_path(manifest) is not None and template is None:
             folder = os.path.realpath(Path(local_path(manifest)).parent)
             real = os.path.realpath(Path(folder) / name)
@@ -149,7 +161,7 @@ def shard_location(manifest: str, name, allow_foreign: bool = False,
     return template.format(name=name)
 
 
-def _foreign(name: str) -> str | None:
+def foreign_reason(name: str) -> str | None:
     """Why a manifest's shard name leaves the manifest's folder, or None when it does not."""
     if name.startswith("pipe:"):
         return "a command (pipe:)"
@@ -390,22 +402,31 @@ class RemoteReader:
         self._drop()
 
 
-def read_bytes(url: str, cfg: ReadConfig = ReadConfig()) -> bytes:
-    """The whole object at ``url`` (a manifest), local or remote, with retries."""
+def read_bytes(url: str, cfg: ReadConfig = ReadConfig(), limit: int | None = None) -> bytes:
+    """The whole object at ``url`` (a manifest), local or remote, with retries.
+
+    Raises:
+        ShardError: unreadable, or more than ``limit`` bytes (None: any size), refused before
+            more than ``limit + 1`` bytes are held.
+    """
     path = local_path(url)
-    if path is not None:
-        try:
-            return Path(path).read_bytes()
-        except OSError as e:
-            raise ShardError(f"{path}: cannot read ({type(e).__name__}: {e})") from None
-    reader = RemoteReader(url, cfg)
     try:
-        return reader.read()
-    finally:
-        reader.close()
+        if path is not None:
+            with open(path, "rb") as f:
+                data = f.read(-1 if limit is None else limit + 1)
+        else:
+            reader = RemoteReader(url, cfg)
+            try:
+                data = reader.read(-1 if limit is None else limit + 1)
+            finally:
+                reader.close()
+    except OSError as e:
+        raise ShardError(f"{path or url}: cannot read ({type(e).__name__}: {e})") from None
+    if limit is not None and len(data) > limit:
+        raise ShardError(f"{path or url}: more than {limit} bytes")
+    return data
 
 
-_SHA256 = re.compile(r"[0-9a-f]{64}")
 _BLOCK = 1 << 20  # bytes hashed (and fetched, for streams) at a time
 
 
@@ -629,8 +650,9 @@ class ShardCache:
     def path(self, sha256: str) -> Path:
         """``root/<sha256>.tar``; a digest that is not 64 hex digits names no file (it could
         climb out of ``root``)."""
-        if not isinstance(sha256, str) or not _SHA256.fullmatch(sha256):
-            raise ShardError(f"cache {self.root}: {sha256!r} is not a sha256 (64 hex digits)")
+        if not is_sha256(sha256):
+            raise ShardError(f"cache {self.root}: {shown(sha256)} is not a sha256 (64 hex "
+                             f"digits)")
         return self.root / f"{sha256}.tar"
 
     def lookup(self, sha256: str, size: int | None) -> str | None:

@@ -16,11 +16,10 @@ rule of :func:`vipcdata.storage.fetch.shard_location`.
 from __future__ import annotations
 
 import json
-import re
 
 from .. import layout
-from .errors import ShardError
-from .fetch import ReadConfig, local_path, read_bytes, shard_location
+from .errors import ShardError, shown
+from .fetch import ReadConfig, foreign_reason, is_sha256, local_path, read_bytes, shard_location
 
 MANIFEST_SCHEMA = "vipc-shards"
 MANIFEST_VERSION = 1
@@ -28,7 +27,7 @@ MANIFEST_VERSION = 1
 # pairs, shards of ~1 GB), low enough that no count or size can make a reader allocate for it.
 MAX_COUNT = 10 ** 9
 MAX_SHARD_BYTES = 1 << 40
-_SHA256 = re.compile(r"[0-9a-f]{64}")
+MAX_MANIFEST_BYTES = 1 << 28  # ~1M shards' records
 
 
 def read_manifest(path, read=None) -> dict:
@@ -45,7 +44,7 @@ def read_manifest(path, read=None) -> dict:
     where = local_path(path) or str(path)
     read = read or ReadConfig()
     try:
-        m = json.loads(read_bytes(str(path), read))
+        m = json.loads(read_bytes(str(path), read, MAX_MANIFEST_BYTES))
     except RecursionError:
         raise ShardError(f"{where}: unreadable manifest (nested too deeply)") from None
     except ValueError as e:
@@ -64,7 +63,7 @@ def read_manifest(path, read=None) -> dict:
 
 def _count(value, what: str, where: str) -> int:
     if type(value) is not int or not 0 <= value <= MAX_COUNT:  # bool is not a count
-        raise ShardError(f"{where}: {what} is {value!r}, not an integer in [0, {MAX_COUNT}]")
+        raise ShardError(f"{where}: {what} is {shown(value)}, not an integer in [0, {MAX_COUNT}]")
     return value
 
 
@@ -74,10 +73,10 @@ def _synset(syn, where: str) -> None:
     except ValueError:
         ok = False
     if not ok:
-        raise ShardError(f"{where}: category {syn!r} cannot name a category folder")
+        raise ShardError(f"{where}: category {shown(syn)} cannot name a category folder")
 
 
-def check_fields(m: dict, path: str, allow_foreign: bool = False) -> None:
+def check_fields(m: dict, path: str, allow_foreign: bool) -> None:
     """Check every field of manifest ``m`` (read from ``path``) that a reader uses (module
     docstring).
 
@@ -89,19 +88,21 @@ def check_fields(m: dict, path: str, allow_foreign: bool = False) -> None:
                       ("shardlist", list)):
         if not isinstance(m.get(key), kind):
             raise ShardError(f"{where}: field {key!r} is missing or not a {kind.__name__}")
-    if m.get("hdf5") is not None and not isinstance(m["hdf5"], str):
-        raise ShardError(f"{where}: field 'hdf5' is not a file name")
+    hdf5 = m.get("hdf5")
+    if hdf5 is not None and not (isinstance(hdf5, str) and hdf5 and "/" not in hdf5
+                                 and foreign_reason(hdf5) is None):
+        raise ShardError(f"{where}: field 'hdf5' {shown(hdf5)} is not a file name beside it")
     _count(m.get("samples"), "samples", where)
     _count(m.get("pairs"), "pairs", where)
     _count(m.get("sample_schema_version"), "sample_schema_version", where)
     for syn, c in m["categories"].items():
         _synset(syn, f"{where}: categories")
-        here = f"{where}: categories[{syn!r}]"
+        here = f"{where}: categories[{shown(syn)}]"
         if not isinstance(c, dict):
             raise ShardError(f"{here} is not a record")
         known = layout.CATEGORY_NAMES.get(syn, syn)  # a custom category records its folder
         if c.get("name") != known:
-            raise ShardError(f"{here}: name {c.get('name')!r} is not {known!r}")
+            raise ShardError(f"{here}: name {shown(c.get('name'))} is not {shown(known)}")
         _count(c.get("samples"), "samples", here)
         _count(c.get("pairs"), "pairs", here)
     names = set()
@@ -110,8 +111,8 @@ def check_fields(m: dict, path: str, allow_foreign: bool = False) -> None:
         if not isinstance(rec, dict):
             raise ShardError(f"{here} is not a record")
         if not isinstance(rec.get("url"), str):
-            raise ShardError(f"{here}: url {rec.get('url')!r} is not a string")
-        here = f"{here} ({rec['url']!r})"
+            raise ShardError(f"{here}: url {shown(rec.get('url'))} is not a string")
+        here = f"{here} ({shown(rec['url'])})"
         if rec["url"] in names:
             raise ShardError(f"{here}: listed twice")
         names.add(rec["url"])
@@ -119,21 +120,21 @@ def check_fields(m: dict, path: str, allow_foreign: bool = False) -> None:
         _count(rec.get("pairs"), "pairs", here)
         size = rec.get("bytes")
         if type(size) is not int or not 0 <= size <= MAX_SHARD_BYTES:
-            raise ShardError(f"{here}: bytes is {size!r}, not an integer in "
+            raise ShardError(f"{here}: bytes is {shown(size)}, not an integer in "
                              f"[0, {MAX_SHARD_BYTES}]")
-        if not isinstance(rec.get("sha256"), str) or not _SHA256.fullmatch(rec["sha256"]):
-            raise ShardError(f"{here}: sha256 {rec.get('sha256')!r} is not 64 hex digits")
+        if not is_sha256(rec.get("sha256")):
+            raise ShardError(f"{here}: sha256 {shown(rec.get('sha256'))} is not 64 hex digits")
         cats = rec.get("categories")
         if not isinstance(cats, dict):
             raise ShardError(f"{here}: categories is not a record")
         for syn, c in cats.items():
             if syn not in m["categories"]:
-                raise ShardError(f"{here}: category {syn!r} is not in the manifest's "
+                raise ShardError(f"{here}: category {shown(syn)} is not in the manifest's "
                                  f"categories")
             if not (isinstance(c, list) and len(c) == 2):
-                raise ShardError(f"{here}: categories[{syn!r}] is not [samples, pairs]")
-            _count(c[0], f"categories[{syn!r}] samples", here)
-            _count(c[1], f"categories[{syn!r}] pairs", here)
+                raise ShardError(f"{here}: categories[{shown(syn)}] is not [samples, pairs]")
+            _count(c[0], f"categories[{shown(syn)}] samples", here)
+            _count(c[1], f"categories[{shown(syn)}] pairs", here)
         shard_location(path, rec["url"], allow_foreign)
 
 

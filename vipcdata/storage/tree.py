@@ -40,6 +40,7 @@ from ..cameras import (
 )
 from ..images import resize_image
 from ..layout import ObjectKey
+from . import codec
 
 
 class TreeError(ValueError):
@@ -131,9 +132,22 @@ def _in_tree(root: Path, path: Path) -> bool:
     return True
 
 
+def _check_png_size(path: Path) -> None:
+    """Refuse a PNG whose header claims more than ``codec.MAX_IMAGE_SIZE`` px a side before
+    cv2 decodes it (and allocates for it)."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if head[:8] == codec.PNG_SIGNATURE and head[12:16] == b"IHDR":
+        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if max(w, h) > codec.MAX_IMAGE_SIZE:
+            raise TreeError(f"{path}: refused, its header says {w} x {h} px (more than "
+                            f"{codec.MAX_IMAGE_SIZE} a side)")
+
+
 def _read_png(root: Path, path: Path, mask: bool = False) -> np.ndarray:
     if not _in_tree(root, path):
         raise TreeError(f"{path}: missing")
+    _check_png_size(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise TreeError(f"{path}: unreadable image")
@@ -198,6 +212,7 @@ def _views_and_cameras(root: Path, key: ObjectKey):
 def _read_depth(root: Path, path: Path, size: int) -> np.ndarray:
     if not _in_tree(root, path):
         raise TreeError(f"{path}: missing")
+    _check_png_size(path)
     code = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if code is None or code.dtype != np.uint16 or code.shape != (size, size):
         raise TreeError(f"{path}: expected a {size}x{size} uint16 depth PNG")

@@ -29,12 +29,16 @@ class SourceError(ValueError):
         self.argument = argument
 
 
-def read_config(cache_dir: str | None = None, cache_gb: float = 50.0) -> ReadConfig:
+def read_config(cache_dir: str | None = None, cache_gb: float = 50.0,
+                allow_foreign_shards: bool = ReadConfig.allow_foreign_shards) -> ReadConfig:
     """The :class:`ReadConfig` of a local cache of remote shards at ``cache_dir`` holding at most
-    ``cache_gb`` gigabytes (the other read options at their defaults)."""
+    ``cache_gb`` gigabytes, and whether a manifest may name shards outside its folder
+    (``allow_foreign_shards``, :func:`vipcdata.storage.fetch.shard_location`); the other read
+    options at their defaults."""
     if cache_gb <= 0:
         raise SourceError("must be > 0", "cache_size")
-    return ReadConfig(cache_dir=cache_dir, cache_bytes=int(cache_gb * 1e9))
+    return ReadConfig(cache_dir=cache_dir, cache_bytes=int(cache_gb * 1e9),
+                      allow_foreign_shards=allow_foreign_shards)
 
 
 def open_stream(source: str, split: str, config: StreamConfig) -> ShardStream:
