@@ -247,6 +247,14 @@ def npy_claims(shape, body: int) -> Callable[[Site], None]:
     return make
 
 
+def nan_npy(data: bytes) -> bytes:
+    """The same array, every value NaN."""
+    arr = np.load(io.BytesIO(data))
+    buf = io.BytesIO()
+    np.save(buf, np.full_like(arr, np.nan))
+    return buf.getvalue()
+
+
 def pickled_npy(site: Site) -> None:
     """An object array (a pickle): never loaded."""
     buf = io.BytesIO()
@@ -321,6 +329,8 @@ ROWS = {
     "PNG zlib bomb": Row(zlib_bomb, ".png: corrupt PNG", "sample"),
     "npy claims 3e9 x 3": Row(npy_claims((3_000_000_000, 3), 64), "unreadable partial.npy", "sample"),
     "npy of pickled objects": Row(pickled_npy, "partial.npy", "sample"),
+    "npy of NaN cameras": Row(lambda s: with_member(s, ".K.npy", lambda d: nan_npy(d)),
+                              "K.npy holds NaN", "sample"),
     "npy shape not partial_counts": Row(npy_claims((7, 3), 7 * 3 * 4), "partial_counts need", "sample"),
     "meta counts past the bound": Row(lambda s: with_meta(s, lambda m: m.update(partial_counts=[1 << 40] * m["views"])),
                                       "partial_counts", "sample"),
@@ -441,7 +451,7 @@ def test_malicious_input_loader(name, site, tmp_path):
         if row.level != "manifest":
             stream = open_stream(url, "train", StreamConfig(**{**config.__dict__,
                                                                "errors": "warn"}))
-            assert len(list(stream)) >= 2  # 3 train shards of one object, one of them bad
+            assert len(list(stream)) == 2  # two train shards of one object, one bad: 2 pairs
         assert not site.marker.exists()
 
 

@@ -681,5 +681,10 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
     for ok, what in checks:
         if not ok:
             raise SampleError(f"{where}: inconsistent {what}")
+    arrays = {"partial.npy": partial, "gt.npy": gt, "metadata.npy": metadata, "K.npy": K,
+              "R.npy": R, "t.npy": t, DEPTH_K: depth_K}
+    for name, arr in arrays.items():  # a NaN would pass into every loss unseen
+        if arr is not None and not np.isfinite(arr).all():
+            raise SampleError(f"{where}: {name} holds NaN or infinite values")
     return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source,
                         depths, depth_K)
