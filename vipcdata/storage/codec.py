@@ -684,7 +684,7 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
     arrays = {"partial.npy": partial, "gt.npy": gt, "metadata.npy": metadata, "K.npy": K,
               "R.npy": R, "t.npy": t, DEPTH_K: depth_K}
     for name, arr in arrays.items():  # a NaN would pass into every loss unseen
-        if arr is not None and not np.isfinite(arr).all():
+        if isinstance(arr, np.ndarray) and not np.isfinite(arr).all():  # (HDF5: not read)
             raise SampleError(f"{where}: {name} holds NaN or infinite values")
     return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source,
                         depths, depth_K)

@@ -126,8 +126,11 @@ class HDF5Objects:
                 self.keys = [k.decode() for k in f["keys"][()]]
                 self.attrs = {k: f.attrs[k] for k in f.attrs}
                 metas = [json.loads(m) for m in f["meta"][()]]
-        except OSError as e:
-            raise codec.SampleError(f"{self.path}: unreadable HDF5 ({e})") from None
+        except codec.SampleError:
+            raise
+        except (OSError, KeyError, TypeError, ValueError) as e:  # a file from anyone
+            raise codec.SampleError(f"{self.path}: unreadable HDF5 ({type(e).__name__}: "
+                                    f"{e})") from None
         for key, meta in zip(self.keys, metas):
             codec.check_meta(meta, f"{self.path}: object {key}")
         self.metas = metas  # parsed once: an item then costs only its array reads
