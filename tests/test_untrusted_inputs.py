@@ -48,9 +48,6 @@ from xmfnet.cli import main as xmf  # noqa: E402
 from xmfnet.config import get_config  # noqa: E402
 from xmfnet.nn import XMFnet  # noqa: E402
 
-FAST = ReadConfig(retries=1, backoff=0.01, max_backoff=0.02, timeout=10)
-
-
 @pytest.fixture(scope="module")
 def good(tmp_path_factory) -> dict[str, Path]:
     """A small tree's shards (one object per shard: a bad shard leaves good ones to go on
