@@ -2,7 +2,9 @@
 
 Accepts a shard folder (every ``<split>.json`` manifest and ``.h5`` file in it), a manifest, a
 single ``.tar`` shard or an ``.h5`` file. Shards listed in a manifest are checked against its
-size and sha256; a lone tar is read through to count its samples.
+size and sha256; a lone tar is read through to count its samples. A manifest's fields and shard
+names are checked as every reader checks them (:func:`vipcdata.storage.manifest.read_manifest`):
+shards outside its folder are a problem unless ``allow_foreign_shards``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from . import codec
 from .errors import ShardError
+from .fetch import ReadConfig, local_path, shard_location
 from .manifest import read_manifest
 from .tar_reader import iter_tar
 
@@ -78,17 +81,24 @@ def _categories(table: dict) -> list[str]:
             for syn, c in table.items()]
 
 
-def _inspect_manifest(path: Path, report: Report, verify: bool, want: int) -> None:
-    m = read_manifest(path)
+def _inspect_manifest(path: Path, report: Report, verify: bool, want: int,
+                      allow_foreign: bool) -> None:
+    m = read_manifest(path, ReadConfig(allow_foreign_shards=allow_foreign))
     report.lines += [f"{path}: split {m['name']}, manifest schema {m['schema_version']}, sample "
                      f"schema {m['sample_schema_version']}",
                      f"  {m['samples']} samples, {m['pairs']} pairs, {len(m['shardlist'])} "
                      f"shards" + (f", HDF5 {m['hdf5']}" if m.get("hdf5") else "")]
     report.lines += _categories(m["categories"])
     bad = 0
+    present = []  # shards whose samples may be shown, as files that exist
     for rec in m["shardlist"]:
-        p = path.parent / rec["url"]
-        if not p.is_file():
+        url = shard_location(str(path), rec["url"], allow_foreign)
+        p = Path(local_path(url)) if local_path(url) is not None else None
+        if p is not None and p.is_file():
+            present.append(p)
+        if p is None:
+            report.problems.append(f"{url}: not a local file (vipc inspect checks local shards)")
+        elif not p.is_file():
             report.problems.append(f"{p}: missing")
         elif p.stat().st_size != rec["bytes"]:
             report.problems.append(f"{p}: {p.stat().st_size} bytes, manifest says {rec['bytes']}")
@@ -101,11 +111,21 @@ def _inspect_manifest(path: Path, report: Report, verify: bool, want: int) -> No
         report.lines.append(f"  shards: {len(m['shardlist']) - bad} ok, {bad} bad"
                             + (" (sha256 verified)" if verify else " (sizes only)"))
     target = len(report.samples) + want
-    present = [path.parent / r["url"] for r in m["shardlist"] if (path.parent / r["url"]).is_file()]
     for k, shard in enumerate(present):
         if k and len(report.samples) >= target:
             break
         _read_tar(shard, report, target - len(report.samples), count=False, describe=k == 0)
+
+
+def _decode_views(sample: codec.ObjectSample) -> None:
+    """Decode every view's image, silhouette and depth map: a sample the contact sheet shows
+    is whole (else a SampleError naming its member, reported like the other problems)."""
+    for v in range(sample.views):
+        sample.plane_crop(v)
+        if sample.silhouettes is not None:
+            sample.silhouette_bits(v)
+        if sample.has_depth:
+            sample.depth_codes(v)
 
 
 def _read_tar(path: Path, report: Report, want: int, count: bool = True,
@@ -121,6 +141,7 @@ def _read_tar(path: Path, report: Report, want: int, count: bool = True,
                     if describe and desc is None:
                         desc = describe_sample(sample)
                     if kept < want:
+                        _decode_views(sample)
                         report.samples.append(sample)
                         kept += 1
                 if not count and kept >= want and (desc or not describe):
@@ -157,7 +178,8 @@ def _inspect_hdf5(path: Path, report: Report, want: int) -> None:
             report.problems.append(str(e))
 
 
-def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
+def inspect_path(path, samples: int = 4, verify: bool = True,
+                 allow_foreign_shards: bool = ReadConfig.allow_foreign_shards) -> Report:
     """Inspect shards / HDF5 at ``path``; see the module docstring."""
     path = Path(path)
     report = Report()
@@ -173,7 +195,7 @@ def inspect_path(path, samples: int = 4, verify: bool = True) -> Report:
         want = max(0, samples - len(report.samples))
         try:
             if t.suffix == ".json":
-                _inspect_manifest(t, report, verify, want)
+                _inspect_manifest(t, report, verify, want, allow_foreign_shards)
             elif t.suffix in (".h5", ".hdf5"):
                 _inspect_hdf5(t, report, want)
             elif t.suffix == ".tar":

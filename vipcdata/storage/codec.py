@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..images import decode_depth
+from .errors import shown
 
 SCHEMA_VERSION = 4  # PNG planes (the default, ``vipc shard --image-format png``)
 RAW_SCHEMA_VERSION = 3  # raw image planes (``--image-format raw``): older readers refuse it
@@ -57,6 +58,86 @@ DEPTH_K = "depth_K.npy"  # with depth maps of another size than the images
 
 class SampleError(ValueError):
     """A sample lacks a field or holds an undecodable payload (message names both)."""
+
+
+# A sample may come from anyone: meta.json's numbers are held to these bounds before any is
+# used (far above ShapeNet-ViPC's 24 views, 3,500 points and 224 px), so that no field can make
+# a reader allocate more than a legitimate sample would.
+MAX_VIEWS = 1024
+MAX_POINTS = 1 << 20  # per view and cloud
+MAX_IMAGE_SIZE = 4096
+
+
+def _int_in(value, low: int, high: int) -> bool:
+    return type(value) is int and low <= value <= high
+
+
+def _name_ok(value) -> bool:
+    """A name a message or a contact sheet may print: a short string without control
+    characters."""
+    return isinstance(value, str) and 0 < len(value) <= 256 and value.isprintable()
+
+
+def _boxes_ok(boxes, views: int, size: int) -> bool:
+    """``views`` boxes [y0, x0, h, w] of at least 1 x 1 inside a ``size`` square."""
+    return isinstance(boxes, list) and len(boxes) == views and all(
+        isinstance(b, list) and len(b) == 4 and all(type(x) is int for x in b)
+        and b[0] >= 0 and b[1] >= 0 and b[2] >= 1 and b[3] >= 1
+        and b[0] + b[2] <= size and b[1] + b[3] <= size for b in boxes)
+
+
+def check_meta(meta, where: str) -> None:
+    """Refuse a ``meta.json`` whose fields are not what :func:`encode_object` writes, or whose
+    numbers pass the bounds above (``where`` names the sample).
+
+    Raises:
+        SampleError: one line naming the sample and the field.
+    """
+    if not isinstance(meta, dict):
+        raise SampleError(f"{where}: meta.json is not an object")
+    views = meta.get("views")
+    size = meta.get("image_size")
+    checks = [
+        ("views", _int_in(views, 1, MAX_VIEWS)),
+        ("synset", _name_ok(meta.get("synset"))),
+        ("model", _name_ok(meta.get("model"))),
+        ("category", _name_ok(meta.get("category"))),
+        ("image_size", _int_in(size, 1, MAX_IMAGE_SIZE)),
+        ("image_channels", meta.get("image_channels") in (3, 4)
+         and type(meta.get("image_channels")) is int),
+        ("image_format", meta.get("image_format", "png") in IMAGE_FORMATS),
+        ("image_layout", meta.get("image_layout", "planar") in IMAGE_LAYOUTS),
+        ("silhouettes", isinstance(meta.get("silhouettes"), bool)),
+        ("cameras", isinstance(meta.get("cameras"), str)),
+        ("source_image_size", _int_in(meta.get("source_image_size"), 1, MAX_IMAGE_SIZE)),
+    ]
+    for name, ok in checks:
+        if not ok:
+            raise SampleError(f"{where}: meta.json {name} is {shown(meta.get(name))}")
+    for name in ("partial_counts", "gt_counts"):
+        counts = meta.get(name)
+        if not (isinstance(counts, list) and len(counts) == views
+                and all(_int_in(n, 1, MAX_POINTS) for n in counts)):
+            raise SampleError(f"{where}: meta.json {name} is not {views} counts in "
+                              f"[1, {MAX_POINTS}]")
+    listed = meta.get("listed_views")
+    if not (isinstance(listed, list) and all(_int_in(v, 0, views - 1) for v in listed)):
+        raise SampleError(f"{where}: meta.json listed_views is not a list of views below {views}")
+    planar = meta.get("image_format", "png") == "png" and meta.get("image_layout") != "standard"
+    if planar and not _boxes_ok(meta.get("image_boxes"), views, size):
+        raise SampleError(f"{where}: meta.json image_boxes are not {views} boxes inside "
+                          f"{size} x {size}")
+    if "depth_boxes" in meta:
+        dsize = meta.get("depth_size")
+        ranges = meta.get("depth_range")
+        if not (_int_in(dsize, 1, MAX_IMAGE_SIZE) and _boxes_ok(meta["depth_boxes"], views, dsize)
+                and type(meta.get("generation_seed")) is int
+                and isinstance(ranges, list) and len(ranges) == views
+                and all(isinstance(r, list) and len(r) == 2
+                        and all(type(x) in (int, float) and math.isfinite(x) for x in r)
+                        for r in ranges)):
+            raise SampleError(f"{where}: meta.json depth fields (depth_boxes, depth_size, "
+                              f"depth_range, generation_seed) disagree or pass their bounds")
 
 
 def _escape(s: str, chars: str) -> str:
@@ -161,9 +242,14 @@ def png_rows(data) -> np.ndarray | None:
             break
         pos += 12 + n
     stride = (width * depth + 7) // 8 + 1  # a filter-type byte, then the row
-    inflate = zlib.decompressobj()
-    raw = b"".join([inflate.decompress(chunk) for chunk in idat])  # one chunk: no copy
-    if not inflate.eof or len(raw) != height * stride:
+    inflate, want, parts, got = zlib.decompressobj(), height * stride, [], 0
+    for chunk in idat:  # never more than the header's size plus one byte (a zlib bomb stops)
+        parts.append(inflate.decompress(chunk, want + 1 - got))
+        got += len(parts[-1])
+        if got > want:  # (a max_length of 0 would mean no limit)
+            break
+    raw = parts[0] if len(parts) == 1 else b"".join(parts)  # one chunk: no copy
+    if not inflate.eof or len(raw) != want:
         raise ValueError("PNG image data is truncated or has the wrong size")
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
     if rows[:, 0].any():
@@ -423,7 +509,7 @@ class ObjectSample:
             return to_planes(img), (0, 0)
         y0, x0, h, w = self.meta["image_boxes"][v]
         c = int(self.meta["image_channels"])
-        crop = _png_pixels(self.images[v], what, bilevel=False)
+        crop = _png_pixels(self.images[v], what, bilevel=False, shape=(c * h, w))
         if crop.shape != (c * h, w):
             raise SampleError(f"{what}: PNG is {crop.shape}, its box needs {(c * h, w)}")
         return crop.reshape(c, h, w), (y0, x0)
@@ -444,8 +530,8 @@ class ObjectSample:
         if self.raw:
             return self.silhouettes[v]
         what = f"{self.source}: {self.key}.{silhouette_field(v)}"
-        bits = _png_pixels(self.silhouettes[v], what, bilevel=True)
         size = int(self.meta["image_size"])
+        bits = _png_pixels(self.silhouettes[v], what, bilevel=True, shape=(size, size))
         if bits.shape != (size, -(-size // 8)):
             raise SampleError(f"{what}: silhouette is {bits.shape} packed, expected "
                               f"{(size, -(-size // 8))}")
@@ -465,6 +551,7 @@ class ObjectSample:
             raise SampleError(f"{self.source}: sample {self.key} has no depth maps (re-shard "
                               f"the tree with `vipc shard --depth`)")
         y0, x0, h, w = self.meta["depth_boxes"][v]
+        _png_shape(self.depths[v], what, (h, w))
         try:
             code = png_rows(self.depths[v])
         except (ValueError, zlib.error) as e:
@@ -495,9 +582,27 @@ class ObjectSample:
         return decode_depth(full, *self.depth_range(v))
 
 
-def _png_pixels(data, what: str, bilevel: bool) -> np.ndarray:
+def _png_shape(data, what: str, shape: tuple[int, int]) -> None:
+    """Refuse a payload that is not a greyscale PNG of ``shape`` (H, W) pixels by its header,
+    before anything is decoded (a header may claim any size: decoding then holds at most
+    2 H W bytes)."""
+    view = memoryview(data)
+    if len(view) < 33 or bytes(view[:8]) != PNG_SIGNATURE or bytes(view[12:16]) != b"IHDR":
+        raise SampleError(f"{what}: not a PNG")
+    got = int.from_bytes(view[20:24], "big"), int.from_bytes(view[16:20], "big")
+    if got != tuple(shape):
+        raise SampleError(f"{what}: PNG header says {got[0]} x {got[1]} px (H x W), "
+                          f"meta.json needs {shape[0]} x {shape[1]}")
+    if view[25] != 0 or view[24] not in (1, 8, 16):  # what png_bytes writes: one grey channel
+        raise SampleError(f"{what}: PNG header says colour type {view[25]}, bit depth "
+                          f"{view[24]}; the sample's PNGs are greyscale of 1, 8 or 16 bits")
+
+
+def _png_pixels(data, what: str, bilevel: bool, shape: tuple[int, int]) -> np.ndarray:
     """A greyscale PNG's pixels: (H, W) uint8, or for ``bilevel`` its (H, ceil(W / 8)) packed
-    rows; through :func:`png_rows` when the PNG allows, else cv2."""
+    rows; through :func:`png_rows` when the PNG allows, else cv2. ``shape``: the (H, W) the
+    header must give."""
+    _png_shape(data, what, shape)
     try:
         rows = png_rows(data)
     except (ValueError, zlib.error) as e:
@@ -528,7 +633,7 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
     where = f"{source}: sample {key}" if source else f"sample {key}"
     try:
         meta = json.loads(bytes(_need(fields, "meta.json", where)))
-        version = meta.get("schema_version")
+        version = meta.get("schema_version") if isinstance(meta, dict) else None
         if version in RETIRED_SCHEMAS:
             raise SampleError(f"{where}: schema_version {version} ({RETIRED_SCHEMAS[version]})")
         if version not in SCHEMA_VERSIONS:
@@ -539,19 +644,20 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
         if version != expected:
             raise SampleError(f"{where}: schema_version {version} with the images of schema "
                               f"{expected} (meta.json's image_format / image_layout)")
-        arrays = {name: npy_array(_need(fields, name, where)) for name in ARRAY_FIELDS}
+        check_meta(meta, where)
         # Stored cameras are not to be replaced by derived ones, nor the depth maps' by K.
         needed = CAMERA_FIELDS if meta.get("cameras") == "cameras.json" else ()
         if "depth_boxes" in meta and meta.get("depth_size") != meta.get("image_size"):
             needed += (DEPTH_K,)
         for name in needed:
             _need(fields, name, where)
-        cams = {name: npy_array(fields[name]) for name in CAMERA_FIELDS + (DEPTH_K,)
-                if name in fields}
     except SampleError:
         raise
     except Exception as e:
-        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+        raise SampleError(f"{where}: unreadable meta.json ({type(e).__name__}: {e})") from None
+    arrays = {name: _array(fields, name, where) for name in ARRAY_FIELDS}
+    cams = {name: _array(fields, name, where) for name in CAMERA_FIELDS + (DEPTH_K,)
+            if name in fields}
     views = int(meta["views"])
     if meta.get("image_format", "png") == "raw":
         images, sils = _raw_views(fields, meta, where)
@@ -566,17 +672,21 @@ def decode_sample(fields: dict, source: str = "") -> ObjectSample:
                        cams.get("t.npy"), images, sils, source, depths, cams.get(DEPTH_K))
 
 
-def _raw_views(fields: dict, meta: dict, where: str):
-    """Per-view (read-only) arrays of a raw sample's ``images.npy`` / ``silhouettes.npy``."""
-    views, size = int(meta["views"]), int(meta["image_size"])
+def _array(fields: dict, name: str, where: str) -> np.ndarray:
+    """Member ``name`` of a sample as an array (:func:`npy_array`), its failure naming it."""
     try:
-        images = npy_array(_need(fields, RAW_IMAGES, where))
-        sils = npy_array(_need(fields, RAW_SILHOUETTES, where)) if meta.get("silhouettes") \
-            else None
+        return npy_array(_need(fields, name, where))
     except SampleError:
         raise
     except Exception as e:
-        raise SampleError(f"{where}: unreadable payload ({type(e).__name__}: {e})") from None
+        raise SampleError(f"{where}: unreadable {name} ({type(e).__name__}: {e})") from None
+
+
+def _raw_views(fields: dict, meta: dict, where: str):
+    """Per-view (read-only) arrays of a raw sample's ``images.npy`` / ``silhouettes.npy``."""
+    views, size = int(meta["views"]), int(meta["image_size"])
+    images = _array(fields, RAW_IMAGES, where)
+    sils = _array(fields, RAW_SILHOUETTES, where) if meta.get("silhouettes") else None
     if images.dtype != np.uint8 or images.shape != (views, int(meta["image_channels"]), size,
                                                     size):
         raise SampleError(f"{where}: inconsistent {RAW_IMAGES} shape/dtype")
@@ -591,23 +701,31 @@ def make_sample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes,
     """Build an :class:`ObjectSample` and check that its arrays agree with ``meta``."""
     where = f"{source}: sample {key}" if source else f"sample {key}"
     views = int(meta["views"])
+    for name, arr in (("partial", partial), ("gt", gt)):
+        want = (sum(meta[f"{name}_counts"]), 3)
+        if arr.shape != want or arr.dtype != np.float32:
+            raise SampleError(f"{where}: inconsistent {name}.npy: {arr.dtype} {arr.shape}, "
+                              f"meta.json {name}_counts need float32 {want}")
     checks = [
-        (partial.ndim == 2 and partial.shape[1] == 3 and partial.dtype == np.float32
-         and len(partial) == sum(meta["partial_counts"]), "partial.npy shape/dtype"),
-        (gt.ndim == 2 and gt.shape[1] == 3 and gt.dtype == np.float32
-         and len(gt) == sum(meta["gt_counts"]), "gt.npy shape/dtype"),
-        (metadata.shape == (views, 5), "metadata.npy shape"),
+        (metadata.shape == (views, 5) and metadata.dtype.kind == "f", "metadata.npy shape/dtype"),
         (len(meta["partial_counts"]) == views and len(meta["gt_counts"]) == views,
          "per-view counts"),
-        (K is None or (K.shape == (views, 3, 3) and R.shape == (views, 3, 3)
-                       and t.shape == (views, 3)), "camera shapes"),
+        (K is None or (K.shape == (views, 3, 3) and R is not None and R.shape == (views, 3, 3)
+                       and t is not None and t.shape == (views, 3)
+                       and all(a.dtype.kind == "f" for a in (K, R, t))), "camera shapes/dtypes"),
         (len(images) == views, "image count"),
         (depths is None or (len(depths) == views and K is not None
                             and len(meta.get("depth_boxes", ())) == views), "depth maps"),
-        (depth_K is None or depth_K.shape == (views, 3, 3), "depth_K shape"),
+        (depth_K is None or (depth_K.shape == (views, 3, 3) and depth_K.dtype.kind == "f"),
+         "depth_K shape/dtype"),
     ]
     for ok, what in checks:
         if not ok:
             raise SampleError(f"{where}: inconsistent {what}")
+    arrays = {"partial.npy": partial, "gt.npy": gt, "metadata.npy": metadata, "K.npy": K,
+              "R.npy": R, "t.npy": t, DEPTH_K: depth_K}
+    for name, arr in arrays.items():  # a NaN would pass into every loss unseen
+        if isinstance(arr, np.ndarray) and not np.isfinite(arr).all():  # (HDF5: not read)
+            raise SampleError(f"{where}: {name} holds NaN or infinite values")
     return ObjectSample(key, meta, partial, gt, metadata, K, R, t, images, silhouettes, source,
                         depths, depth_K)
