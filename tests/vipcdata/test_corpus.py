@@ -234,10 +234,10 @@ def test_ac_polygons_only_keeps_exactly_the_polygons():
     rng = np.random.default_rng(5)
     surfaces, expected = [], []
     for n in range(12):
-        kind, refs = int(rng.integers(0, 3)), int(rng.integers(2, 6))
+        kind, refs = (0, 1, 2, 4)[int(rng.integers(0, 4))], int(rng.integers(2, 6))
         block = [f"SURF 0x{(kind | 0x10):02x}"] + (["mat 0"] if n % 2 else []) + \
             [f"refs {refs}"] + [f"{j} 0.5 0.5" for j in range(refs)]
-        if kind == 0 and refs >= 3:
+        if kind in (0, 4) and refs >= 3:  # polygons and TORCS's triangle strips
             expected.append(block)
         if n % 3 == 0:
             block = block[:2] + ["  "] + block[2:]  # blank lines inside surfaces, as in real files

@@ -30,7 +30,7 @@ from .meshes import MAX_TEXTURE, MESH_SUFFIXES
 SCHEMA_VERSION = 1
 # Bumped whenever write_sh3f_model or write_ac_model writes other bytes, so a rebuild redoes
 # the models an older converter wrote.
-CONVERTER_VERSION = 2
+CONVERTER_VERSION = 3
 MAPPING_FILE = Path(__file__).with_name("corpus_categories.tsv")
 # Every model of these two Sweet Home 3D libraries is the test split, whatever its category.
 TEST_LIBRARIES = ("BlendSwap-CC-0", "BlendSwap-CC-BY")
@@ -296,7 +296,7 @@ def ac_polygons_only(text: str) -> str:
                     i += 1
                 refs = int(lines[i].split()[1])
                 i += refs + 1
-                if flags & 0xF == 0 and refs >= 3:
+                if flags & 0xF not in (1, 2) and refs >= 3:  # TORCS's strips (type 4) stay
                     kept += lines[start:i]
                     count += 1
             out += [f"numsurf {count}\n", *kept]
