@@ -1,4 +1,4 @@
-"""tools/gpu_check.sh and tools/gpu_payload.py: the carried wheel list is closed under its
+"""tools/gpu/check.sh and tools/gpu/payload.py: the carried wheel list is closed under its
 requirements, the payload checks, the device call within the tool's limits, and a run's results
 in at most 8 files with every stage in them (the dry run itself: docs/CLUSTER.md, "The GPU check")."""
 
@@ -39,7 +39,7 @@ def test_carried_wheels_need_only_what_is_carried_or_on_the_device():
         try:
             requires[name] = payload.requirement_names(importlib.metadata.requires(name) or [])
         except importlib.metadata.PackageNotFoundError:
-            pytest.fail(f"{name} (tools/gpu_carried.txt) is not installed in the test venv")
+            pytest.fail(f"{name} (tools/gpu/carried.txt) is not installed in the test venv")
     assert payload.missing_requirements(requires) == []
     assert "pyopengl" in requires["pyrender"] and "braceexpand" in requires["webdataset"]
     # Every runtime dependency of the project is carried or on the device.
@@ -129,7 +129,7 @@ def test_the_device_call_fits_the_tool():
     install = payload.PARTS["install"]
     assert "--no-index --no-deps" in install and "export PYTHONPATH=" in install
     assert call["command"].index("dpkg -x") < call["command"].index("pip install") < call["command"].index(
-        "tools/gpu_check.sh run")
+        "tools/gpu/check.sh run")
 
 
 def _run_script(tmp_path, budget: int) -> Path:

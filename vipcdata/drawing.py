@@ -52,6 +52,20 @@ def labelled_cell(img: np.ndarray, label: str = "", size: int = CELL) -> np.ndar
     return img
 
 
+def first_per_category(batches, count: int) -> list[dict]:
+    """Up to ``count`` pairs for a figure, the first pair of each category in turn, from batches
+    (dicts of per-pair lists or tensors with a "category" entry); each pair a dict of its entries."""
+    picked, seen = [], set()
+    for batch in batches:
+        for i, cat in enumerate(batch["category"]):
+            if cat not in seen:
+                seen.add(cat)
+                picked.append({k: v[i] for k, v in batch.items()})
+        if len(picked) >= count:
+            break
+    return picked[:count]
+
+
 def write_sheet(path, image: np.ndarray) -> None:
     """Write an (H, W, 3) uint8 RGB picture as PNG, making its folder."""
     path = Path(path)

@@ -1,4 +1,4 @@
-"""tools/completion_ceilings.py: the frames it moves clouds into, and its rows on a known case."""
+"""tools/studies/completion_ceilings.py: the frames it moves clouds into, and its rows on a known case."""
 
 import importlib.util
 import shutil

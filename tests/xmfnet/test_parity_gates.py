@@ -1,4 +1,4 @@
-"""tools/check_reference_parity.py's pass / fail decision: every compared quantity is a gate.
+"""tools/check/reference_parity.py's pass / fail decision: every compared quantity is a gate.
 
 The comparison itself needs the authors' checkout and torchvision; the decision is a function of
 its printed numbers, tested here on rows shaped as ``compare`` and ``compare_losses`` return them.

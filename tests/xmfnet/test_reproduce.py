@@ -1,4 +1,4 @@
-"""tools/reproduce.py --quick: data, every ablation at two seeds, tables, figures, resuming."""
+"""tools/studies/reproduce.py --quick: data, every ablation at two seeds, tables, figures, resuming."""
 
 import importlib.util
 import json

@@ -1,7 +1,6 @@
 """xmfnet.run: a RunSpec's values resolved once, and refusals naming their field."""
 
 import pytest
-from xmf_helpers import make_batch
 
 from xmfnet.config import RECIPES, get_config
 from xmfnet.run import (
@@ -14,6 +13,7 @@ from xmfnet.run import (
     build,
     pair_config,
 )
+from xmfnet.synthetic import make_batch
 
 
 def test_the_recipe_and_the_loop_make_one_train_config():

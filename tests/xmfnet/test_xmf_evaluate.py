@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 from _reference import naive_farthest_point_indices
-from xmf_helpers import make_batch
 
 from xmfnet import (
     TrainConfig,
@@ -17,6 +16,7 @@ from xmfnet import (
     load_model,
 )
 from xmfnet.evaluate import EvalReport
+from xmfnet.synthetic import make_batch
 
 
 @pytest.fixture(scope="module")

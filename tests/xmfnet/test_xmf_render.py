@@ -2,10 +2,10 @@ import math
 
 import pytest
 import torch
-from xmf_helpers import camera
 
 from xmfnet.losses import rendering_loss
 from xmfnet.render import project_points, radius_in_pixels, render_silhouette
+from xmfnet.synthetic import camera
 
 
 def pinhole(f, cx, cy, batch=1, dtype=torch.float32):

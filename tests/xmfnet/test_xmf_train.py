@@ -7,9 +7,10 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from xmf_helpers import assert_same_epoch_means, make_batch, simple_mixup, simple_resample
+from xmf_helpers import assert_same_epoch_means, simple_mixup, simple_resample
 
 from xmfnet import LoopSpec, ModelSpec, RunSpec, TrainConfig, Trainer, get_config, run_training
+from xmfnet.synthetic import make_batch
 
 SMALL = get_config("small")
 # The weak network: all 512 output points come from the decoder, so the rendering term has

@@ -5,10 +5,10 @@ import sys
 from pathlib import Path
 
 import torch
-from xmf_helpers import make_batch
 
 from xmfnet import TrainConfig, Trainer, get_config
 from xmfnet.distributed import shutdown_distributed
+from xmfnet.synthetic import make_batch
 
 
 def val_batches() -> list[dict]:

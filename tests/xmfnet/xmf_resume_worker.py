@@ -13,10 +13,10 @@ import sys
 from pathlib import Path
 
 import torch
-from xmf_helpers import make_batch
 
 from xmfnet import LoopSpec, ModelSpec, RunSpec, get_config, run_training
 from xmfnet.distributed import shutdown_distributed
+from xmfnet.synthetic import make_batch
 
 
 def main(out: str, phase: str) -> None:

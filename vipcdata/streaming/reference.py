@@ -3,7 +3,7 @@
 Per (object, view) list item: pickle the partial of the listed view and the GT of a random view,
 open that view's PNG with PIL (resize to 224, drop alpha, ``/ 255``), parse
 ``rendering_metadata.txt``, rotate the partial into the image view's frame, normalise both by the
-GT, repeat the partial up to 3,500 points. It is the baseline of ``tools/bench_loader.py`` and a
+GT, repeat the partial up to 3,500 points. It is the baseline of ``tools/bench/loader.py`` and a
 cross-check of ``PairConfig.reference()``; the sharded loaders are the fast path.
 Pickles are read through :func:`vipcdata.layout.read_dat` (numpy arrays only).
 """

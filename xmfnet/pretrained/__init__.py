@@ -1,7 +1,7 @@
 """The bundled pretrained weights: each ``<name>.pt`` (``{"model", "model_config", ...}``, what
 ``xmfnet.inference.load_model`` reads) with its model card ``<name>.json`` (data and seeds, the
 command that made it, steps, wall time, machine, metrics, sha256 of the weights file) and its
-training log ``<name>.metrics.jsonl``. Made by ``tools/pretrain.py``.
+training log ``<name>.metrics.jsonl``. Made by ``tools/pretrain/pretrain.py``.
 
 ``xmfnet eval --checkpoint NAME`` and ``xmfnet complete --checkpoint NAME`` take these names
 wherever they take a checkpoint path.

@@ -1,13 +1,13 @@
 """Benchmark xmfnet training pieces: model forward+backward, Chamfer, FPS, renderer.
 
 Usage:
-    python tools/bench_train.py [--threads 2] [--repeats 5] [--devices cpu cuda] [--json out.json]
+    python tools/bench/train.py [--threads 2] [--repeats 5] [--devices cpu cuda] [--json out.json]
         [--reference-dir XMFnet]
 
 With ``--reference-dir`` (a checkout of the authors' code, github diegovalsesia/XMFnet, and
 torchvision installed) the authors' supervised network runs beside ours in the same process
 and the same run (their CUDA-only FPS and index offsets replaced by naive PyTorch, see
-tools/reference_code.py), timed and measured the same way, with the ratio ours / theirs.
+xmfnet/reference_code.py), timed and measured the same way, with the ratio ours / theirs.
 
 Every figure is the median over ``--repeats`` timed runs after one warm-up run, and
 is printed beside the device it ran on. Peak memory of the Chamfer distance is
@@ -30,14 +30,11 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from xmfnet.config import get_config  # noqa: E402
-from xmfnet.losses import chamfer_l1  # noqa: E402
-from xmfnet.nn import XMFnet  # noqa: E402
-from xmfnet.ops import sample_farthest_points  # noqa: E402
-from xmfnet.render import render_silhouette  # noqa: E402
+from xmfnet.config import get_config
+from xmfnet.losses import chamfer_l1
+from xmfnet.nn import XMFnet
+from xmfnet.ops import sample_farthest_points
+from xmfnet.render import render_silhouette
 
 
 def device_name(device: torch.device) -> str:
@@ -77,8 +74,7 @@ def model_step(preset: str, batch: int, device: torch.device, reference_dir: str
         model = XMFnet(get_config(preset)).to(device).train()
         forward = model
     else:
-        sys.path.insert(0, str(ROOT / "tools"))
-        from reference_code import load_reference_network, reference_forward
+        from xmfnet.reference_code import load_reference_network, reference_forward
 
         model = load_reference_network(reference_dir, "supervised").to(device).train()
 
@@ -119,20 +115,19 @@ def bench_render(batch: int, n: int, device: torch.device, repeats: int) -> floa
 
 
 _MEMORY_CHILD = r"""
-import sys, torch
-sys.path.insert(0, sys.argv[1] + "/tools")
-from bench_train import chamfer_step, model_step, peak_extra_mb
+import runpy, sys, torch
+bench = runpy.run_path(sys.argv[1])  # this file's functions, without running its main
 device = torch.device(sys.argv[2])
 torch.set_num_threads(int(sys.argv[3]))
-chamfer_step(1, 8, device)()  # load the kernels before measuring
-print(peak_extra_mb(eval(sys.argv[4]), device))
+bench["chamfer_step"](1, 8, device)()  # load the kernels before measuring
+print(bench["peak_extra_mb"](eval(sys.argv[4], {**bench, "device": device}), device))
 """
 
 
 def _child_peak_mb(step_expr: str, device: torch.device) -> float:
     """peak_extra_mb of the step ``step_expr`` builds (bench_train names, ``device``), in a fresh
     process so nothing measured before counts."""
-    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(ROOT), device.type,
+    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, __file__, device.type,
                           str(torch.get_num_threads()), step_expr], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 

@@ -1,7 +1,7 @@
 """Picture of trained models at work: for a few test pairs, the input image, the partial, each
 model's completion and the ground truth, seen from the image's own camera; one pair per category.
 
-Usage: python tools/demo_figures.py --checkpoint CKPT [--checkpoint CKPT2 ...] --shards SHARDS_DIR
+Usage: python tools/demo/figures.py --checkpoint CKPT [--checkpoint CKPT2 ...] --shards SHARDS_DIR
            [--split test] [--count 6] [--out completions.png]
 
 CKPT: a checkpoint file or a bundled model's name (xmfnet/pretrained). Every model is given the
@@ -12,34 +12,21 @@ farthest point sampling, as it does with any larger partial.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from vipcdata.drawing import draw_points, labelled_cell
-from vipcdata.loaders import StreamConfig
-from vipcdata.pairs import PairConfig
-from vipcdata.streaming.source import open_stream
+from vipcdata.drawing import draw_points, first_per_category, labelled_cell
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
+from xmfnet.run import DataSpec, eval_loader
 
 CELL = 192
-
-
-def first_per_category(stream, count: int) -> list[dict]:
-    """Up to ``count`` pairs (each a dict of one pair's entries), the first pair of each
-    category in turn."""
-    picked, seen = [], set()
-    for batch in stream:
-        for i, cat in enumerate(batch["category"]):
-            if cat not in seen:
-                seen.add(cat)
-                picked.append({k: v[i] for k, v in batch.items()})
-        if len(picked) >= count:
-            break
-    return picked[:count]
+# Pairs are drawn at the paper's image size whatever size a network reads (it resizes).
+FIGURE_PX = 224
 
 
 def _stacked(picked: list[dict]) -> dict:
@@ -59,11 +46,10 @@ def main():
     # captions: a file by its run folder (RUN/checkpoints/last.pt), a bundled model by its name
     models = {Path(c).parent.parent.name if Path(c).is_file() else c.removeprefix("procedural-"): load_model(c)
               for c in args.checkpoint}
-    points = max(m.config.num_points for m in models.values())
-    stream = open_stream(args.shards, args.split,
-                         StreamConfig(batch_size=args.count, mode="once", shuffle=False,
-                                      pairs=PairConfig(points=points, image_size=224)))
-    batch = _stacked(first_per_category(stream, args.count))
+    widest = max((m.config for m in models.values()), key=lambda c: c.num_points)
+    loader = eval_loader(DataSpec(shards=args.shards, split=args.split, workers=0),
+                         dataclasses.replace(widest, image_size=FIGURE_PX), batch_size=args.count)
+    batch = _stacked(first_per_category(loader, args.count))
     preds = {}
     with torch.no_grad():
         for name, model in models.items():
@@ -78,7 +64,7 @@ def main():
         clouds += [(f"{name} CD {cd[i]:.2f}", pred[i]) for name, (pred, cd) in preds.items()]
         for text, pts in clouds + [("ground truth", batch["gt"][i])]:
             cam = pts.double().numpy() @ R.T + t
-            cells.append(labelled_cell(draw_points(cam, K, 224, 224, radius=1), text, CELL))
+            cells.append(labelled_cell(draw_points(cam, K, FIGURE_PX, FIGURE_PX, radius=1), text, CELL))
         rows.append(np.concatenate(cells, axis=1))
     sheet = np.concatenate(rows, axis=0)
     cv2.imwrite(args.out, sheet[..., ::-1])

@@ -2,7 +2,7 @@
 how close the nearest training shape comes to each test shape (CD x10^3 and F-score@0.001 as
 ``xmfnet eval`` computes them, means over categories).
 
-Usage: python tools/completion_ceilings.py --data TREE [--train-data TREE2] [--points 512]
+Usage: python tools/studies/completion_ceilings.py --data TREE [--train-data TREE2] [--points 512]
        [--frames world,camera] [--seed 0]
 
 TREE is a ShapeNet-ViPC-layout tree with train_list.txt / test_list.txt (``vipc generate``); its

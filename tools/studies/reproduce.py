@@ -1,10 +1,10 @@
 """The paper's ablations in one command: data, every run (3 seeds each), tables and figures.
 
-    python tools/reproduce.py --out runs/study-cpu                        # CPU scale, procedural data
-    python tools/reproduce.py --out /tmp/quick --quick                   # the same in about a minute
-    python tools/reproduce.py --out runs/study-paper --scale paper --device cuda \\
+    python tools/studies/reproduce.py --out runs/study-cpu                        # CPU scale, procedural data
+    python tools/studies/reproduce.py --out /tmp/quick --quick                   # the same in about a minute
+    python tools/studies/reproduce.py --out runs/study-paper --scale paper --device cuda \\
         --shards /data/vipc-shards                                       # the public release, a GPU
-    python tools/reproduce.py --out /tmp/dry --scale paper --shards /data/vipc-shards \\
+    python tools/studies/reproduce.py --out /tmp/dry --scale paper --shards /data/vipc-shards \\
         --max-steps 2 --batch-size 2 --seeds 0                           # the same path, 2 steps a run
 
 Without ``--shards`` the bundled procedural shapes are generated and sharded into OUT/data and
@@ -36,20 +36,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from vipcdata.drawing import draw_points, labelled_cell
-from vipcdata.loaders import StreamConfig
-from vipcdata.pairs import PairConfig
-from vipcdata.streaming.source import open_stream
+from vipcdata.drawing import draw_points, first_per_category, labelled_cell
 from xmfnet.config import RECIPES, XMFnetConfig, get_config, weak_preset
 from xmfnet.evaluate import evaluate_model
 from xmfnet.inference import load_model
 from xmfnet.plot import line_chart
 from xmfnet.run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, eval_loader
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other tools, also when imported
-from demo_figures import first_per_category  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 CATEGORIES = ("airplane", "cabinet", "car", "chair", "lamp", "sofa", "table", "watercraft")
 
 
@@ -185,7 +178,9 @@ SCALES: dict[str, Scale] = {
 
 
 @dataclass(frozen=True)
-class Run:
+class Training:
+    """One training of the study: an ablation at a seed, on one category or all of them."""
+
     ablation: Ablation
     seed: int
     category: str | None  # None: all categories in one model
@@ -195,12 +190,12 @@ class Run:
         return f"{self.ablation.name}/seed{self.seed}" + (f"/{self.category}" if self.category else "")
 
 
-def plan(scale: Scale, only: tuple[str, ...] = ()) -> list[Run]:
+def plan(scale: Scale, only: tuple[str, ...] = ()) -> list[Training]:
     """Every run, seed-major: all ablations at the first seed come before any second seed, so a
     partial study already has one of each."""
     ablations = [a for a in ABLATIONS if not only or a.name in only]
     cats = scale.categories if scale.per_category else (None,)
-    return [Run(a, s, c) for s in scale.seeds for a in ablations for c in cats]
+    return [Training(a, s, c) for s in scale.seeds for a in ablations for c in cats]
 
 
 # ---------------------------------------------------------------------------- data
@@ -241,7 +236,7 @@ def _category_ids(shards: Path, names: tuple[str, ...]) -> dict[str, str]:
     return {n: by_name[n] for n in names if n in by_name}
 
 
-def execute(run: Run, scale: Scale, shards: Path, out: Path, device: str, workers: int) -> dict[str, Any]:
+def execute(run: Training, scale: Scale, shards: Path, out: Path, device: str, workers: int) -> dict[str, Any]:
     """Train (or continue) and evaluate one run; its result.json marks it done."""
     folder = out / "runs" / run.key
     result_path = folder / "result.json"
@@ -328,7 +323,7 @@ def _view_of(key: str):
     return lambda slot, cats: float(np.mean([slot["views"][c][key] for c in cats]))
 
 
-def tables(results: list[dict[str, Any]], expected: list[Run], seconds: float | None = None) -> tuple[str, dict]:
+def tables(results: list[dict[str, Any]], expected: list[Training], seconds: float | None = None) -> tuple[str, dict]:
     """Markdown and JSON of: the main table (mean over categories, best / worst view), CD and
     F-score per category, and the paper's directions in seed standard deviations."""
     merged = collect(results)
@@ -458,10 +453,10 @@ def figure_completions(out: Path, shards: Path, results: list[dict[str, Any]], p
     if not runs:
         return
     first = next(iter(runs.values()))
-    cfg = XMFnetConfig.from_dict(first["network"])
-    stream = open_stream(str(shards), "test", StreamConfig(batch_size=count, mode="once", shuffle=False,
-                                                          pairs=PairConfig(points=cfg.num_points, image_size=224)))
-    picked = first_per_category(stream, count)
+    # drawn at 224 px, the paper's image size, whatever size the networks read (they resize)
+    cfg = dataclasses.replace(XMFnetConfig.from_dict(first["network"]), image_size=224)
+    loader = eval_loader(DataSpec(shards=str(shards), split="test", workers=0), cfg, batch_size=count)
+    picked = first_per_category(loader, count)
     preds = {}
     for name, r in runs.items():
         folder = out / "runs" / r["run"] / "train" / "checkpoints" / "last.pt"
@@ -494,7 +489,7 @@ def figure_completions(out: Path, shards: Path, results: list[dict[str, Any]], p
     cv2.imwrite(str(path), np.concatenate(sheet, axis=0)[..., ::-1])
 
 
-def report(out: Path, shards: Path, expected: list[Run], seconds: float | None, figures: bool = True) -> dict:
+def report(out: Path, shards: Path, expected: list[Training], seconds: float | None, figures: bool = True) -> dict:
     results = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("**/result.json"))]
     results = [r for r in results if r["run"] in {x.key for x in expected}]
     md, data = tables(results, expected, seconds)

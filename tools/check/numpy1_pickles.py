@@ -2,7 +2,7 @@
 code pins numpy 1.22) using plain ``pickle.load``, as their loader does.
 
 Usage:
-    python tools/check_numpy1_pickles.py --python /path/to/numpy1-env/bin/python TREE [--limit N]
+    python tools/check/numpy1_pickles.py --python /path/to/numpy1-env/bin/python TREE [--limit N]
 
 Prints that interpreter's numpy version and how many files loaded as (N, 3) float32 arrays;
 exits 1 if any failed (e.g. "No module named 'numpy._core'" for pickles written under numpy 2

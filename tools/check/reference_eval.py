@@ -1,7 +1,7 @@
 """Side-by-side check: ``xmfnet eval`` against the authors' evaluation steps, same pairs.
 
 Usage (needs a checkout of github diegovalsesia/XMFnet and torchvision, CPU is enough):
-    python tools/check_reference_eval.py --reference-dir /path/to/XMFnet --tree ROOT \\
+    python tools/check/reference_eval.py --reference-dir /path/to/XMFnet --tree ROOT \\
         --shards SHARDS --checkpoint CKPT [--split test] [--views aligned|random] [--seed 0]
 
 ROOT is a ShapeNet-ViPC-layout tree (the public release, or ``vipc generate``'s) and SHARDS
@@ -11,7 +11,7 @@ sides get the same pairs and views:
 * ours: ``xmfnet eval --pairing reference-aligned`` (``--views aligned``) or ``--pairing
   reference`` (``--views random``: the views our pairing draws from ``--seed``), writing its
   metrics.json / samples.jsonl under ``--out``;
-* theirs, from the checkout (``tools/reference_code.py``: their ``ViPCDataLoader``, network and
+* theirs, from the checkout (``xmfnet/reference_code.py``: their ``ViPCDataLoader``, network and
   ``decoder/utils/utils.py`` with plain-PyTorch stand-ins for the CUDA FPS and Chamfer), the
   steps of their ``eval.py``: the loader's item (image resized to 224, alpha dropped; the GT of
   the image's view; the partial repeated to 3,500 points, moved into the image's view and
@@ -38,15 +38,10 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
-
-from reference_code import load_reference_dataset, load_reference_eval, load_reference_network  # noqa: E402
-
-from xmfnet.checkpoints import load_any, reference_config, to_reference  # noqa: E402
-from xmfnet.evaluate import EvalReport  # noqa: E402
-from xmfnet.metrics import PROTOCOL_POINTS  # noqa: E402
+from xmfnet.checkpoints import load_any, reference_config, to_reference
+from xmfnet.evaluate import EvalReport
+from xmfnet.metrics import PROTOCOL_POINTS
+from xmfnet.reference_code import load_reference_dataset, load_reference_eval, load_reference_network
 
 
 def run_ours(checkpoint: Path, shards: str, split: str, views: str, seed: int, out: Path,

@@ -1,9 +1,9 @@
 """Time per sample of the augmentations: the weakly supervised ones (vipcdata.augment) on contract
 batches, and image realism (vipcdata.streaming.realism) on real 224 px pairs, both ways it runs.
 
-    python tools/bench_augment.py [--repeats 7] [--threads 1] [--batch-size 32] [--points 2048]
+    python tools/bench/augment.py [--repeats 7] [--threads 1] [--batch-size 32] [--points 2048]
                                   [--work /tmp/vipc_bench_augment] [--backgrounds-dir DIR]
-    python tools/bench_augment.py --sensors [--repeats 7] [--points 2048]
+    python tools/bench/augment.py --sensors [--repeats 7] [--points 2048]
 
 Point augmentations run on a (B, N, 3) batch of partial-like clouds (a noisy half sphere: a
 partial seen from one side) and, for mixup, 224 px images and silhouettes; one warm-up call,

@@ -1,15 +1,17 @@
 """Run the authors' XMFnet networks (a checkout of github diegovalsesia/XMFnet) on a CPU.
 
-Used by ``tools/check_reference_parity.py`` and ``tools/bench_train.py``; nothing of theirs is
-part of this project. Their forward passes need three things a CPU-only machine lacks, and
-this module supplies them without editing their checkout:
+Used by the parity checks (``tools/check/``) and the benchmarks (``tools/bench/train.py``,
+``tools/bench/loader.py``); nothing of theirs is part of this project. Their forward passes need
+three things a CPU-only machine lacks, and this module supplies them without editing their
+checkout:
 
 * their ``get_graph_feature`` builds index offsets on ``torch.device('cuda')``: the sources are
   copied to a temporary folder with that device replaced by the input tensor's;
 * the compiled ``fps`` and ``chamfer_distance`` extensions: naive PyTorch stand-ins (FPS
-  from index 0, the CUDA kernel's convention; brute-force nearest neighbours, returning what
-  the extension their module loads returns: squared distances and indices for the weakly
-  supervised code's, squared distances only for the supervised code's);
+  from index 0, the CUDA kernel's convention: :func:`xmfnet.ops._farthest_point_loop`, K steps
+  of tensor ops; brute-force nearest neighbours, returning what the extension their module
+  loads returns: squared distances and indices for the weakly supervised code's, squared
+  distances only for the supervised code's);
 * the weak network imports its PyTorch3D renderer module and plotting / summary libraries
   (matplotlib, scipy.io, torchsummary), none used by ``forward``: stubs where not installed.
 
@@ -27,6 +29,8 @@ from pathlib import Path
 
 import torch
 
+from .ops import _farthest_point_loop
+
 # Their modules, relative to the checkout: (source, copied to) per variant.
 _SOURCES = {
     "supervised": ["model.py", "config.py", "encoder_dgcnn/dgcnn.py", "encoder_image/resnet.py",
@@ -41,16 +45,8 @@ _THEIR_MODULES = ("model", "config", "encoder_dgcnn", "encoder_image", "decoder"
 
 def naive_fps_indices(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     """(B, N, 3) -> (B, npoint) int32 farthest point sampling indices, start at index 0."""
-    B, N, _ = xyz.shape
-    idx = torch.zeros(B, npoint, dtype=torch.long)
-    dist = torch.full((B, N), float("inf"))
-    cur = torch.zeros(B, dtype=torch.long)
-    rows = torch.arange(B)
-    for i in range(npoint):
-        idx[:, i] = cur
-        d = ((xyz - xyz[rows, cur].unsqueeze(1)) ** 2).sum(-1)
-        dist = torch.minimum(dist, d)
-        cur = dist.argmax(1)
+    idx = torch.zeros(xyz.shape[0], npoint, dtype=torch.long, device=xyz.device)
+    _farthest_point_loop(xyz, torch.zeros(xyz.shape[0], dtype=torch.long, device=xyz.device), idx)
     return idx.int()
 
 

@@ -1,6 +1,6 @@
 """One table of several ``xmfnet eval`` runs on the same split: the partial, then each model.
 
-Usage: python tools/demo_table.py NAME=EVAL_DIR [NAME=EVAL_DIR ...] [--out table.md]
+Usage: python tools/demo/table.py NAME=EVAL_DIR [NAME=EVAL_DIR ...] [--out table.md]
 
 Each EVAL_DIR holds an ``xmfnet eval`` metrics.json. The runs must have scored the same pairs
 (the same pair count and the same partial-as-completion baseline, which is checked): the

@@ -1,6 +1,6 @@
 """Per-view decoding cost of the ways a shard can store an image, on one core.
 
-    python tools/bench_decode.py --shards /tmp/vipc_bench/tree-shards [--views 96] [--repeats 7]
+    python tools/bench/decode.py --shards /tmp/vipc_bench/tree-shards [--views 96] [--repeats 7]
 
 Takes the first views of a PNG shard folder (``vipc shard`` output, schema 4) and times, per
 view, what a loader worker does to get the view's RGB(A) planes and silhouette bits:

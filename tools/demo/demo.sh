@@ -26,15 +26,15 @@ step inspect vipc inspect "$OUT/shards/train.json" --sheet "$OUT/shards/samples.
 step train xmfnet train --shards "$OUT/shards" --val-shards "$OUT/shards" --out "$OUT/run" --preset small-2048 \
   --epochs "$EPOCHS" --batch-size 16 --milestones "$MILESTONES" --dcd-weight 2 --workers 2
 step eval xmfnet eval --checkpoint "$OUT/run/checkpoints/last.pt" --shards "$OUT/shards" --out "$OUT/eval"
-# The bundled pretrained models (xmfnet/pretrained, tools/pretrain.py) on the same test pairs.
+# The bundled pretrained models (xmfnet/pretrained, tools/pretrain/pretrain.py) on the same test pairs.
 BUNDLED=$(python -c "from xmfnet import pretrained; print(' '.join(pretrained.names()))")
 ROWS=("demo model (small-2048, trained above)=$OUT/eval")
 for name in $BUNDLED; do
   step "eval $name" xmfnet eval --checkpoint "$name" --shards "$OUT/shards" --out "$OUT/eval-$name"
   ROWS+=("$name (bundled)=$OUT/eval-$name")
 done
-step table python tools/demo_table.py "${ROWS[@]}" --out "$OUT/table.md"
-step figures python tools/demo_figures.py --checkpoint "$OUT/run/checkpoints/last.pt" \
+step table python tools/demo/table.py "${ROWS[@]}" --out "$OUT/table.md"
+step figures python tools/demo/figures.py --checkpoint "$OUT/run/checkpoints/last.pt" \
   $(for name in $BUNDLED; do echo --checkpoint "$name"; done) --shards "$OUT/shards" --out "$OUT/completions.png"
 echo "wall time: $(IFS=,; echo "${TIMES[*]}" | sed 's/,/, /g'); total $SECONDS s"
 cat <<MSG

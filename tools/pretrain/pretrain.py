@@ -1,13 +1,13 @@
 """Pretrain the bundled XMFnet weights: one resumable command per model.
 
 Usage:
-    python tools/pretrain.py --model supervised [--out runs/pretrain] [--threads 1]
-    python tools/pretrain.py --model weak
-    python tools/pretrain.py --model open-supervised [--debs DIR]   # on the open corpus
-    python tools/pretrain.py --model supervised --stage save      # commit-ready state, mid-run
-    python tools/pretrain.py --model supervised --stage eval      # score the last checkpoint
-    python tools/pretrain.py --model supervised --stage bundle    # copy it into xmfnet/pretrained/
-    python tools/pretrain.py --stage curves [--memoriser CD,F]     # both models' learning curves
+    python tools/pretrain/pretrain.py --model supervised [--out runs/pretrain] [--threads 1]
+    python tools/pretrain/pretrain.py --model weak
+    python tools/pretrain/pretrain.py --model open-supervised [--debs DIR]   # on the open corpus
+    python tools/pretrain/pretrain.py --model supervised --stage save      # commit-ready state, mid-run
+    python tools/pretrain/pretrain.py --model supervised --stage eval      # score the last checkpoint
+    python tools/pretrain/pretrain.py --model supervised --stage bundle    # copy it into xmfnet/pretrained/
+    python tools/pretrain/pretrain.py --stage curves [--memoriser CD,F]     # both models' learning curves
 
 Stages, each skipped when its output is complete, so the command resumes where it stopped:
 
@@ -51,7 +51,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PRETRAIN_SEED = 900_000
 UNTUNED_SEED = 31_337
 OBJECTS = 64  # per category, 8 categories: 512 objects, 12,288 pairs a epoch
@@ -178,7 +178,7 @@ def main() -> None:
                     help="train: data, shards and training (resumes); save / eval / bundle / curves: "
                          "see above.")
     ap.add_argument("--memoriser", help="CD,F of a memoriser on the validation split, drawn as a level "
-                                        "(tools/completion_ceilings.py).")
+                                        "(tools/studies/completion_ceilings.py).")
     ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
@@ -385,7 +385,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
             "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0",
             "shards": "vipc shard (--order shuffled); the steps before the switch that wall_sessions "
                       "notes read one shard in sorted order, a category at a time"},
-        "command": f"python tools/pretrain.py --model {next(k for k, v in MODELS.items() if v == spec)}",
+        "command": f"python tools/pretrain/pretrain.py --model {next(k for k, v in MODELS.items() if v == spec)}",
         "train_args": spec.train_args(Path("SHARDS"), Path("VAL"), Path("OUT"), 1)[1:],
         "epoch": ckpt["epoch"], "step": ckpt["step"],
         # train_args are the last segment's; the options a resume changed, and the step from
@@ -396,7 +396,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         "wall_seconds": round(sum(w["seconds"] for w in walls), 1), "wall_sessions": walls,
         "cpu": cpu_name(), "torch": torch.__version__,
         "note": "wall time on a 2-core VM shared with other work (load average 6-9 for most of it): "
-                "not the cost of a step; tools/step_cost.py measures that",
+                "not the cost of a step; tools/pretrain/step_cost.py measures that",
         "eval": evals,
         "sha256": sha256(weights),
     }

@@ -1,6 +1,6 @@
 """Seconds per training step of candidate networks, to choose a pretraining network from.
 
-Usage: python tools/step_cost.py [--batch 16] [--threads 1] [--repeats 3] [--dcd-weight 2]
+Usage: python tools/pretrain/step_cost.py [--batch 16] [--threads 1] [--repeats 3] [--dcd-weight 2]
 
 Each candidate (``CANDIDATES``: a preset with field overrides) runs ``Trainer.train_step`` with the
 supervised loss on one fixed random batch (2,048-point partial and GT, 64 px image); the figure

@@ -1,21 +1,21 @@
-"""What tools/gpu_check.sh carries to the device machine, the one device `run` call that uses it,
+"""What tools/gpu/check.sh carries to the device machine, the one device `run` call that uses it,
 and the dry run here that proves the call needs nothing else.
 
-    bash tools/gpu_check.sh prepare    # here: .whl/ and .gl/, the checks, then the call to make
-    bash tools/gpu_check.sh check      # the checks on what .whl/ and .gl/ hold now, then the call
-    bash tools/gpu_check.sh command [--part install]   # the call (or one part of its command)
-    bash tools/gpu_check.sh dry-run    # the call's command here, as on the device, without CUDA
+    bash tools/gpu/check.sh prepare    # here: .whl/ and .gl/, the checks, then the call to make
+    bash tools/gpu/check.sh check      # the checks on what .whl/ and .gl/ hold now, then the call
+    bash tools/gpu/check.sh command [--part install]   # the call (or one part of its command)
+    bash tools/gpu/check.sh dry-run    # the call's command here, as on the device, without CUDA
 
 The device's python3 (3.12, CUDA torch) lacks some of our dependencies and cannot fetch them, so
-``prepare`` downloads the wheels of tools/gpu_carried.txt for CPython 3.12 manylinux x86-64 into
+``prepare`` downloads the wheels of tools/gpu/carried.txt for CPython 3.12 manylinux x86-64 into
 .whl/ (one version each; a pure-Python release that PyPI has as source only is built into a
 wheel here), and the GL/EGL loader debs into .gl/. Its checks: .whl/ holds the carried list one
 for one, every requirement of a carried wheel is carried or already on the device
-(tools/gpu_device_has.txt), and what travels (the files git does not ignore, shared/, .whl/ and
+(tools/gpu/device_has.txt), and what travels (the files git does not ignore, shared/, .whl/ and
 .gl/) stays under the device tool's 64 MiB.
 
 ``dry-run`` clones the last commit into a scratch folder, copies .whl/ and .gl/ into it (as
-`carry` does), makes a Python 3.12 venv that holds tools/gpu_device_has.txt and nothing else
+`carry` does), makes a Python 3.12 venv that holds tools/gpu/device_has.txt and nothing else
 (torch: PyPI's build, which runs without a GPU), and runs the call's command there with no GPU
 visible: the same pip line installs the wheels into a scratch --target folder with that folder
 and the checkout on PYTHONPATH, then every stage runs, the CUDA ones skipped and saying so, under
@@ -66,13 +66,13 @@ PARTS = {
            f"[ -f {EGL_VENDOR} ] && export __EGL_VENDOR_LIBRARY_FILENAMES={EGL_VENDOR}"),
     "install": (f"python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade "
                 f"--target {SITE} {WHEELS}/*.whl && export PYTHONPATH={SITE}:$PWD || exit"),
-    "stages": "PYTHONUNBUFFERED=1 bash tools/gpu_check.sh run",
+    "stages": "PYTHONUNBUFFERED=1 bash tools/gpu/check.sh run",
 }
 TIMEOUT_OVER_BUDGET_S = 90  # the install, the last stage's end and the summary; 15 device minutes hold a rerun
 
 
 def stage_budget() -> int:
-    """The seconds after which tools/gpu_check.sh run starts no stage: its BUDGET line's default."""
+    """The seconds after which tools/gpu/check.sh run starts no stage: its BUDGET line's default."""
     found = re.search(r"^BUDGET=\$\(\(\$\{GPU_CHECK_BUDGET:-(\d+)\}", SCRIPT.read_text(), flags=re.M)
     if found is None:
         raise SystemExit(f"{SCRIPT}: no BUDGET=$((${{GPU_CHECK_BUDGET:-N}} ... line to read the budget from")
@@ -90,7 +90,7 @@ def read_list(path: Path) -> list[str]:
 
 
 def pins() -> dict[str, str]:
-    """tools/gpu_carried.txt as {normalized name: version}."""
+    """tools/gpu/carried.txt as {normalized name: version}."""
     out = {}
     for line in read_list(CARRIED):
         name, sep, version = line.partition("==")
@@ -200,7 +200,7 @@ def checks(root: Path) -> dict:
     folder = root / WHEELS
     wheels = sorted(folder.glob("*.whl"))
     if not wheels:
-        raise SystemExit(f"{folder}: no wheels (run: bash tools/gpu_check.sh prepare)")
+        raise SystemExit(f"{folder}: no wheels (run: bash tools/gpu/check.sh prepare)")
     held = [wheel_dist(w) for w in wheels]
     if sorted(held) != sorted(pins().items()):
         raise SystemExit(f"{folder}: the wheels {sorted(held)} do not match {CARRIED.name} one for one "
@@ -233,7 +233,7 @@ def call() -> dict:
 
 
 def stand_in_venv(python: str, venv: Path) -> Path:
-    """A venv of ``python`` holding the device's packages (tools/gpu_device_has.txt, torch
+    """A venv of ``python`` holding the device's packages (tools/gpu/device_has.txt, torch
     pinned) and nothing else; made once, brought up to the list on each call."""
     if not (venv / "bin" / "python3").exists():
         subprocess.run([python, "-m", "venv", str(venv)], check=True)

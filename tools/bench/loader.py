@@ -1,6 +1,6 @@
 """Training pairs per second through a DataLoader: WebDataset shards, HDF5, and file by file.
 
-    python tools/bench_loader.py [--work /tmp/vipc_bench] [--repeats 5] [--markdown]
+    python tools/bench/loader.py [--work /tmp/vipc_bench] [--repeats 5] [--markdown]
 
 Makes (once, cached under --work) two trees and their shards:
 
@@ -41,7 +41,7 @@ all of them alike:
 
 * ``authors`` (with ``--reference-dir``, a checkout of the authors' code, github
   diegovalsesia/XMFnet, and torchvision installed): their supervised training loader,
-  ``dataloader.ViPCDataLoader``, run unmodified from a temporary copy (tools/reference_code.py),
+  ``dataloader.ViPCDataLoader``, run unmodified from a temporary copy (xmfnet/reference_code.py),
   through a DataLoader with the same batch size and workers.
 
 With ``--first-pass``, the records are emptied and the loaders built again (new workers) before
@@ -148,8 +148,7 @@ def loaders(tree: Path, batch: int, workers: int, reference_dir: str | None = No
     items = layout.read_list(tree / layout.TRAIN_LIST)
 
     def authors():
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from reference_code import load_reference_dataset
+        from xmfnet.reference_code import load_reference_dataset
 
         dataset = load_reference_dataset(reference_dir)(str(tree / layout.TRAIN_LIST), str(tree), "train")
         return DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True,

@@ -1,8 +1,8 @@
 """Benchmark `vipc generate`: per object on one core, or the executors side by side.
 
-    python tools/bench_generate.py [--repeats 5] [--views 24] [--markdown]
-    python tools/bench_generate.py --partial-method depth [--sensor none,kinect-like]
-    python tools/bench_generate.py --executors [--objects 16] [--workers 2] [--repeats 3]
+    python tools/bench/generate.py [--repeats 5] [--views 24] [--markdown]
+    python tools/bench/generate.py --partial-method depth [--sensor none,kinect-like]
+    python tools/bench/generate.py --executors [--objects 16] [--workers 2] [--repeats 3]
 
 The first form pins itself to one core (and Mesa's llvmpipe to one thread): seconds per object
 (24 views, 224 px, 2048 points), views/s and the split between loading, sampling, rendering,

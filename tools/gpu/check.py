@@ -1,5 +1,5 @@
-"""The stages of tools/gpu_check.sh, one per process (a stage that fails or crashes leaves the
-others' results): ``python tools/gpu_check.py STAGE --out DIR`` writes DIR/STAGE.json, and
+"""The stages of tools/gpu/check.sh, one per process (a stage that fails or crashes leaves the
+others' results): ``python tools/gpu/check.py STAGE --out DIR`` writes DIR/STAGE.json, and
 ``summary --work DIR --out OUT`` gathers every stage's outcome, JSON and log into
 OUT/summary.json, OUT/summary.md and OUT/stages.log (the device tool returns 8 files at most).
 
@@ -37,10 +37,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "xmfnet"))  # synthetic batches of the trainer's contract
-# The packages tools/gpu_payload.py carries to the device, by import name.
+# The packages tools/gpu/payload.py carries to the device, by import name.
 CARRIED_MODULES = ("webdataset", "braceexpand", "trimesh", "embreex", "manifold3d", "pyrender", "OpenGL",
                    "pyglet", "freetype")
 LOG_TAIL = 60  # lines of each stage's log in stages.log
@@ -103,9 +100,9 @@ def stage_device() -> dict:
 
 def _trainer(preset: str, mode: str, amp: str, batch: int):
     import torch
-    from xmf_helpers import make_batch
 
     from xmfnet import LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, get_config
+    from xmfnet.synthetic import make_batch
 
     cfg = get_config(preset)
     options = (("render_radius", 0.02),) if mode == "weak" else ()

@@ -1,6 +1,6 @@
 """How XMFnet holds up when the data stop being clean: the tables of docs/ROBUSTNESS.md.
 
-    python tools/robustness.py --work robustness [--seeds 0,1] [--epochs 6] [--objects 8]
+    python tools/studies/robustness.py --work robustness [--seeds 0,1] [--epochs 6] [--objects 8]
 
 Generates the bundled procedural shapes (``--objects`` per category, 8 categories) once and
 shards them with their depth maps (``vipc shard --depth``), so one clean tree gives every

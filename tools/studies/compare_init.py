@@ -1,7 +1,7 @@
 """Measure the two weight initialisations (`--init default` vs `--init reference`) side by side.
 
 Usage:
-    python tools/compare_init.py --shards SHARDS --out DIR [--preset small] [--seeds 0,1,2]
+    python tools/studies/compare_init.py --shards SHARDS --out DIR [--preset small] [--seeds 0,1,2]
         [--epochs 6] [--batch-size 16] [--milestones 4] [--workers 2]
 
 Trains one model per (init, seed) with `xmfnet train` on SHARDS' train split, evaluates each

@@ -1,7 +1,7 @@
 """Side-by-side check: our XMFnet against the authors' code, same weights, same inputs.
 
 Usage (needs a checkout of github diegovalsesia/XMFnet and torchvision, CPU is enough):
-    python tools/check_reference_parity.py --reference-dir /path/to/XMFnet [--batch 4] [--seed 0]
+    python tools/check/reference_parity.py --reference-dir /path/to/XMFnet [--batch 4] [--seed 0]
 
 For each network (supervised, weakly supervised) it builds theirs, gives it weights under which
 a wrong layer shows (BatchNorm scales of both signs and non-trivial running statistics,
@@ -34,21 +34,16 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
-
-from reference_code import load_reference_losses, load_reference_network, reference_forward  # noqa: E402
-
-from xmfnet.checkpoints import from_reference, reference_config  # noqa: E402
-from xmfnet.config import RECIPES  # noqa: E402
-from xmfnet.losses import (  # noqa: E402
+from xmfnet.checkpoints import from_reference, reference_config
+from xmfnet.config import RECIPES
+from xmfnet.losses import (
     density_aware_chamfer,
     rendering_loss_mse,
     sampled_log_kernel,
     weighted_chamfer,
 )
-from xmfnet.nn import XMFnet  # noqa: E402
+from xmfnet.nn import XMFnet
+from xmfnet.reference_code import load_reference_losses, load_reference_network, reference_forward
 
 
 def discriminating_weights_(net: torch.nn.Module, generator: torch.Generator) -> None:
