@@ -17,18 +17,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "tools" / "gpu_check.sh"
+SCRIPT = ROOT / "tools" / "gpu" / "check.sh"
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"{name}_tool", ROOT / "tools" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"gpu_{name}_tool", ROOT / "tools" / "gpu" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-payload = _load("gpu_payload")
-gpu_check = _load("gpu_check")
+payload = _load("payload")
+gpu_check = _load("check")
 
 
 def test_carried_wheels_need_only_what_is_carried_or_on_the_device():

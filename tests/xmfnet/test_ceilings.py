@@ -12,7 +12,7 @@ import torch
 from vipcdata import layout
 from xmfnet.ops import nearest_neighbours
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "completion_ceilings.py"
+TOOL = Path(__file__).resolve().parents[2] / "tools" / "studies" / "completion_ceilings.py"
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "check_reference_parity.py"
+TOOL = Path(__file__).resolve().parents[2] / "tools" / "check" / "reference_parity.py"
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ BUNDLED = pretrained.names()
 
 
 def _pretrain_tool():
-    spec = importlib.util.spec_from_file_location("pretrain_tool", ROOT / "tools" / "pretrain.py")
+    spec = importlib.util.spec_from_file_location("pretrain_tool", ROOT / "tools" / "pretrain" / "pretrain.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
@@ -75,7 +75,8 @@ def test_unknown_name_is_one_error_naming_it_and_the_bundled_ones():
 def _seeds_in_sources() -> set[int]:
     """Every procedural seed the demo and the tests use (``seed=N`` / ``--seed N``)."""
     seeds = set()
-    for path in [*(ROOT / "tests").rglob("*.py"), ROOT / "tools" / "demo.sh", ROOT / "tools" / "reproduce.py"]:
+    for path in [*(ROOT / "tests").rglob("*.py"), ROOT / "tools" / "demo" / "demo.sh",
+                 ROOT / "tools" / "studies" / "reproduce.py"]:
         if path.name == Path(__file__).name:
             continue
         seeds |= {int(s) for s in re.findall(r"seed[= ]+(\d+)", path.read_text())}

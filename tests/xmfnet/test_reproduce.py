@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "reproduce.py"
+TOOL = Path(__file__).resolve().parents[2] / "tools" / "studies" / "reproduce.py"
 
 
 def load_tool():

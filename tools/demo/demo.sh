@@ -4,7 +4,7 @@
 # 2048 out; L1 Chamfer + 2 x DCD) -> evaluate -> pictures. Sizes, epochs, schedule and loss:
 # docs/RESULTS.md.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 OUT=${OUT:-demo}
 EPOCHS=${EPOCHS:-12}
 MILESTONES=${MILESTONES:-10}

@@ -16,7 +16,7 @@
 # evaluation then run on the CPU. The stages work in a scratch folder; $OUT (default gpu_check)
 # gets three files: summary.json, summary.md and stages.log (the device tool returns 8 at most).
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 
 case ${1:-} in
   prepare|check|command|dry-run) exec python3 tools/gpu/payload.py "$@" ;;

@@ -37,10 +37,10 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "tools" / "gpu_check.sh"
-CARRIED = ROOT / "tools" / "gpu_carried.txt"
-DEVICE_HAS = ROOT / "tools" / "gpu_device_has.txt"
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "tools" / "gpu" / "check.sh"
+CARRIED = ROOT / "tools" / "gpu" / "carried.txt"
+DEVICE_HAS = ROOT / "tools" / "gpu" / "device_has.txt"
 WHEELS = ".whl"
 DEBS = ".gl"
 PAYLOAD_LIMIT = 64 * 2**20  # the device tool's limit on the working tree that travels
