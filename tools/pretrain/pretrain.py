@@ -19,16 +19,18 @@ Stages, each skipped when its output is complete, so the command resumes where i
 * shards: ``vipc shard`` of the trees;
 * train: ``xmfnet train`` with the model's settings (``MODELS``); a rerun resumes exactly from
   ``last.pt`` (the run's config is frozen in its checkpoints);
-* save: the run's resumable state into ``pretrain/<name>/`` (see bundle), for a run that goes
-  on in a later session;
+* save: the run's resumable state (``last.pt`` with the optimizer, the logs and the curve's
+  evaluations) into ``pretrain/<name>/``, for a run that goes on in a later session: commit it
+  once per session, every version stays in the clone's history;
 * eval: ``xmfnet eval`` of ``last.pt``: procedural models on the demo's test split and on a split
   nobody tuned on (``--procedural all:4 --seed {UNTUNED_SEED}``), open models on the corpus's
   val and test splits;
-* bundle: the weights (model state and config only) as ``xmfnet/pretrained/<name>.pt`` with a
-  model card ``<name>.json`` (data, seeds, command, steps, wall time, machine, metrics, sha256),
-  its training log and its output on a fixed probe input; and the run's resumable state
-  (``last.pt`` with the optimizer, the logs and the curve's evaluations) into
-  ``pretrain/<name>/``, committed, from which ``--stage train`` continues on a fresh clone.
+* bundle: the run has ended. Its weights (model state and config only) as
+  ``xmfnet/pretrained/<name>.pt`` with a model card ``<name>.json`` (data, seeds, command, steps,
+  wall time, machine, metrics, sha256), its training log ``<name>.metrics.jsonl`` and its output
+  on a fixed probe input; ``pretrain/<name>/`` keeps only what the curves read (the curve's
+  evaluations and the wall times): the resumable ``last.pt`` and the log leave the tree (a saved
+  state stays in the history, at the commit that added it).
 
 The seeds: procedural shapes are drawn from sha256(seed, synset, model name) and every model
 name holds its seed, so trees of different seeds share no object. The demo and the tests use
@@ -402,24 +404,28 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     }
     (dest / f"{spec.name}.json").write_text(json.dumps(card, indent=1) + "\n")
     shutil.copy(run_dir / "metrics.jsonl", dest / f"{spec.name}.metrics.jsonl")
-    save_state(spec, run_dir, last)
+    save_state(spec, run_dir, last, ended=True)
     print(f"bundled {weights} ({weights.stat().st_size / 1e6:.1f} MB), card {dest / (spec.name + '.json')}")
 
 
-def save_state(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
+def save_state(spec: PretrainSpec, run_dir: Path, last: Path, ended: bool = False) -> None:
     """The run's resumable state (``last.pt`` with the optimizer, the logs, the curve's
     evaluations) into ``pretrain/<name>/``, from which ``--stage train`` goes on on a fresh
-    clone. Commit it once per session: every version stays in the clone's history."""
+    clone. Commit it once per session: every version stays in the clone's history.
+
+    ``ended``: the run is bundled; only the curve's evaluations and the wall times stay (its log
+    is ``xmfnet/pretrained/<name>.metrics.jsonl``, one home per file)."""
     state = STATE / spec.name
     shutil.rmtree(state, ignore_errors=True)
     state.mkdir(parents=True)
-    shutil.copy(last, state / "last.pt")
-    for item in ("metrics.jsonl", "wall_time.jsonl"):
-        shutil.copy(run_dir / item, state / item)
+    items = ("wall_time.jsonl",) if ended else ("last.pt", "metrics.jsonl", "wall_time.jsonl")
+    for item in items:
+        shutil.copy(last if item == "last.pt" else run_dir / item, state / item)
     for point in sorted((run_dir / "curve").glob("step-*/metrics.json")):
         (state / "curve" / point.parent.name).mkdir(parents=True, exist_ok=True)
         shutil.copy(point, state / "curve" / point.parent.name / "metrics.json")
-    print(f"saved the state of {spec.name} (step {_step(last)}) in {state}")
+    what = "the curve and wall times" if ended else "the state"
+    print(f"saved {what} of {spec.name} (step {_step(last)}) in {state}")
 
 
 def _step(checkpoint: Path) -> int:
