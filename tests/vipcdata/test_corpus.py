@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from vipcdata import layout
 from vipcdata.cli import main as vipc
-from vipcdata.generation import corpus
+from vipcdata.generation import corpus, corpus_convert, corpus_sources
 from vipcdata.generation.debs import DebError, extract_data, fetch_deb
 
 SH3D = "usr/share/sweethome3d/furniture/"
@@ -244,11 +244,11 @@ def test_ac_polygons_only_keeps_exactly_the_polygons():
         surfaces.append(block)
     text = "AC3Db\nOBJECT poly\nnumvert 6\n" + "0 0 0\n" * 6 + f"numsurf {len(surfaces)}\n" + \
         "".join(line + "\n" for b in surfaces for line in b) + "kids 0\n"
-    got = corpus.ac_polygons_only(text)
+    got = corpus_convert.ac_polygons_only(text)
     assert got == ("AC3Db\nOBJECT poly\nnumvert 6\n" + "0 0 0\n" * 6 + f"numsurf {len(expected)}\n"
                    + "".join(line + "\n" for b in expected for line in b) + "kids 0\n")
     with pytest.raises(ValueError, match="malformed AC3D surface list"):
-        corpus.ac_polygons_only("numsurf 2\nSURF 0x10\nrefs 3\n0 0 0\n")
+        corpus_convert.ac_polygons_only("numsurf 2\nSURF 0x10\nrefs 3\n0 0 0\n")
 
 
 def ac_textured(parts: int) -> str:
@@ -274,12 +274,12 @@ def test_ac3d_parts_on_one_texture_become_one_mesh_with_a_bounded_texture(tmp_pa
     folder.mkdir(parents=True)
     (folder / "plane.ac").write_text(ac_textured(5))
     Image.new("RGB", (64, 32), (200, 10, 10)).save(folder / "skin.png")
-    monkeypatch.setattr(corpus, "MAX_TEXTURE", 16)
-    c = corpus.Candidate(key="pkg/plane/plane", name="plane", package="pkg", library="plane",
+    monkeypatch.setattr(corpus_convert, "MAX_TEXTURE", 16)
+    c = corpus_sources.Candidate(key="pkg/plane/plane", name="plane", package="pkg", library="plane",
                          model_id="plane", file="pkg/plane/plane.ac")
     dest = tmp_path / "dest"
     dest.mkdir()
-    corpus.write_ac_model(c, root, dest)
+    corpus_convert.write_ac_model(c, root, dest)
     scene = trimesh.load(dest / "model_normalized.glb", force="scene")
     meshes = list(scene.geometry.values())
     assert len(meshes) == 2  # the five textured parts merged, the blue one apart
@@ -296,7 +296,7 @@ def test_catalog_rotation_matches_matrix_product():
     rng = np.random.default_rng(3)
     v = rng.normal(size=(5, 3))
     text = "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "vt 0.5 0.5\nvn 1 0 0\nf 1 2 3\n"
-    turned = corpus._rotate_obj(text, tuple(R.ravel()))
+    turned = corpus_convert._rotate_obj(text, tuple(R.ravel()))
     rows = [line.split() for line in turned.splitlines()]
     got = np.array([[float(x) for x in r[1:]] for r in rows if r[0] == "v"])
     assert np.allclose(got, v @ R.T, atol=1e-5)
@@ -307,10 +307,10 @@ def test_catalog_rotation_matches_matrix_product():
 def test_category_table_errors_name_file_and_line(tmp_path):
     bad = tmp_path / "t.tsv"
     bad.write_text("key\tcategory\nsweethome3d-furniture/A/x\tchairs\n")
-    with pytest.raises(corpus.CorpusError, match=r"t.tsv:2: unknown category 'chairs'"):
+    with pytest.raises(corpus_sources.CorpusError, match=r"t.tsv:2: unknown category 'chairs'"):
         corpus.read_mapping(bad)
     bad.write_text("a/b/c\tchair\na/b/c\ttable\n")
-    with pytest.raises(corpus.CorpusError, match=r"t.tsv:2: a/b/c appears twice"):
+    with pytest.raises(corpus_sources.CorpusError, match=r"t.tsv:2: a/b/c appears twice"):
         corpus.read_mapping(bad)
 
 
@@ -319,7 +319,7 @@ def test_shipped_table_is_valid_and_keeps_test_libraries_mapped():
     categories = {c for c, _ in table.values()}
     assert categories <= set(layout.SYNSETS) | {corpus.EXCLUDE}
     assert {"airplane", "car", "chair", "table", "watercraft"} <= categories
-    assert any(k.split("/")[1] in corpus.TEST_LIBRARIES for k in table)
+    assert any(k.split("/")[1] in corpus_sources.TEST_LIBRARIES for k in table)
     excluded = [k for k, (c, note) in table.items() if c == corpus.EXCLUDE]
     assert excluded and all(table[k][1] for k in excluded), "each exclusion says why"
 
