@@ -157,8 +157,9 @@ def make_open_data(out: Path, debs: Path | None, workers: int, env: dict[str, st
          "--workers", str(workers), "--no-progress"], env, log)
     if not (shards / "test.json").is_file():
         lists = ",".join(f"{s}={corpus / 'splits' / f'{s}_list.txt'}" for s in ("train", "val", "test"))
+        # 32 objects a shard: enough shards for several loader workers and ranks
         run([cli("vipc"), "shard", "--src", str(tree), "--out", str(shards), "--split-lists", lists,
-             "--workers", str(workers)], env, log)
+             "--maxcount", "32", "--workers", str(workers)], env, log)
     return shards
 
 
