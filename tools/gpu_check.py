@@ -59,8 +59,9 @@ def _trainer(preset: str, mode: str, amp: str, batch: int):
     cfg = get_config(preset)
     options = (("render_radius", 0.02),) if mode == "weak" else ()
     data = make_batch(batch, n_partial=cfg.num_points, n_gt=2048, image_size=cfg.image_size, seed=1)
-    tr = build(RunSpec(model=ModelSpec(config=cfg), recipe=RecipeSpec(mode=mode, options=options),
-                       loop=LoopSpec(amp=amp, batch_size=batch, device=str(_device()), progress=False)),
+    tr = build(RunSpec(model=ModelSpec(config=cfg),
+                       recipe=RecipeSpec(mode=mode, options=options + (("amp", amp), ("batch_size", batch))),
+                       loop=LoopSpec(device=str(_device()), progress=False)),
                batches=[data]).trainer
     return tr, {k: (v.to(tr.device) if isinstance(v, torch.Tensor) else v) for k, v in data.items()}
 

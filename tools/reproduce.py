@@ -40,9 +40,10 @@ from vipcdata.drawing import draw_points, labelled_cell
 from vipcdata.loaders import StreamConfig
 from vipcdata.pairs import PairConfig
 from vipcdata.streaming.source import open_stream
-from xmfnet.config import RECIPES, XMFnetConfig, get_config, weak_preset
+from xmfnet.config import RECIPES, XMFnetConfig, get_config
 from xmfnet.evaluate import evaluate_model
 from xmfnet.inference import load_model
+from xmfnet.modes import training_mode
 from xmfnet.plot import line_chart
 from xmfnet.run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, build, eval_loader
 
@@ -145,7 +146,7 @@ class Scale:
 
     def network(self, ablation: Ablation) -> XMFnetConfig:
         if ablation.mode == "weak":
-            return get_config(weak_preset(self.preset), **dict(self.weak_overrides))
+            return get_config(training_mode(ablation.mode).preset(self.preset), **dict(self.weak_overrides))
         return get_config(self.preset, **dict(self.supervised_overrides))
 
     def run_spec(self, ablation: Ablation, seed: int, shards: Path, synset: str | None, out: Path,
@@ -162,10 +163,10 @@ class Scale:
         return RunSpec(
             data=DataSpec(shards=str(shards), categories=(synset,) if synset else (), workers=workers),
             model=ModelSpec(config=self.network(ablation), unimodal=ablation.unimodal),
-            recipe=RecipeSpec(mode=ablation.mode, name=ablation.recipe, mixup=ablation.mixup, options=options),
-            loop=LoopSpec(out=out, epochs=epochs, milestones=milestones, lr=base.lr * self.lr_factor,
-                          batch_size=self.batch_size, max_steps=self.max_steps, save_every=10_000, device=device,
-                          seed=seed, progress=False))
+            recipe=RecipeSpec(mode=ablation.mode, name=ablation.recipe, mixup=ablation.mixup, options=options + (
+                ("epochs", epochs), ("milestones", milestones), ("lr", base.lr * self.lr_factor),
+                ("batch_size", self.batch_size), ("save_every", 10_000), ("seed", seed))),
+            loop=LoopSpec(out=out, max_steps=self.max_steps, device=device, progress=False))
 
 
 SCALES: dict[str, Scale] = {

@@ -46,8 +46,9 @@ def main():
     for name, (preset, overrides) in CANDIDATES.items():
         config = get_config(preset, **overrides)
         data = batch(args.batch, config.image_size, torch.Generator().manual_seed(0))
-        trainer = build(RunSpec(model=ModelSpec(config=config), recipe=RecipeSpec(dcd_weight=args.dcd_weight),
-                                loop=LoopSpec(amp="none", device="cpu", progress=False)), batches=[data]).trainer
+        trainer = build(RunSpec(model=ModelSpec(config=config),
+                                recipe=RecipeSpec(options={"supervised_dcd": args.dcd_weight, "amp": "none"}),
+                                loop=LoopSpec(device="cpu", progress=False)), batches=[data]).trainer
         times = []
         for _ in range(args.repeats + 1):
             t0 = time.perf_counter()

@@ -1,8 +1,11 @@
 """XMFnet: image-guided point cloud completion (Aiello et al., NeurIPS 2022) in pure PyTorch.
 
-Modules: ``ops`` (kNN, Chamfer, FPS), ``nn`` (the network), ``config`` (dataclasses,
-presets and recipes), ``checkpoints`` (the authors' checkpoints in and out), ``losses``, ``render`` (soft-silhouette point renderer), ``objectives`` (the step losses), ``train`` (the loop),
-``run`` (a run's description and its one builder), ``clouds`` (cloud files in and out),
+Modules: ``ops`` (kNN, Chamfer, FPS), ``nn`` (the network), ``config`` (dataclasses, presets and
+recipes; each knob's default and help), ``modes`` (the training modes), ``checkpoints`` (the
+authors' checkpoints in and out), ``losses``, ``render`` (soft-silhouette point renderer),
+``objectives`` (the step losses), ``train`` (the loop), ``train_state`` (its checkpoints and
+resume), ``validation``, ``run`` (a run's description and its one builder), ``options`` (command-line
+options from config fields), ``clouds`` (cloud files in and out), ``capture`` (completion inputs),
 ``evaluate`` / ``metrics`` (the ShapeNet-ViPC protocol), ``inference``. See docs/XMFNET.md.
 """
 

@@ -29,10 +29,11 @@ from typing import Any
 
 import torch
 
-from .config import MODES, WEAK_FUSION, XMFnetConfig, canonical_mode, get_config
+from .config import WEAK_FUSION, XMFnetConfig, get_config
+from .modes import MODES, canonical_mode
 from .nn import ResNetTrunk, XMFnet
 
-VARIANTS = MODES  # the authors' two networks, named as the modes that train them
+VARIANTS = tuple(MODES)  # the authors' two networks, named as the modes that train them
 _BN_ENTRIES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 _ATTN_ENTRIES = ("in_proj_weight", "in_proj_bias", "out_proj.weight", "out_proj.bias")
 
@@ -262,8 +263,8 @@ def reference_configs(variant: str, unimodal: bool = False) -> list[XMFnetConfig
     down, which ``export-checkpoint`` writes in their layout too)."""
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    suffix = "-weak" if variant == "weak" else ""
-    return [get_config(f"{size}{suffix}", unimodal=unimodal) for size in ("paper", "small", "small-2048")]
+    mode = MODES[variant]
+    return [get_config(mode.preset(size), unimodal=unimodal) for size in ("paper", "small", "small-2048")]
 
 
 def reference_config(variant: str, unimodal: bool = False) -> XMFnetConfig:

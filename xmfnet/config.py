@@ -7,21 +7,37 @@ checkpoints can store them and be read back with ``torch.load(weights_only=True)
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
+
+from .modes import MODES, TrainingMode, canonical_mode, training_mode
 
 AMP_MODES = ("auto", "none", "bf16", "fp16")
 INIT_MODES = ("default", "reference")
-MODES = ("supervised", "weak")
-# The weak mode's spelling on the command line before the rename ("xmfnet train --mode weakly"):
-# model cards, recorded commands and runs started before it still carry it.
-_FORMER_MODE_NAMES = {"weakly": "weak"}
 
 
-def canonical_mode(name: str) -> str:
-    """A training mode as one of ``MODES``: the former spelling "weakly" (commands, cards and
-    configs written before the rename) reads as "weak"; any other name is returned as given."""
-    return _FORMER_MODE_NAMES.get(name, name)
+def knob(default: Any, help: str, choices: tuple[str, ...] | None = None) -> Any:
+    """A dataclass field with its default, its help text and, for a name, the ones allowed: the one
+    home of each. The command line's options are made from them (``xmfnet.options``);
+    ``tests/test_defaults.py`` checks that no option declares another default."""
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+def _field(cls: type, name: str) -> dataclasses.Field:
+    try:
+        return cls.__dataclass_fields__[name]
+    except KeyError:
+        raise KeyError(f"{cls.__name__} has no field {name!r}") from None
+
+
+def default_of(cls: type, name: str) -> Any:
+    """The default of dataclass ``cls``'s field ``name``."""
+    return _field(cls, name).default
+
+
+def help_of(cls: type, name: str) -> str | None:
+    """The help text of dataclass ``cls``'s field ``name`` (declared with :func:`knob`)."""
+    return _field(cls, name).metadata.get("help")
 
 
 def _tupled(value: Any) -> Any:
@@ -141,108 +157,96 @@ class XMFnetConfig(_DictMixin):
 
 @dataclass(frozen=True)
 class TrainConfig(_DictMixin):
-    """Training hyper-parameters (defaults: the paper's).
+    """Training hyper-parameters (defaults: the paper's). Each field's help text (its ``metadata``,
+    :func:`help_of`) says what it sets; the command line's options are made from them.
 
-    mode: "supervised" (L1 Chamfer to the GT) or "weak" (alternating L_PC / L_I steps,
-        paper section 3.2).
-    supervised_dcd: weight of a density-aware Chamfer term (the ``dcd_*`` fields' form) added
-        to the supervised L1 Chamfer; 0 is the paper's loss. The CPU demo uses 2: the DCD's
-        terms saturate beyond ~1 / alpha, so it rewards points within the F-score's reach of
-        the surface (docs/RESULTS.md).
-    epochs, lr, milestones, gamma: Adam at ``lr``, divided by ``1/gamma`` at each
-        milestone epoch (MultiStepLR stepped once per epoch); ``Trainer.fit`` trains to
-        ``epochs`` unless told otherwise.
-    batch_size: the per-process batch: its one home (``xmfnet.run`` asks the loaders for it; a
-        resumed run must keep it unless changes are allowed).
-    weight_decay, grad_clip: Adam weight decay; optional max gradient norm.
-    amp: mixed precision: "auto" (bf16 autocast on CUDA of compute capability 8.0+, none elsewhere),
-        "none", or
-        "bf16" / "fp16" autocast on any device (fp16 with loss scaling; on CPUs without
-        native half-precision units both run slower than float32).
-    recipe: the name of the recipe these values came from (``RECIPES``; informational).
-    beta: weight of the pred -> pseudo-GT term of the weighted Chamfer (eq. 7); the
-        pseudo-GT -> pred term gets 1 - beta. 0.25 follows the reference's 0.75 / 0.25
-        split with the large weight on covering the (incomplete) pseudo-GT.
-    wcd_squared: squared distances in the weighted Chamfer (the authors' code).
-    dcd_alpha: alpha of the density-aware Chamfer (reference code: 40); dcd_squared
-        uses squared distances inside the exponential (the DCD authors' code) instead
-        of Euclidean ones (the DCD paper's formula). dcd_count_power, dcd_target_weight,
-        dcd_size_factor, dcd_count_eps: see ``xmfnet.losses.density_aware_chamfer``.
-    render_error: "l1" on the LoG edge band (the paper's eq. 8) or "mse" with the authors'
-        code's 11 x 11 LoG threshold mask (``xmfnet.losses.rendering_loss_mse``,
-        threshold ``render_log_threshold``).
-    render_lambda, render_eps, render_radius: rendering loss weight, edge-band weight
-        and splat radius (normalised units, see ``xmfnet.render``).
-    render_profile, render_points_per_pixel, render_value: the splat profile ("smooth" or
-        "linear"), how many points nearest in depth each pixel composites (0: all) and the
-        value of a covered pixel; the authors' code's PyTorch3D points renderer is "linear",
-        16, 0.8 (see ``xmfnet.render.render_silhouette``).
-    log_sigma, edge_band: LoG sigma and band half-width, in pixels of the render ("l1").
-    weak_batch: "half" (L_PC on the mixed batch; L_I on [first half mixed; second half
-        original]) or "doubled" (the authors' code: every step on [mixed batch; original
-        batch], 2 x the loader's batch, the rendering term on the original half).
-    weak_schedule: "alternate" (L_PC on even steps, L_I on odd ones) or "passes" (the authors'
-        code: each epoch a full pass of L_PC steps, then a full pass of L_I steps; the data
-        source is asked for epoch 2e, then 2e + 1).
-    render_size: render (and compare silhouettes) at this square size instead of the
-        silhouette's own; intrinsics are rescaled. None keeps the input resolution.
-    resample_in_image_step: feed resampled partials in the L_I step too (else originals).
-    weak_steps: "both" (L_PC and L_I steps, the full method) or "pc" (every step an L_PC step:
-        the ablations without the rendering loss; same number of steps, no DCD, no renderer).
-    image_distance: the point term of the L_I step: "dcd" (density-aware Chamfer, the method)
-        or "wcd" (the L_PC step's weighted Chamfer instead: the ablation without DCD).
-    init: weight initialisation: "default" (PyTorch's per-layer defaults, torchvision's for
-        the ResNet) or "reference" (the authors' training script: every convolution weight
-        N(0, 0.02), BatchNorm weight N(1, 0.02) and bias 0; linear and attention layers keep
-        PyTorch's defaults). Measured side by side (docs/XMFNET.md), the defaults did no worse.
-    seed: seeds model initialisation and the augmentation generator (offset by rank).
-    log_every: steps between JSONL records; save_every: epochs between numbered
-        checkpoints (``last.pt`` is written every epoch).
-    checkpoint_every: also write ``last.pt`` every this many optimizer steps, mid-epoch too
-        (0: at epoch ends only). An epoch of the full release at the paper's batch is thousands
-        of steps; a preempted run resumes exactly from the last of these.
+    The weak mode's losses: the weighted Chamfer of L_PC (``beta``, ``wcd_squared``), the
+    density-aware Chamfer of L_I (``dcd_*``, see ``xmfnet.losses.density_aware_chamfer``) and the
+    rendering loss (``render_*``, ``log_sigma``, ``edge_band``: ``xmfnet.losses`` and
+    ``xmfnet.render.render_silhouette``; the authors' code's PyTorch3D points renderer is
+    "linear", 16 points per pixel, value 0.8).
     """
 
-    mode: str = "supervised"
-    supervised_dcd: float = 0.0
-    epochs: int = 200
-    batch_size: int = 128
-    lr: float = 1e-3
-    milestones: tuple[int, ...] = (25, 125)
-    gamma: float = 0.1
-    weight_decay: float = 0.0
-    grad_clip: float | None = None
-    amp: str = "auto"
-    recipe: str = "paper"
-    beta: float = 0.25
-    wcd_squared: bool = False
-    dcd_alpha: float = 40.0
-    dcd_squared: bool = False
-    dcd_count_power: float = 1.0
-    dcd_target_weight: float = 0.5
-    dcd_size_factor: bool = False
-    dcd_count_eps: float = 0.0
-    render_error: str = "l1"
-    render_log_threshold: float = 0.02
-    render_lambda: float = 0.15
-    render_eps: float = 0.4
-    render_radius: float = 0.025
-    render_profile: str = "smooth"
-    render_points_per_pixel: int = 0
-    render_value: float = 1.0
-    log_sigma: float = 1.0
-    edge_band: int = 2
-    weak_batch: str = "half"
-    weak_schedule: str = "alternate"
-    render_size: int | None = None
-    resample_in_image_step: bool = True
-    weak_steps: str = "both"
-    image_distance: str = "dcd"
-    init: str = "default"
-    seed: int = 0
-    log_every: int = 1
-    save_every: int = 10
-    checkpoint_every: int = 0
+    mode: str = knob("supervised", "What is trained (xmfnet.config.MODES): the supervised network "
+                     "with the L1 Chamfer to the GT, or the weakly supervised one with alternating "
+                     "L_PC / L_I steps (paper section 3.2).")
+    supervised_dcd: float = knob(0.0, "Supervised mode: add this weight x the density-aware Chamfer "
+                                 "(the dcd_* fields' form) to the L1 Chamfer (0: the paper's loss; the "
+                                 "CPU demo uses 2: the DCD's terms saturate beyond ~1 / alpha, so it "
+                                 "rewards points within the F-score's reach of the surface, "
+                                 "docs/RESULTS.md).")
+    epochs: int = knob(200, "Epochs to train to, counting those done before a resume.")
+    batch_size: int = knob(128, "Per process (GPU) batch; a resumed run keeps it unless changes "
+                           "are allowed.")
+    lr: float = knob(1e-3, "Adam's learning rate.")
+    milestones: tuple[int, ...] = knob((25, 125), "Epochs at which the learning rate is multiplied "
+                                       "by gamma (MultiStepLR, stepped once per epoch).")
+    gamma: float = knob(0.1, "The learning rate's factor at each milestone.")
+    weight_decay: float = knob(0.0, "Adam's weight decay.")
+    grad_clip: float | None = knob(None, "Clip gradients to this norm (None: no clipping).")
+    amp: str = knob("auto", "Mixed precision: auto = bf16 autocast on GPUs that have it natively "
+                    "(compute capability 8.0+: A100, H100), none elsewhere (CPU, V100, T4: try "
+                    "fp16); bf16 / fp16 autocast on any device (fp16 with loss scaling; CPUs "
+                    "without native half-precision units run both slower than float32).", AMP_MODES)
+    recipe: str = knob("paper", "The recipe these values came from (RECIPES; informational).")
+    beta: float = knob(0.25, "Weight of the pred -> pseudo-GT term of the weighted Chamfer (eq. 7); "
+                       "the pseudo-GT -> pred term gets 1 - beta. 0.25 follows the reference's "
+                       "0.75 / 0.25 split, the large weight on covering the (incomplete) pseudo-GT.")
+    wcd_squared: bool = knob(False, "Squared distances in the weighted Chamfer (the authors' code).")
+    dcd_alpha: float = knob(40.0, "Alpha of the density-aware Chamfer (reference code: 40).")
+    dcd_squared: bool = knob(False, "Squared distances inside the DCD's exponential (the DCD "
+                             "authors' code) instead of Euclidean ones (the DCD paper's formula).")
+    dcd_count_power: float = knob(1.0, "k, the power of the DCD's query counts.")
+    dcd_target_weight: float = knob(0.5, "w, the weight of the DCD's target -> prediction term.")
+    dcd_size_factor: bool = knob(False, "Scale each DCD term by the size ratio of the clouds.")
+    dcd_count_eps: float = knob(0.0, "e, added to the DCD's powered query counts.")
+    render_error: str = knob("l1", "The rendering loss: l1 on the LoG edge band (the paper's eq. 8) "
+                             "or mse with the authors' code's 11 x 11 LoG threshold mask "
+                             "(xmfnet.losses.rendering_loss_mse).")
+    render_log_threshold: float = knob(0.02, "The mse rendering loss's LoG mask threshold.")
+    render_lambda: float = knob(0.15, "Weight of the rendering loss.")
+    render_eps: float = knob(0.4, "Weight of the pixels off the edge band in the rendering loss.")
+    render_radius: float = knob(0.025, "Splat radius of the renderer, normalised units "
+                                "(xmfnet.render).")
+    render_profile: str = knob("smooth", "The splat profile: smooth or linear.")
+    render_points_per_pixel: int = knob(0, "Points nearest in depth each pixel composites (0: all).")
+    render_value: float = knob(1.0, "The value of a covered pixel.")
+    log_sigma: float = knob(1.0, "LoG sigma of the l1 rendering loss, pixels of the render.")
+    edge_band: int = knob(2, "Half-width of the l1 rendering loss's edge band, pixels of the render.")
+    weak_batch: str = knob("half", "half (L_PC on the mixed batch; L_I on [first half mixed; second "
+                           "half original]) or doubled (the authors' code: every step on [mixed "
+                           "batch; original batch], 2 x the loader's batch, the rendering term on "
+                           "the original half).")
+    weak_schedule: str = knob("alternate", "alternate (L_PC on even steps, L_I on odd ones) or passes "
+                              "(the authors' code: each epoch a full pass of L_PC steps, then a full "
+                              "pass of L_I steps; the data source is asked for epoch 2e, then 2e + 1).")
+    render_size: int | None = knob(None, "Render (and compare silhouettes) at this square size "
+                                   "instead of the silhouette's own, intrinsics rescaled (None: the "
+                                   "input's).")
+    resample_in_image_step: bool = knob(True, "Feed resampled partials in the L_I step too (else "
+                                        "the originals).")
+    weak_steps: str = knob("both", "both (L_PC and L_I steps, the full method) or pc (every step an "
+                           "L_PC step: the ablations without the rendering loss; same number of "
+                           "steps, no DCD, no renderer).")
+    image_distance: str = knob("dcd", "The point term of the L_I step: dcd (density-aware Chamfer, "
+                               "the method) or wcd (L_PC's weighted Chamfer: the ablation without "
+                               "DCD).")
+    init: str = knob("default", "Weight initialisation: PyTorch's defaults (torchvision's for the "
+                     "ResNet), or the authors' script's (convolutions N(0, 0.02), BatchNorm "
+                     "N(1, 0.02) and bias 0; linear and attention layers keep PyTorch's). Measured "
+                     "side by side (docs/XMFNET.md), the defaults did no worse.", INIT_MODES)
+    seed: int = knob(0, "Seeds the initialisation, the views and the augmentations (offset by rank).")
+    log_every: int = knob(1, "Steps between metrics.jsonl records.")
+    save_every: int = knob(10, "Epochs between numbered checkpoints (checkpoints/last.pt is written "
+                           "every epoch).")
+    checkpoint_every: int = knob(0, "Also write checkpoints/last.pt every N optimizer steps, "
+                                 "mid-epoch too (0: at epoch ends only); a preempted or restarted "
+                                 "run resumes exactly from it.")
+
+    @property
+    def training_mode(self) -> TrainingMode:
+        """The mode's object (``MODES``): what its network makes, which objective trains it."""
+        return MODES[self.mode]
 
     @classmethod
     def stored(cls, data: dict[str, Any]) -> dict[str, Any]:
@@ -268,12 +272,12 @@ class TrainConfig(_DictMixin):
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ValueError(f"mode must be one of {tuple(MODES)}, got {self.mode!r}")
         if self.amp not in AMP_MODES:
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.init not in INIT_MODES:
             raise ValueError(f"init must be one of {INIT_MODES}, got {self.init!r}")
-        if self.supervised_dcd < 0 or (self.supervised_dcd and self.mode != "supervised"):
+        if self.supervised_dcd < 0 or (self.supervised_dcd and not self.training_mode.supervised):
             raise ValueError(f"supervised_dcd must be >= 0, and 0 outside the supervised mode; got "
                              f"{self.supervised_dcd} ({self.mode})")
         if not 0.0 <= self.beta <= 1.0:
@@ -309,8 +313,8 @@ class Recipe:
     resample: str = "occlusion"
 
     def train_config(self, mode: str, **overrides: Any) -> TrainConfig:
-        """The ``TrainConfig`` of ``mode`` ("supervised" or "weak"), with overrides (None skipped)."""
-        base = dict(self.supervised if mode == "supervised" else self.weak)
+        """The ``TrainConfig`` of ``mode`` (a key of ``MODES``), with overrides (None skipped)."""
+        base = dict(getattr(self, training_mode(mode).name))
         base.update({k: v for k, v in overrides.items() if v is not None})
         return TrainConfig(mode=mode, recipe=self.name, **base)
 
@@ -407,10 +411,9 @@ PRESETS: dict[str, XMFnetConfig] = {
 }
 
 
-def weak_preset(preset: str) -> str:
-    """The weakly supervised preset of the same size: "paper" -> "paper-weak"; a weak
-    preset maps to itself."""
-    return preset if preset.endswith("-weak") else f"{preset}-weak"
+def preset_name(config: XMFnetConfig) -> str | None:
+    """The name of the preset ``config`` is (unimodal or not); None for a network of its own."""
+    return next((name for name, cfg in PRESETS.items() if cfg == config.replace(unimodal=False)), None)
 
 
 def get_config(preset: str = "paper", **overrides: Any) -> XMFnetConfig:

@@ -32,11 +32,24 @@ from tqdm import tqdm
 
 from vipcdata.layout import CATEGORY_NAMES
 
+from .config import default_of, knob
 from .metrics import FSCORE_THRESHOLD, PROTOCOL_POINTS, completion_metrics
 from .ops import sample_farthest_points
 
 # What the completion is scored against: the protocol's GT (protocol_gt) or every stored point.
 GT_CHOICES = ("protocol", "stored")
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """How ``xmfnet eval`` scores (the data: ``xmfnet.run.DataSpec``)."""
+
+    split: str = knob("test", "The split scored.")
+    batch_size: int = knob(32, "Pairs per batch.")
+    seed: int = knob(0, "View pairing seed (fixed: the table is deterministic).")
+    gt: str = knob("protocol", "Score against the protocol's GT (a stored GT of more than 2,048 "
+                   "points, as the release's 3,500, reduced to 2,048 by FPS from index 0, as the "
+                   "authors' evaluation does) or against the GT as stored (every point).", GT_CHOICES)
 
 
 def _mean(values: Iterable[float]) -> float:
@@ -219,7 +232,7 @@ def evaluate_model(
     threshold: float = FSCORE_THRESHOLD,
     progress: bool = False,
     baseline: bool = True,
-    gt: str = "protocol",
+    gt: str = default_of(EvalSpec, "gt"),
 ) -> EvalReport:
     """Run ``model`` over batches (the training batch contract) and score against "gt".
 
@@ -280,3 +293,16 @@ def evaluate_model(
     finally:
         model.train(was_training)
     return report
+
+
+def default_eval_dir(checkpoint: str, split: str) -> Path:
+    """Where `xmfnet eval` writes without --out (``checkpoint``: a file or a bundled model's name): the run folder of a checkpoint that sits in
+    <run>/checkpoints/ (a training run's layout), else a folder beside the checkpoint named
+    after it, so a loose file never sends the results outside its own folder; for a bundled
+    model's name, eval-<name>-<split> in the working folder."""
+    if not Path(checkpoint).exists():
+        return Path(f"eval-{checkpoint}-{split}")
+    checkpoint = Path(checkpoint).resolve()
+    if checkpoint.parent.name == "checkpoints":
+        return checkpoint.parent.parent / f"eval-{split}"
+    return checkpoint.parent / f"{checkpoint.stem}-eval-{split}"

@@ -60,7 +60,7 @@ class Objectives:
     def __init__(self, config: TrainConfig, predict: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
                  to_device: Callable[[torch.Tensor], torch.Tensor], resample: Resample | None,
                  mixup: Mixup | None, generator: torch.Generator):
-        if config.mode == "weak" and (resample is None or mixup is None):
+        if config.training_mode.augments and (resample is None or mixup is None):
             raise ValueError("weak mode needs the resample and mixup augmentations")
         self.config = config
         self.predict = predict

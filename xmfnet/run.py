@@ -19,16 +19,22 @@ import os
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import torch
 
 from vipcdata.loaders import StreamConfig, make_loader
 from vipcdata.pairs import PairConfig
+from vipcdata.sensors import SENSOR_CHOICES
+from vipcdata.storage.fetch import ReadConfig
 from vipcdata.streaming.source import SourceError, open_stream, read_config
 
-from .config import RECIPES, TrainConfig, XMFnetConfig, get_config, weak_preset
-from .train import DataSource, ResumeMismatch, Trainer
+from .config import RECIPES, TrainConfig, XMFnetConfig, default_of, get_config, help_of, knob
+from .evaluate import EvalSpec
+from .modes import training_mode
+from .train import DataSource, Trainer
+from .train_state import ResumeMismatch
 
 # View pairings of the loaders: random or aligned image views; the "reference" ones also copy the
 # authors' preprocessing (vipcdata.pairs.PairConfig.reference).
@@ -41,122 +47,121 @@ ON_CORRUPT = ("fail", "skip")
 class SpecError(ValueError):
     """A run that cannot be built as described; ``field`` names the ``RunSpec`` field at fault
     (``"shards"``, ``"batch_size"``, ``"init_from"``, a ``TrainConfig`` field, ``"resume"`` for a
-    checkpoint that cannot be continued, ...), or is None when it is the fields together."""
+    checkpoint that cannot be continued, ...), or is None when it is fields together: then
+    ``names`` lists them, written ``{name}`` in ``message``, so that :meth:`worded` can call them
+    as the caller knows them (the command line: by their options)."""
 
-    def __init__(self, message: str, field: str | None = None):
-        super().__init__(message)
-        self.field = field
+    def __init__(self, message: str, field: str | None = None, *, names: tuple[str, ...] = ()):
+        self.template, self.field, self.names = message, field, names
+        super().__init__(self.worded(str))
+
+    def worded(self, name: Callable[[str], str]) -> str:
+        """The message with each of ``names`` written as ``name(field)``."""
+        return self.template.format(**{n: name(n) for n in self.names}) if self.names else self.template
 
 
 @dataclass(frozen=True)
 class DataSpec:
-    """Where the pairs come from and how they are made.
+    """Where the pairs come from and how they are made (each field's help: :func:`help_of`).
 
-    shards, split: a split manifest, a folder holding ``<split>.json``, a URL of either, or shard
-        URLs (a brace pattern: streamed in resampled mode, with ``steps_per_epoch`` batches);
-        None for a run given its batches (:func:`build`'s ``batches``).
-    val_shards, val_split: validation data (same forms), scored every epoch; None: none.
-    categories: keep only these (names or synset ids; empty: all).
-    pairing: one of ``PAIRINGS``.
-    realism: image perturbations, comma separated (``vipcdata.streaming.realism``), with
-        ``backgrounds_dir`` for real background crops; silhouette_source: the rendering loss's
-        silhouettes, "render" (stored) or "threshold" (the image binarised, as in the paper).
-    sensor, sensor_noise: partials as a depth sensor measures them (``vipcdata.sensors``; "none":
-        the stored partials), with the generation's noise ("fixed") or fresh noise each draw.
-    steps_per_epoch: batches per epoch for shard URLs without a manifest (0 with a manifest).
-    workers: loader processes per loader.
-    on_corrupt: "fail" (stop) or "skip" (warn, log and go on) on a shard that differs from its
-        manifest; cache_dir, cache_gb: a local cache of verified remote shards and its size.
+    shards is None for a run given its batches (:func:`build`'s ``batches``); val_shards None: no
+    validation.
     """
 
-    shards: str | None = None
-    split: str = "train"
-    val_shards: str | None = None
-    val_split: str = "test"
-    categories: tuple[str, ...] = ()
-    pairing: str = "random"
-    realism: str = "none"
-    backgrounds_dir: str | None = None
-    silhouette_source: str = "render"
-    sensor: str = "none"
-    sensor_noise: str = "fixed"
-    steps_per_epoch: int = 0
-    workers: int = 2
-    on_corrupt: str = "fail"
-    cache_dir: str | None = None
-    cache_gb: float = 50.0
+    shards: str | None = knob(None, "A split manifest (<split>.json) or a folder holding one (the "
+                              "split is chosen by --split), as a local path or a URL: file://, "
+                              "http(s)://, s3://, gs://, ... (fsspec backends: the s3, gcs, azure "
+                              "extras); or shard URLs (a brace pattern; streamed in resampled mode, "
+                              "training only).")
+    split: str = knob("train", "The split of --shards.")
+    val_shards: str | None = knob(None, "Validation shards (same forms); evaluated every epoch.")
+    val_split: str = knob(default_of(EvalSpec, "split"), "The split of --val-shards.")
+    categories: tuple[str, ...] = knob((), "Keep only these categories (names or synset ids), e.g. "
+                                       "airplane,chair (default: all).")
+    pairing: str = knob("random", "View pairing: random or aligned image views; 'reference' also "
+                        "copies the reference preprocessing (the partial repeated to 3,500 points, "
+                        "FPS from index 0 to the network's input), 'reference-aligned' that with "
+                        "aligned views (the authors' view_align=True).", PAIRINGS)
+    realism: str = knob("none", "Image perturbations, comma separated: lighting, backgrounds, solid, "
+                        "occluders, calibration (cameras of the rendering loss), all, none.")
+    backgrounds_dir: str | None = knob(None, "With --realism backgrounds: random crops of these "
+                                       "images instead of procedural textures.")
+    silhouette_source: str = knob("render", "Silhouettes of the rendering loss: the stored (rendered) "
+                                  "ones, or the image binarised as in the paper (wrong once "
+                                  "backgrounds or occluders are on).", SILHOUETTE_SOURCES)
+    sensor: str = knob("none", "Partials as a depth sensor measures them, from the shards' depth maps "
+                       "(`vipc shard --depth` of a clean `vipc generate` tree): none (the stored "
+                       f"partials), {', '.join(SENSOR_CHOICES[1:])}, or a JSON file of "
+                       "vipcdata.sensors.SensorModel fields.")
+    sensor_noise: str = knob("fixed", "With --sensor: fixed = the noise `vipc generate --sensor` draws "
+                             "(the same partials as a --sensor tree, every epoch), per-epoch = fresh "
+                             "noise each time a pair is drawn (an augmentation). Validation always "
+                             "uses fixed.", SENSOR_NOISE)
+    steps_per_epoch: int = knob(0, "Batches per epoch for manifest-less shard URLs (an error with a "
+                                "manifest).")
+    workers: int = knob(2, "Loader processes (per loader).")
+    on_corrupt: str = knob("fail", "A shard whose bytes differ from the manifest (size, sha256), "
+                           "truncated or missing: stop with one line naming it, or skip it (a "
+                           "warning, and a skipped_shard record with the pairs lost in metrics.jsonl; "
+                           "every rank keeps the manifest's batch count).", ON_CORRUPT)
+    cache_dir: str | None = knob(None, "Keep remote shards here once verified: later epochs and runs "
+                                 "read them locally.")
+    cache_gb: float = knob(default_of(ReadConfig, "cache_bytes") / 1e9,
+                           "With --cache-dir: the most it holds, in GB (least recently used shards "
+                           "are removed first).")
 
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """The network and its starting weights.
+    """The network and its starting weights. ``config``: a network of its own instead of the
+    preset's (the preset is then ignored). init_from and image_weights are ignored when resuming;
+    the initialisation is ``TrainConfig.init`` (``RecipeSpec.options``)."""
 
-    preset: a supervised preset of ``xmfnet.config.PRESETS``; a weak run trains its weak network
-        (``weak_preset``). config: a network of its own instead (the preset is then ignored).
-    unimodal: drop the image branch.
-    init: weight initialisation, "default" or "reference" (None: the recipe's).
-    init_from: start from these weights (a checkpoint of ours or the authors'); image_weights: a
-        torchvision resnet18 state dict for the image encoder. Both are ignored when resuming.
-    """
-
-    preset: str = "paper"
+    preset: str = knob("paper", "The network: paper (the authors' supervised network), small (the "
+                       "same structure scaled down for CPUs: 512 points in and out), small-2048 "
+                       "(small with the protocol's 2048 output points) or small-2048in (2048 in and "
+                       "out, the bundled weights' network); the weak mode trains their weakly "
+                       "supervised networks (-weak).")
     config: XMFnetConfig | None = None
-    unimodal: bool = False
-    init: str | None = None
-    init_from: str | None = None
-    image_weights: str | None = None
+    unimodal: bool = knob(False, "The ablation without the image branch.")
+    init_from: str | None = knob(None, "Start from these weights: a checkpoint of ours or the "
+                                 "authors' (detected); fresh optimizer and schedule. Ignored when "
+                                 "resuming.")
+    image_weights: str | None = knob(None, "A torchvision resnet18 state dict for the image encoder.")
 
 
 @dataclass(frozen=True)
 class RecipeSpec:
-    """What is optimised.
+    """What is optimised: the mode, the recipe (``xmfnet.config.RECIPES``: the schedule and the weak
+    mode's losses, mixup and resampling) and ``options``, ``TrainConfig`` fields over the recipe's
+    values (a mapping or (name, value) pairs, kept as sorted pairs; None values are skipped): the
+    epochs, batch size, learning rate, seed, AMP, checkpoint cadence, loss weights of a run."""
 
-    mode: "supervised" or "weak" (``xmfnet.config.MODES``).
-    name: a key of ``xmfnet.config.RECIPES``: the schedule and the weak mode's losses, mixup and
-        resampling.
-    dcd_weight: supervised mode: the density-aware Chamfer's weight added to the L1 Chamfer.
-    mixup: the weak mode's mixup (False: samples pass unmixed, an ablation).
-    options: further ``TrainConfig`` fields as (name, value) pairs (ablations of the losses;
-        not the fields the loop and the model set).
-    """
-
-    mode: str = "supervised"
-    name: str = "paper"
-    dcd_weight: float = 0.0
-    mixup: bool = True
+    mode: str = knob(default_of(TrainConfig, "mode"), help_of(TrainConfig, "mode"))
+    name: str = knob(default_of(TrainConfig, "recipe"), "Schedule and weak-mode losses: the paper's, "
+                     "or the authors' code's (which made the published numbers); docs/XMFNET.md "
+                     "lists both.")
+    mixup: bool = knob(True, "The weak mode's mixup (False: samples pass unmixed, an ablation).")
     options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "options", tuple(sorted(dict(self.options).items())))
 
 
 @dataclass(frozen=True)
 class LoopSpec:
-    """How long, how and where it runs.
+    """How and where it runs (how long, how fast and with which seed: ``RecipeSpec.options``);
+    ``out=None`` writes nothing."""
 
-    out: run folder (``checkpoints/``, ``metrics.jsonl``, ``curves.png``); None writes nothing.
-    epochs, batch_size, lr, milestones: None keeps the recipe's; batch_size is per process.
-    max_steps: stop (with a checkpoint) after this many optimizer steps (0: no limit).
-    save_every: epochs between numbered checkpoints; checkpoint_every: also ``last.pt`` every
-        this many steps (0: at epoch ends only).
-    device: "cpu", "cuda", "cuda:1" (None: cuda when present, the local rank's under torchrun).
-    amp: mixed precision (``xmfnet.config.AMP_MODES``). seed: initialisation, views, augmentations.
-    resume: continue from ``out/checkpoints/last.pt`` when it exists; allow_changes: also when
-        options differ from the checkpoint's (the new ones apply from its step on).
-    progress: a progress bar on rank 0.
-    """
-
-    out: str | os.PathLike | None = None
-    epochs: int | None = None
-    batch_size: int | None = None
-    lr: float | None = None
-    milestones: tuple[int, ...] | None = None
-    max_steps: int = 0
-    save_every: int = 10
-    checkpoint_every: int = 0
-    device: str | None = None
-    amp: str = "auto"
-    seed: int = 0
-    resume: bool = True
-    allow_changes: bool = False
-    progress: bool = True
+    out: str | os.PathLike | None = knob(None, "Run folder: checkpoints/, metrics.jsonl, curves.png.")
+    max_steps: int = knob(0, "Stop (with a checkpoint) after N optimizer steps (0: no limit).")
+    device: str | None = knob(None, "cpu, cuda, cuda:1 (default: cuda when present, the local "
+                              "rank's under torchrun).")
+    resume: bool = knob(True, "Continue from OUT/checkpoints/last.pt when it exists (with the same "
+                        "options).")
+    allow_changes: bool = knob(False, "Resume although options differ from the checkpoint's: the new "
+                               "ones apply from its step on, recorded in metrics.jsonl.")
+    progress: bool = knob(True, "A progress bar on rank 0.")
 
 
 @dataclass(frozen=True)
@@ -173,7 +178,7 @@ class RunSpec:
         """The preset of the network trained (a weak run's weak one); None for a ``config``."""
         if self.model.config is not None:
             return None
-        return weak_preset(self.model.preset) if self.recipe.mode == "weak" else self.model.preset
+        return training_mode(self.recipe.mode).preset(self.model.preset)
 
     def model_config(self) -> XMFnetConfig:
         """The network trained."""
@@ -181,19 +186,19 @@ class RunSpec:
         return cfg.replace(unimodal=True) if self.model.unimodal else cfg
 
     def train_config(self) -> TrainConfig:
-        """The recipe's ``TrainConfig`` for the mode with the model's and the loop's overrides
-        (None keeps the recipe's value): the one home of the batch size and the epoch count.
+        """The recipe's ``TrainConfig`` for the mode with ``recipe.options`` over it (None keeps
+        the recipe's value): the one home of the batch size and the epoch count.
 
         Raises:
             SpecError: naming the ``TrainConfig`` field a value is refused for.
         """
-        m, loop = self.model, self.loop
+        options = dict(self.recipe.options)
+        for name in options:
+            if name not in TrainConfig.__dataclass_fields__ or name in ("mode", "recipe"):
+                raise SpecError(f"{name}: not a TrainConfig option (mode and recipe are the "
+                                "RecipeSpec's own)", None)
         try:
-            return RECIPES[self.recipe.name].train_config(
-                self.recipe.mode, epochs=loop.epochs, batch_size=loop.batch_size, lr=loop.lr,
-                milestones=loop.milestones, amp=loop.amp, seed=loop.seed, save_every=loop.save_every,
-                init=m.init, supervised_dcd=self.recipe.dcd_weight or None,
-                checkpoint_every=loop.checkpoint_every, **dict(self.recipe.options))
+            return RECIPES[self.recipe.name].train_config(self.recipe.mode, **options)
         except ValueError as e:  # the config's messages start with the field's name
             name = str(e).split(" ", 1)[0]
             raise SpecError(str(e), name if name in TrainConfig.__dataclass_fields__ else None) from None
@@ -256,7 +261,8 @@ def _stream(data: DataSpec, source_field: str, split: str, stream: StreamConfig)
         raise SpecError(str(e), where.get(e.argument)) from None
 
 
-def eval_loader(data: DataSpec, model_config: XMFnetConfig, *, batch_size: int, seed: int = 0,
+def eval_loader(data: DataSpec, model_config: XMFnetConfig, *, batch_size: int,
+                seed: int = default_of(EvalSpec, "seed"),
                 device: str | torch.device | None = None, stored_points: int = 0):
     """A loader of ``data.shards``' ``data.split`` for scoring ``model_config``'s network: every
     pair once, in order, with ``data``'s pairing, sensor (its fixed noise) and realism (seeded, the
@@ -279,7 +285,7 @@ def _unmixed(batch: dict, generator: torch.Generator) -> dict:
 
 def _augmentations(spec: RunSpec, model_config: XMFnetConfig):
     """(resample, mixup) of a weak run's recipe; (None, None) in supervised mode."""
-    if spec.recipe.mode != "weak":
+    if not training_mode(spec.recipe.mode).augments:
         return None, None
     from vipcdata.augment import Mixup, RangeImageResample, Resample
 
@@ -368,8 +374,8 @@ def build(spec: RunSpec, batches: DataSource | None = None) -> Run:
     m, data, loop = spec.model, spec.data, spec.loop
     model_cfg, train_cfg = spec.model_config(), spec.train_config()
     if m.image_weights and m.init_from:
-        raise SpecError("image_weights and init_from both set the image encoder: init_from's "
-                        "checkpoint has one already; give one of them")
+        raise SpecError("{image_weights} and {init_from} both set the image encoder: {init_from}'s "
+                        "checkpoint has one already; give one of them", names=("image_weights", "init_from"))
     if m.unimodal and m.image_weights:
         raise SpecError("a unimodal network has no image encoder", "image_weights")
     pairs = pair_config(model_cfg, data.pairing, data.sensor, data.sensor_noise)

@@ -17,7 +17,7 @@ from xmfnet.run import (
 
 
 def test_the_recipe_and_the_loop_make_one_train_config():
-    spec = RunSpec(recipe=RecipeSpec(mode="weak", name="reference-code"), loop=LoopSpec(batch_size=8, seed=3))
+    spec = RunSpec(recipe=RecipeSpec(mode="weak", name="reference-code", options={"batch_size": 8, "seed": 3}))
     cfg = spec.train_config()
     assert cfg == RECIPES["reference-code"].train_config("weak", batch_size=8, seed=3)
     assert cfg.epochs == 201 and cfg.batch_size == 8  # the recipe's epochs, the loop's batch
@@ -25,7 +25,7 @@ def test_the_recipe_and_the_loop_make_one_train_config():
     uni = RunSpec(model=ModelSpec(preset="small", unimodal=True))
     assert uni.model_config() == get_config("small", unimodal=True) and uni.preset == "small"
     with pytest.raises(SpecError) as e:
-        RunSpec(loop=LoopSpec(batch_size=0)).train_config()
+        RunSpec(recipe=RecipeSpec(options={"batch_size": 0})).train_config()
     assert e.value.field == "batch_size"
 
 

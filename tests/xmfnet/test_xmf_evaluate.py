@@ -17,6 +17,7 @@ from xmfnet import (
     load_model,
 )
 from xmfnet.evaluate import EvalReport
+from xmfnet.validation import validate
 
 
 @pytest.fixture(scope="module")
@@ -235,6 +236,6 @@ def test_complete_from_checkpoint(tmp_path):
 def test_validation_during_training_scores_the_protocols_gt(tmp_path):
     tr = Trainer(get_config("small"), TrainConfig(), tmp_path, progress=False)
     data = [make_batch(2, n_gt=3500, seed=4)]
-    val = tr._validate(data)
+    val = validate(tr.model, data, tr.ctx, tr.device)
     assert val["val_cd"] == pytest.approx(evaluate_model(tr.model, data).summary()["mean"]["cd"])
     assert val["val_cd"] != pytest.approx(evaluate_model(tr.model, data, gt="stored").summary()["mean"]["cd"], rel=1e-3)

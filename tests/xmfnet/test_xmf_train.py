@@ -9,7 +9,7 @@ import pytest
 import torch
 from xmf_helpers import assert_same_epoch_means, make_batch, simple_mixup, simple_resample
 
-from xmfnet import LoopSpec, ModelSpec, RunSpec, TrainConfig, Trainer, get_config, run_training
+from xmfnet import LoopSpec, ModelSpec, RecipeSpec, RunSpec, TrainConfig, Trainer, get_config, run_training
 
 SMALL = get_config("small")
 # The weak network: all 512 output points come from the decoder, so the rendering term has
@@ -279,10 +279,11 @@ def test_a_checkpoint_with_the_former_weak_mode_spelling_resumes(tmp_path):
 
 def test_run_training_resumes_from_last(tmp_path):
     data = [make_batch(2, seed=s) for s in range(2)]
-    spec = RunSpec(model=ModelSpec(config=SMALL), loop=LoopSpec(out=tmp_path, epochs=1, progress=False))
+    spec = RunSpec(model=ModelSpec(config=SMALL), recipe=RecipeSpec(options={"epochs": 1}),
+                   loop=LoopSpec(out=tmp_path, progress=False))
     tr = run_training(spec, data).trainer
     assert (tr.epoch, tr.step) == (1, 2)
-    tr = run_training(RunSpec(model=spec.model, loop=LoopSpec(out=tmp_path, epochs=2, progress=False)), data).trainer
+    tr = run_training(RunSpec(model=spec.model, recipe=RecipeSpec(options={"epochs": 2}), loop=spec.loop), data).trainer
     assert (tr.epoch, tr.step) == (2, 4)
     epochs = [r["epoch"] for r in read_jsonl(tmp_path / "metrics.jsonl") if r["kind"] == "epoch"]
     assert epochs == [1, 2]

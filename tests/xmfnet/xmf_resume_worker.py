@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from xmf_helpers import make_batch
 
-from xmfnet import LoopSpec, ModelSpec, RunSpec, get_config, run_training
+from xmfnet import LoopSpec, ModelSpec, RecipeSpec, RunSpec, get_config, run_training
 from xmfnet.distributed import shutdown_distributed
 
 
@@ -35,17 +35,18 @@ def main(out: str, phase: str) -> None:
             yield batch
 
     resumed_at = None
-    loop = LoopSpec(out=out, epochs=2, milestones=(1,), progress=False)
+    loop, options = LoopSpec(out=out, progress=False), {"epochs": 2, "milestones": (1,)}
     if phase == "stop":
         # (a fresh folder: nothing to resume)
-        trainer = run_training(RunSpec(model=ModelSpec(config=model_config),
+        trainer = run_training(RunSpec(model=ModelSpec(config=model_config), recipe=RecipeSpec(options=options),
                                        loop=dataclasses.replace(loop, max_steps=4)), shard).trainer
     else:
         if phase == "kill":
-            loop = dataclasses.replace(loop, checkpoint_every=2)
+            options["checkpoint_every"] = 2
         last = Path(out) / "checkpoints" / "last.pt"  # (rank 0's node: where the run resumes from)
         resumed_at = torch.load(last, weights_only=True)["step"] if last.exists() else None
-        trainer = run_training(RunSpec(model=ModelSpec(config=model_config), loop=loop), shard).trainer
+        trainer = run_training(RunSpec(model=ModelSpec(config=model_config), recipe=RecipeSpec(options=options),
+                                       loop=loop), shard).trainer
     ranks = Path(out) / "ranks"
     ranks.mkdir(parents=True, exist_ok=True)
     torch.save({"rank": trainer.ctx.rank, "step": trainer.step, "epoch": trainer.epoch, "resumed_at": resumed_at,
