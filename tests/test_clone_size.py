@@ -79,3 +79,27 @@ def test_no_file_is_committed_twice():
         if (ROOT / path).is_file() and (ROOT / path).stat().st_size >= COPY_MIN:
             paths[blob].append(path)
     assert [p for p in paths.values() if len(p) > 1] == []
+
+
+def test_save_keeps_a_running_state_and_bundle_leaves_only_the_curve(tmp_path, monkeypatch):
+    import torch
+
+    tool = _pretrain_tool()
+    monkeypatch.setattr(tool, "STATE", tmp_path / "pretrain")
+    spec = tool.MODELS["supervised"]
+    run_dir = tmp_path / "run"
+    (run_dir / "curve" / "step-000050").mkdir(parents=True)
+    (run_dir / "curve" / "step-000050" / "metrics.json").write_text("{}")
+    (run_dir / "metrics.jsonl").write_text('{"kind": "step"}\n')
+    (run_dir / "wall_time.jsonl").write_text('{"seconds": 1}\n')
+    last = run_dir / "last.pt"
+    torch.save({"step": 50}, last)
+    state = tmp_path / "pretrain" / spec.name
+
+    def files():
+        return sorted(p.relative_to(state).as_posix() for p in state.rglob("*") if p.is_file())
+
+    tool.save_state(spec, run_dir, last)  # --stage save: the run goes on in a later session
+    assert files() == ["curve/step-000050/metrics.json", "last.pt", "metrics.jsonl", "wall_time.jsonl"]
+    tool.save_state(spec, run_dir, last, ended=True)  # what --stage bundle leaves
+    assert files() == ["curve/step-000050/metrics.json", "wall_time.jsonl"]

@@ -110,7 +110,7 @@ def test_optimising_points_matches_target_silhouette():
 
 
 def test_render_full_size_batch():
-    """B=32 x 2048 points at 224x224 (the training shape; its speed is in bench_train.py)."""
+    """B=32 x 2048 points at 224x224 (the training shape; its speed is in tools/bench/train.py)."""
     B = 32
     K, R, t = camera(B, 224)
     pts = (torch.rand(B, 2048, 3) - 0.5).requires_grad_(True)
