@@ -12,7 +12,9 @@ from xmfnet.cli import main as xmf
 
 
 def options(cli, command: str) -> set[str]:
-    return {opt for p in cli.commands[command].params for opt in getattr(p, "opts", ())
+    # secondary_opts: the off side of a --x/--no-x switch
+    return {opt for p in cli.commands[command].params
+            for opt in (*getattr(p, "opts", ()), *getattr(p, "secondary_opts", ()))
             if opt.startswith("--")}
 
 

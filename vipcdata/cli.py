@@ -11,6 +11,7 @@ from . import layout
 from .cameras import CameraSampling
 from .executors import EXECUTORS, Executor, start
 from .generation import procedural
+from .generation.corpus import SHEET_CELL
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
 from .storage.codec import IMAGE_FORMATS, IMAGE_LAYOUTS
@@ -364,12 +365,14 @@ def corpus(out, debs, views, no_progress):
 @click.argument("tree", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder of the sheets, one <category>.png each.")
-def corpus_sheets(corpus_dir, tree, out):
+@click.option("--cell", default=SHEET_CELL, show_default=True, type=click.IntRange(48, 512),
+              help="Tile size in pixels.")
+def corpus_sheets(corpus_dir, tree, out, cell):
     """Contact sheets of a corpus per category, from TREE (what vipc generate made of it): the
     picture on which the category table is reviewed."""
     from .generation.corpus import category_sheets
 
-    for path in category_sheets(corpus_dir, tree, out):
+    for path in category_sheets(corpus_dir, tree, out, cell=cell):
         click.echo(path)
 
 

@@ -179,8 +179,11 @@ def test_keys(corpus: Path) -> set[ObjectKey]:
     return {ObjectKey(m["synset"], m["model"]) for m in manifest["models"] if m["split"] == "test"}
 
 
+SHEET_CELL = 160  # tile size of the contact sheets, in pixels
+
+
 def category_sheets(corpus: Path, tree: Path, out: Path, columns: int = 8,
-                    cell: int = 160) -> list[Path]:
+                    cell: int = SHEET_CELL) -> list[Path]:
     """One contact sheet per category, ``out/<category>.png``: the first render of each of the
     corpus's models in the generated ``tree``, captioned with its catalog name (``*`` marks the
     test split). This is the picture the category table is reviewed on. Models the tree lacks
@@ -199,7 +202,7 @@ def category_sheets(corpus: Path, tree: Path, out: Path, columns: int = 8,
         for m in sorted(models, key=lambda m: (m["split"] != "test", m["name"].lower())):
             path = layout.image_path(tree, ObjectKey(m["synset"], m["model"]), 0)
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            label = ("*" if m["split"] == "test" else "") + m["name"][:18]
+            label = ("*" if m["split"] == "test" else "") + m["name"][:cell // 8]
             if img is None:
                 img, label = np.full((cell, cell, 3), BG, np.uint8), f"{label[:8]}: not generated"
             elif img.ndim == 3 and img.shape[2] == 4:  # BGRA over the sheet's grey
