@@ -14,7 +14,7 @@ from .generation import procedural
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
 from .storage.codec import IMAGE_FORMATS, IMAGE_LAYOUTS
-from .storage.fetch import FOREIGN_HELP
+from .storage.locations import FOREIGN_HELP
 from .storage.shards import ORDERS
 
 

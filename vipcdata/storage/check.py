@@ -16,8 +16,9 @@ from pathlib import Path
 
 from . import codec
 from .errors import ShardError
-from .fetch import ReadConfig, local_path, shard_location
+from .locations import local_path, shard_location
 from .manifest import read_manifest
+from .read_config import ReadConfig
 from .tar_reader import iter_tar
 
 

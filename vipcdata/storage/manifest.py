@@ -19,7 +19,10 @@ import json
 
 from .. import layout
 from .errors import ShardError, shown
-from .fetch import ReadConfig, foreign_reason, is_sha256, local_path, read_bytes, shard_location
+from .fetch import read_bytes
+from .hashing import is_sha256
+from .locations import foreign_reason, local_path, shard_location
+from .read_config import ReadConfig
 
 MANIFEST_SCHEMA = "vipc-shards"
 MANIFEST_VERSION = 1

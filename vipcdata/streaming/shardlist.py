@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import torch
 
 from .. import layout
-from ..storage.fetch import ReadConfig, shard_location
+from ..storage.locations import shard_location
 from ..storage.manifest import read_manifest
+from ..storage.read_config import ReadConfig
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..storage.fetch import ReadConfig, resolve_source
 from ..storage.errors import ShardError
+from ..storage.locations import resolve_source
+from ..storage.read_config import ReadConfig
 from .stream import ShardStream, StreamConfig
 
 

@@ -53,8 +53,9 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from ..storage.codec import SampleError, decode_sample, key_synset
 from ..storage.errors import ShardError
-from ..storage.fetch import ReadConfig, open_shard
+from ..storage.fetch import open_shard
 from ..storage.manifest import read_manifest
+from ..storage.read_config import ReadConfig
 from ..storage.tar_reader import iter_tar
 from .collate import collate_pairs
 from .pairs import PairConfig, check_depth, derive_seed, expand
