@@ -13,8 +13,8 @@ from .executors import EXECUTORS, Executor, start
 from .generation import procedural
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
-from .storage.codec import IMAGE_FORMATS, IMAGE_LAYOUTS
 from .storage.locations import FOREIGN_HELP
+from .storage.schema import IMAGE_FORMATS, IMAGE_LAYOUTS
 from .storage.shards import ORDERS
 
 

@@ -14,11 +14,12 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import codec
-from .errors import ShardError
+from .codec import decode_sample
+from .errors import SampleError, ShardError
 from .locations import local_path, shard_location
 from .manifest import read_manifest
 from .read_config import ReadConfig
+from .sample import ObjectSample
 from .tar_reader import iter_tar
 
 
@@ -35,7 +36,7 @@ class Report:
         return not self.problems
 
 
-def describe_sample(sample: codec.ObjectSample) -> list[str]:
+def describe_sample(sample: ObjectSample) -> list[str]:
     """Schema lines of one object sample: field, dtype, shape."""
     lines = [f"  sample {sample.key}: {sample.meta['category']} {sample.synset}/{sample.model}, "
              f"{sample.views} views, listed {sample.meta['listed_views']}"]
@@ -118,7 +119,7 @@ def _inspect_manifest(path: Path, report: Report, verify: bool, want: int,
         _read_tar(shard, report, target - len(report.samples), count=False, describe=k == 0)
 
 
-def _decode_views(sample: codec.ObjectSample) -> None:
+def _decode_views(sample: ObjectSample) -> None:
     """Decode every view's image, silhouette and depth map: a sample the contact sheet shows
     is whole (else a SampleError naming its member, reported like the other problems)."""
     for v in range(sample.views):
@@ -138,7 +139,7 @@ def _read_tar(path: Path, report: Report, want: int, count: bool = True,
             for raw in iter_tar(f, str(path)):
                 n += 1
                 if (describe and desc is None) or kept < want:
-                    sample = codec.decode_sample(raw, str(path))
+                    sample = decode_sample(raw, str(path))
                     if describe and desc is None:
                         desc = describe_sample(sample)
                     if kept < want:
@@ -147,7 +148,7 @@ def _read_tar(path: Path, report: Report, want: int, count: bool = True,
                         kept += 1
                 if not count and kept >= want and (desc or not describe):
                     break
-    except (ShardError, codec.SampleError) as e:
+    except (ShardError, SampleError) as e:
         report.problems.append(str(e))
     if count:
         report.lines.append(f"{path}: {n} samples")
@@ -159,7 +160,7 @@ def _inspect_hdf5(path: Path, report: Report, want: int) -> None:
 
     try:
         objs = HDF5Objects(path)
-    except codec.SampleError as e:
+    except SampleError as e:
         report.problems.append(str(e))
         return
     a = objs.attrs
@@ -175,7 +176,7 @@ def _inspect_hdf5(path: Path, report: Report, want: int) -> None:
                 report.lines += describe_sample(sample)
             if k < want:
                 report.samples.append(sample)
-        except codec.SampleError as e:
+        except SampleError as e:
             report.problems.append(str(e))
 
 

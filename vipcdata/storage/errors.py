@@ -1,8 +1,13 @@
-"""The error of every shard read: listing a manifest, fetching, parsing a tar."""
+"""The errors of reading: a shard (listing a manifest, fetching, parsing a tar) and a sample
+(its fields and payloads)."""
 
 
 class ShardError(ValueError):
     """A shard is missing, truncated or corrupt (the message names it)."""
+
+
+class SampleError(ValueError):
+    """A sample lacks a field or holds an undecodable payload (message names both)."""
 
 
 def shown(value, limit: int = 80) -> str:

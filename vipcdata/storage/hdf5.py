@@ -22,15 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import codec
+from .codec import make_sample
+from .errors import SampleError
 from .manifest import category_table
+from .payloads import npy_array
+from .sample import ObjectSample
+from .schema import DEPTH_K, RESHARD, check_meta, depth_field, image_field, silhouette_field
 
 SCHEMA = "vipc-hdf5"
 SCHEMA_VERSION = 2  # 1 held schema-1 object samples (BGR(A) PNGs)
 _ARRAYS = {"partial.npy": "partial", "gt.npy": "gt", "metadata.npy": "metadata",
-           "K.npy": "K", "R.npy": "R", "t.npy": "t", codec.DEPTH_K: "depth_K"}
-_BLOBS = (("images", codec.image_field), ("silhouettes", codec.silhouette_field),
-          ("depths", codec.depth_field))
+           "K.npy": "K", "R.npy": "R", "t.npy": "t", DEPTH_K: "depth_K"}
+_BLOBS = (("images", image_field), ("silhouettes", silhouette_field), ("depths", depth_field))
 
 
 def _group(parent, name: str):
@@ -65,7 +68,7 @@ class HDF5Writer:
         g.attrs["meta"] = fields["meta.json"].decode()
         for name, ds in _ARRAYS.items():
             if name in fields:
-                g.create_dataset(ds, data=codec.npy_array(fields[name]), track_times=False)
+                g.create_dataset(ds, data=npy_array(fields[name]), track_times=False)
         for ds, fname in _BLOBS:
             names = [fname(v) for v in range(meta["views"])]
             if all(n in fields for n in names):
@@ -118,21 +121,21 @@ class HDF5Objects:
         try:
             with h5py.File(self.path, "r") as f:
                 if f.attrs.get("schema") != SCHEMA:
-                    raise codec.SampleError(f"{self.path}: not a vipc HDF5 file")
+                    raise SampleError(f"{self.path}: not a vipc HDF5 file")
                 if int(f.attrs["schema_version"]) != SCHEMA_VERSION:
-                    raise codec.SampleError(
+                    raise SampleError(
                         f"{self.path}: schema_version {f.attrs['schema_version']} is not "
-                        f"{SCHEMA_VERSION} ({codec.RESHARD} --format hdf5)")
+                        f"{SCHEMA_VERSION} ({RESHARD} --format hdf5)")
                 self.keys = [k.decode() for k in f["keys"][()]]
                 self.attrs = {k: f.attrs[k] for k in f.attrs}
                 metas = [json.loads(m) for m in f["meta"][()]]
-        except codec.SampleError:
+        except SampleError:
             raise
         except (OSError, KeyError, TypeError, ValueError) as e:  # a file from anyone
-            raise codec.SampleError(f"{self.path}: unreadable HDF5 ({type(e).__name__}: "
+            raise SampleError(f"{self.path}: unreadable HDF5 ({type(e).__name__}: "
                                     f"{e})") from None
         for key, meta in zip(self.keys, metas):
-            codec.check_meta(meta, f"{self.path}: object {key}")
+            check_meta(meta, f"{self.path}: object {key}")
         self.metas = metas  # parsed once: an item then costs only its array reads
         self.listed_views = [m["listed_views"] for m in metas]
         self.synsets = [m["synset"] for m in metas]
@@ -154,7 +157,7 @@ class HDF5Objects:
             self._objects, self._pid = h5py.File(self.path, "r")["objects"], os.getpid()
         return self._objects
 
-    def __getitem__(self, index: int) -> codec.ObjectSample:
+    def __getitem__(self, index: int) -> ObjectSample:
         """The object sample; clouds and images stay in the file until a view is asked for."""
         key = self.keys[index]
         try:
@@ -168,12 +171,12 @@ class HDF5Objects:
                     if meta["silhouettes"] else None)
             depths = _Blobs(g["depths"], g["depth_offsets"][()]) if "depth_boxes" in meta \
                 else None
-            return codec.make_sample(key, meta, g["partial"], g["gt"], small["metadata"],
+            return make_sample(key, meta, g["partial"], g["gt"], small["metadata"],
                                      small["K"], small["R"], small["t"], images, sils,
                                      str(self.path), depths,
                                      g["depth_K"][()] if "depth_K" in g else None)
         except (KeyError, OSError) as e:
-            raise codec.SampleError(f"{self.path}: object {key}: unreadable ({e})") from None
+            raise SampleError(f"{self.path}: object {key}: unreadable ({e})") from None
 
 
 class _Blobs:

@@ -25,10 +25,13 @@ from pathlib import Path
 
 from .. import layout
 from ..executors import Executor, map_objects
-from . import codec, verified
+from . import verified
+from .codec import encode_object
 from .journal import Journal, check_options, finished_shards
 from .manifest import build_manifest, read_manifest
 from .remote import RemoteOutput, is_url
+from .schema import (IMAGE_FORMATS, IMAGE_LAYOUTS, RAW_SCHEMA_VERSION, SCHEMA_VERSION,
+                     STANDARD_SCHEMA_VERSION, sample_key)
 from .tar_reader import iter_tar
 from .tar_writer import TarShard, closed_size, sample_tar_size
 from .tree import SplitSpec, TreeError, read_object, split_items
@@ -85,13 +88,13 @@ class ShardConfig:
             raise ValueError(f"formats must be webdataset and/or hdf5, got {self.formats}")
         if self.maxsize < 0 or self.maxcount < 0 or self.image_size < 0:
             raise ValueError("maxsize, maxcount and image_size must be >= 0")
-        if self.image_format not in codec.IMAGE_FORMATS:
-            raise ValueError(f"image_format must be one of {codec.IMAGE_FORMATS}, got "
+        if self.image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got "
                              f"{self.image_format!r}")
         if self.order not in ORDERS:
             raise ValueError(f"order must be one of {ORDERS}, got {self.order!r}")
-        if self.image_layout not in codec.IMAGE_LAYOUTS:
-            raise ValueError(f"image_layout must be one of {codec.IMAGE_LAYOUTS}, got "
+        if self.image_layout not in IMAGE_LAYOUTS:
+            raise ValueError(f"image_layout must be one of {IMAGE_LAYOUTS}, got "
                              f"{self.image_layout!r}")
         if self.image_layout == "standard" and self.image_format == "raw":
             raise ValueError("image_layout 'standard' is for PNG images (image_format 'png')")
@@ -130,8 +133,8 @@ def shuffled_order(split: str, items: list) -> list:
 def sample_schema(image_format: str, image_layout: str = "planar") -> int:
     """The object-sample schema version that ``image_format`` and ``image_layout`` write."""
     if image_format == "raw":
-        return codec.RAW_SCHEMA_VERSION
-    return codec.STANDARD_SCHEMA_VERSION if image_layout == "standard" else codec.SCHEMA_VERSION
+        return RAW_SCHEMA_VERSION
+    return STANDARD_SCHEMA_VERSION if image_layout == "standard" else SCHEMA_VERSION
 
 
 def shard_name(split: str, index: int) -> str:
@@ -144,7 +147,7 @@ def _encode_task(args):
     index, root, key, listed, image_size, image_format, seed, image_layout = args
     try:
         obj = read_object(root, key, listed, image_size, depth=seed is not None)
-        return index, key, codec.encode_object(obj, image_format, seed, image_layout), \
+        return index, key, encode_object(obj, image_format, seed, image_layout), \
             len(obj.listed_views), ""
     except TreeError as e:
         return index, key, None, 0, str(e)
@@ -256,7 +259,7 @@ def _shard_split(src: Path, out: Path, split: str, items: list, cfg: ShardConfig
                 summary.failed += 1
                 log(f"skipped: {reason}")
             else:
-                skey = codec.sample_key(key.synset, key.model)
+                skey = sample_key(key.synset, key.model)
                 if want_tar:
                     if shard is not None and cfg.maxsize and closed_size(
                             shard.size + sample_tar_size(skey, fields)) > cfg.maxsize:

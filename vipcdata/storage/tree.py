@@ -40,7 +40,8 @@ from ..cameras import (
 )
 from ..images import resize_image
 from ..layout import ObjectKey
-from . import codec
+from .payloads import PNG_SIGNATURE
+from .schema import MAX_IMAGE_SIZE
 
 
 class TreeError(ValueError):
@@ -133,15 +134,15 @@ def _in_tree(root: Path, path: Path) -> bool:
 
 
 def _check_png_size(path: Path) -> None:
-    """Refuse a PNG whose header claims more than ``codec.MAX_IMAGE_SIZE`` px a side before
-    cv2 decodes it (and allocates for it)."""
+    """Refuse a PNG whose header claims more than ``MAX_IMAGE_SIZE`` px a side before cv2
+    decodes it (and allocates for it)."""
     with open(path, "rb") as f:
         head = f.read(24)
-    if head[:8] == codec.PNG_SIGNATURE and head[12:16] == b"IHDR":
+    if head[:8] == PNG_SIGNATURE and head[12:16] == b"IHDR":
         w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        if max(w, h) > codec.MAX_IMAGE_SIZE:
+        if max(w, h) > MAX_IMAGE_SIZE:
             raise TreeError(f"{path}: refused, its header says {w} x {h} px (more than "
-                            f"{codec.MAX_IMAGE_SIZE} a side)")
+                            f"{MAX_IMAGE_SIZE} a side)")
 
 
 def _read_png(root: Path, path: Path, mask: bool = False) -> np.ndarray:

@@ -25,7 +25,7 @@ import torch
 from ..cameras import camera_in_frame
 from ..geometry import farthest_point_indices
 from ..images import composite
-from ..storage.codec import SampleError
+from ..storage.errors import SampleError
 from .contract import to_float
 from .pairs import PairConfig, stored_partial_indices
 

@@ -11,8 +11,7 @@ import functools
 import torch
 from torch.utils.data import DataLoader
 
-from ..storage.codec import SampleError
-from ..storage.errors import ShardError
+from ..storage.errors import SampleError, ShardError
 from .collate import collate_pairs, transport_fields
 from .contract import to_float
 from .realism.fused import PairRealism

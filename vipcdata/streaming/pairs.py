@@ -33,7 +33,9 @@ import numpy as np
 from ..cameras import reference_rotation, rot_x, rot_y, scale_intrinsics
 from ..images import resize_image
 from ..sensors import SensorModel, rotate_points, sensor_key, sensor_partial
-from ..storage.codec import ObjectSample, SampleError, to_planes
+from ..storage.errors import SampleError
+from ..storage.payloads import to_planes
+from ..storage.sample import ObjectSample
 from ..storage.tree import ReleaseCameras
 
 POLICIES = ("random", "aligned")

@@ -51,11 +51,12 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ..storage.codec import SampleError, decode_sample, key_synset
-from ..storage.errors import ShardError
+from ..storage.codec import decode_sample
+from ..storage.errors import SampleError, ShardError
 from ..storage.fetch import open_shard
 from ..storage.manifest import read_manifest
 from ..storage.read_config import ReadConfig
+from ..storage.schema import key_synset
 from ..storage.tar_reader import iter_tar
 from .collate import collate_pairs
 from .pairs import PairConfig, check_depth, derive_seed, expand

@@ -22,8 +22,11 @@ import json
 
 import numpy as np
 
-from ..storage import codec
-from ..storage.codec import ObjectSample, SampleError
+from ..storage import codec  # codec.decode_sample: this module's takes a webdataset sample
+from ..storage.errors import SampleError
+from ..storage.payloads import npy_bytes
+from ..storage.sample import ObjectSample
+from ..storage.schema import CAMERA_FIELDS, DEPTH_K, RAW_IMAGES, RAW_SILHOUETTES
 from ..storage.tree import ReleaseCameras
 from .collate import collate_pairs
 from .pairs import PairConfig, derive_seed, expand
@@ -32,12 +35,11 @@ from .pairs import PairConfig, derive_seed, expand
 # turns arrays into nested lists: the values are exact, the dtype is not kept).
 NPY_DTYPES = {"partial.npy": np.float32, "gt.npy": np.float32, "metadata.npy": np.float64,
               "K.npy": np.float64, "R.npy": np.float64, "t.npy": np.float64,
-              codec.DEPTH_K: np.float64, codec.RAW_IMAGES: np.uint8,
-              codec.RAW_SILHOUETTES: np.uint8}
+              DEPTH_K: np.float64, RAW_IMAGES: np.uint8, RAW_SILHOUETTES: np.uint8}
 _BYTES = (bytes, bytearray, memoryview)
 # webdataset lower-cases field names by default: K.npy arrives as k.npy, depth_K.npy as
 # depth_k.npy.
-_CANONICAL = {name.lower(): name for name in codec.CAMERA_FIELDS + (codec.DEPTH_K,)}
+_CANONICAL = {name.lower(): name for name in CAMERA_FIELDS + (DEPTH_K,)}
 
 
 def sample_fields(sample: dict) -> dict:
@@ -67,7 +69,7 @@ def sample_fields(sample: dict) -> dict:
             value = value["bytes"]  # a Hugging Face image with decoding off
         elif field.endswith(".npy") and not isinstance(value, _BYTES):
             arr = np.asarray(value, dtype=NPY_DTYPES.get(field))
-            value = codec.npy_bytes(arr)
+            value = npy_bytes(arr)
         elif not isinstance(value, _BYTES):
             raise SampleError(
                 f"sample {key}: field {field!r} was decoded to {type(value).__name__} before "
