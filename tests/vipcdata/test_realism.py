@@ -30,8 +30,8 @@ from vipcdata.streaming.realism import (  # noqa: E402
     ThresholdSilhouette,
     realism_transforms,
 )
+from vipcdata.streaming.segment import read_segment  # noqa: E402
 from vipcdata.streaming.shardlist import shards_from_manifest  # noqa: E402
-from vipcdata.streaming.stream import read_segment  # noqa: E402
 
 S = 48
 

@@ -10,7 +10,7 @@ A manifest may come from anyone (a lab's server, a dataset hub), so :func:`read_
 checks every field a reader uses before any shard is opened: types, counts within
 ``MAX_COUNT``, sizes within ``MAX_SHARD_BYTES``, 64-hex-digit digests, categories that are
 folder names and either known or recorded as custom ones, and each shard name against the trust
-rule of :func:`vipcdata.storage.fetch.shard_location`.
+rule of :func:`vipcdata.storage.locations.shard_location`.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ MAX_MANIFEST_BYTES = 1 << 28  # ~1M shards' records
 def read_manifest(path, read=None) -> dict:
     """Load and check a ``<split>.json`` manifest: a local path, or any URL that
     :mod:`vipcdata.storage.fetch` reads (``file://``, ``http(s)://``, fsspec schemes), with the
-    retries of ``read`` (a :class:`vipcdata.storage.fetch.ReadConfig`, default its defaults).
+    retries of ``read`` (a :class:`vipcdata.storage.read_config.ReadConfig`, default its defaults).
 
     Raises:
         ShardError: unreadable, not a vipc shard manifest, of another schema version, or a

@@ -1,8 +1,8 @@
 """Stage 3, shards -> training batches: pairing, shared-memory transport, loaders for one or many
 processes, augmentations, and the reference loader's file-by-file reading for comparison.
 
-One job per module: ``shardlist`` (which shards and samples each reader takes), ``stream`` (the
-shard stream), ``hdf5_dataset`` (the map-style dataset), ``pairs`` (pairing an object's views),
+One job per module: ``shardlist`` (which shards and samples each reader takes), ``segment``
+(reading one reader's range of a shard, verified), ``stream`` (the shard stream), ``hdf5_dataset`` (the map-style dataset), ``pairs`` (pairing an object's views),
 ``collate`` (batches: THE CONTRACT), ``contract`` (transport batches -> the contract),
 ``transport`` (shared memory slots and their budget), ``loaders`` (the loader factory),
 ``realism`` (image realism transforms, one module each, and their fused path), ``augment``,

@@ -41,7 +41,7 @@ def shards_from_manifest(path, shard_url: str | None = None,
     Args:
         shard_url: template for the shard URLs, e.g. ``pipe:aws s3 cp s3://b/vipc/{name} -``;
             default: next to the manifest (relative to its URL). Either way the manifest's
-            names pass :func:`vipcdata.storage.fetch.shard_location`'s trust rule.
+            names pass :func:`vipcdata.storage.locations.shard_location`'s trust rule.
         keep: synsets to keep: counts are those of the kept samples, shards without any left
             out (never fetched).
         manifest: the manifest already read from ``path`` (not read again).

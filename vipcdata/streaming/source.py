@@ -1,9 +1,9 @@
 """A stream from what a user names on a command line: a split manifest, a folder holding one, a URL,
 or shard URLs without a manifest.
 
-The name is resolved by :func:`vipcdata.storage.fetch.resolve_source`; a manifest gives counts (so
-``exact`` and ``once`` epochs), bare shard URLs only allow ``resampled`` streaming with a set number
-of batches per epoch. Every refusal is a :class:`SourceError` naming the argument at fault, so a
+The name is resolved by :func:`vipcdata.storage.locations.resolve_source`; a manifest gives
+counts (so ``exact`` and ``once`` epochs), bare shard URLs only allow ``resampled`` streaming with
+a set number of batches per epoch. Every refusal is a :class:`SourceError` naming the argument at fault, so a
 command line can report it against its own option.
 """
 
@@ -34,7 +34,7 @@ def read_config(cache_dir: str | None = None, cache_gb: float = 50.0,
                 allow_foreign_shards: bool = ReadConfig.allow_foreign_shards) -> ReadConfig:
     """The :class:`ReadConfig` of a local cache of remote shards at ``cache_dir`` holding at most
     ``cache_gb`` gigabytes, and whether a manifest may name shards outside its folder
-    (``allow_foreign_shards``, :func:`vipcdata.storage.fetch.shard_location`); the other read
+    (``allow_foreign_shards``, :func:`vipcdata.storage.locations.shard_location`); the other read
     options at their defaults."""
     if cache_gb <= 0:
         raise SourceError("must be > 0", "cache_size")

@@ -11,9 +11,10 @@ Image realism (:mod:`vipcdata.streaming.realism`) at the head of the transforms 
 collation instead, on each pair's uint8 image as it is composited; when it is all there is, the
 batches can travel as uint8.
 
-Reading: shards are opened by :func:`vipcdata.storage.fetch.open_shard` (local files
-memory-mapped, HTTP and fsspec URLs streamed with retries), their bytes checked against the
-manifest's size and sha256 as they pass (``StreamConfig.read``).
+Reading (:func:`vipcdata.streaming.segment.read_segment`): shards are opened by
+:func:`vipcdata.storage.fetch.open_shard` (local files memory-mapped, HTTP and fsspec URLs
+streamed with retries), their bytes checked against the manifest's size and sha256 as they pass
+(``StreamConfig.read``).
 
 Distribution (:mod:`vipcdata.streaming.shardlist`): the manifest's shard list is permuted per
 epoch (seed, epoch) and laid end to end; the S = world_size x num_workers readers each take a
@@ -53,14 +54,12 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from ..storage.codec import decode_sample
 from ..storage.errors import SampleError, ShardError
-from ..storage.fetch import open_shard
 from ..storage.manifest import read_manifest
 from ..storage.read_config import ReadConfig
-from ..storage.schema import key_synset
-from ..storage.tar_reader import iter_tar
 from .collate import collate_pairs
 from .pairs import PairConfig, check_depth, derive_seed, expand
 from .realism.fused import PairRealism
+from .segment import read_segment
 from .shardlist import ShardInfo, dist_info, reader_segments, shards_from_manifest
 
 MODES = ("exact", "once", "resampled")
@@ -99,8 +98,9 @@ class StreamConfig:
             :func:`vipcdata.pairs.collate_pairs`, converted by :func:`vipcdata.pairs.to_float`;
             what :func:`vipcdata.loaders.make_loader` uses between processes). ``uint8`` cannot
             be combined with ``transforms`` other than realism ones.
-        read: how shards are fetched and verified (:class:`vipcdata.storage.fetch.ReadConfig`:
-            size and sha256 checks, retries, local cache).
+        read: how shards are fetched and verified
+            (:class:`vipcdata.storage.read_config.ReadConfig`: size and sha256 checks,
+            retries, local cache).
     """
 
     batch_size: int = 32
@@ -135,62 +135,6 @@ class StreamConfig:
 def warn(msg: str) -> None:
     """One line on stderr, as the loaders say things (a skipped shard or pair, a fallback)."""
     print(f"vipcdata.loaders: {msg}", file=sys.stderr)
-
-
-def read_segment(info: ShardInfo, start: int = 0, stop: int | None = None,
-                 keep: frozenset | None = None, read: ReadConfig = ReadConfig(),
-                 hold: bool = False):
-    """Raw samples [start, stop) of one shard (stop None: to the end); with ``keep``, of its
-    samples of those synsets (the others are passed over undecoded). Opened by
-    :func:`vipcdata.storage.fetch.open_shard`: a local file is memory-mapped (large payloads
-    are views into the page cache), a remote one streamed with retries; the bytes are hashed
-    as they pass and checked against the manifest's size and sha256 once the shard ends.
-
-    A shard read to its end is verified before the generator finishes (its samples were
-    already yielded: a stream that must not use unverified bytes passes ``hold``); one left
-    early (``stop``) is verified by the reader whose range holds its end, unless ``hold``
-    or the cache needs its whole bytes: then the rest is read too.
-
-    Args:
-        hold: keep the samples back until the shard is verified (a shard that fails gives
-            none).
-
-    Raises:
-        ShardError: missing, unreadable, truncated (fewer samples or bytes than the manifest
-            says), corrupt (a bad tar header, a sha256 that differs).
-    """
-    # A range that ends inside the shard is checked by the reader whose range holds the end:
-    # not hashed here unless held back or cached (both read the whole shard).
-    partial = stop is not None and info.samples is not None and stop < info.samples
-    stream = open_shard(info.url, info.bytes, None if partial and not hold and not
-                        read.cache_dir else info.sha256, read)
-    held = [] if hold and stream.verifies else None
-    n = 0
-    try:
-        ended = True
-        for sample in iter_tar(stream, info.url):
-            if keep is not None and key_synset(sample["__key__"]) not in keep:
-                continue
-            if stop is not None and n >= stop:
-                ended = False
-                break
-            if n >= start:
-                if held is None:
-                    yield sample
-                else:
-                    held.append(sample)
-            n += 1
-        else:
-            expected = info.samples if stop is None else stop
-            if expected is not None and n < expected:
-                raise ShardError(f"{info.url}: ends after {n} samples, the manifest lists "
-                                 f"{info.samples} (truncated?)")
-        if ended or held is not None or stream.caching:
-            stream.finish()
-        if held:
-            yield from held
-    finally:
-        stream.close()
 
 
 def shuffled(items, bufsize: int, rng: np.random.Generator):
