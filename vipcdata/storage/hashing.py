@@ -8,7 +8,9 @@ verifying a shard costs no second read and, with a core to spare, no wait
 from __future__ import annotations
 
 import hashlib
+import queue
 import re
+import threading
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -25,9 +27,6 @@ class BackgroundHash:
     ahead of the hash then waits for it, so the memory held stays bounded."""
 
     def __init__(self, pending: int = 8):
-        import queue
-        import threading
-
         self._sha = hashlib.sha256()
         self._queue = queue.Queue(maxsize=pending)
         self._thread = threading.Thread(target=self._run, name="shard-sha256", daemon=True)

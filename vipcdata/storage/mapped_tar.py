@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import mmap
+
 
 class MappedTar:
     """A read-only stream over a memory-mapped local shard:
@@ -11,8 +13,6 @@ class MappedTar:
     the mapping alive after :meth:`close`."""
 
     def __init__(self, path, zero_copy: int = 1 << 16):
-        import mmap
-
         with open(path, "rb") as f:
             self._view = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
         self._pos, self.zero_copy = 0, zero_copy
