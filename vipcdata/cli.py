@@ -14,8 +14,8 @@ from .generation import procedural
 from .generation.corpus import SHEET_CELL
 from .generation.partial import METHODS as PARTIAL_METHODS
 from .sensors import SENSOR_CHOICES, sensor_model
-from .storage.codec import IMAGE_FORMATS, IMAGE_LAYOUTS
-from .storage.fetch import FOREIGN_HELP
+from .storage.locations import FOREIGN_HELP
+from .storage.schema import IMAGE_FORMATS, IMAGE_LAYOUTS
 from .storage.shards import ORDERS
 
 
