@@ -1,6 +1,7 @@
 """`xmfnet train / eval / complete` end to end on tiny generated shards."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,6 +123,39 @@ def test_complete_from_npy_ply_and_pcd(shards, tmp_path):
     np.testing.assert_allclose(outputs[0], outputs[1], atol=1e-4)
     np.testing.assert_allclose(outputs[0], outputs[2], atol=1e-4)
     assert np.linalg.norm(outputs[0].mean(0) - partials[1].mean(0)) < 0.5
+
+
+def test_complete_draws_added_points_and_the_gt_beside(shards, tmp_path):
+    import cv2
+
+    from vipcdata.drawing import TRUTH
+    from xmfnet.capture import into_model_frame, to_model_frame
+
+    run = tmp_path / "run"
+    _train(shards, run, "--max-steps", "1")
+    view_dir = next((shards / "data" / "ShapeNetViPC-View" / "03001627").iterdir())
+    obj = Path("03001627") / view_dir.name
+    partial = np.load(shards / "data" / "ShapeNetViPC-Partial" / obj / "partials.npy")[1]
+    np.save(tmp_path / "p.npy", partial)
+    np.save(tmp_path / "gt.npy", partial * [1, -1, 1])  # any cloud in the partial's frame
+    out = tmp_path / "done.ply"
+    result = CliRunner().invoke(xmf, [
+        "complete", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--partial",
+        str(tmp_path / "p.npy"), "--image", str(view_dir / "rendering" / "01.png"),
+        "--camera", str(view_dir / "cameras.json"), "--view", "1", "--gt", str(tmp_path / "gt.npy"),
+        "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    png = cv2.imread(str(out.with_suffix(".png")))[..., ::-1]
+    h, w = png.shape[:2]
+    assert w == 3 * (h // 3)  # three views of partial, completion and GT
+    gt_panel = png[:, 2 * w // 3:].reshape(-1, 3).astype(float)
+    gt_panel = gt_panel[gt_panel.max(-1) > 60]
+    ratio = gt_panel / gt_panel.max(-1, keepdims=True)
+    assert (np.abs(ratio - np.divide(TRUTH, max(TRUTH))).max(-1) < 0.08).any()
+    # the GT goes into the frame the partial was normalised in
+    rotation = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    normalised, center, scale = to_model_frame(partial, rotation)
+    assert np.allclose(into_model_frame(partial, center, scale, rotation), normalised, atol=1e-6)
 
 
 def test_bad_inputs_get_one_clear_error(shards, tmp_path):

@@ -195,6 +195,14 @@ def to_model_frame(points: np.ndarray, rotation: np.ndarray = GL_TO_CV) -> tuple
     return ((view - center) / scale).astype(np.float32), center, scale
 
 
+def into_model_frame(points: np.ndarray, center: np.ndarray, scale: float,
+                     rotation: np.ndarray = GL_TO_CV) -> np.ndarray:
+    """(K, 3) points of the input's frame -> the model frame that :func:`to_model_frame` chose
+    for the partial (its ``center`` and ``scale``), float32: a ground truth beside a completion."""
+    view = np.asarray(points, np.float64) @ np.asarray(rotation, np.float64).T
+    return ((view - center) / scale).astype(np.float32)
+
+
 def from_model_frame(points: np.ndarray, center: np.ndarray, scale: float,
                      rotation: np.ndarray = GL_TO_CV) -> np.ndarray:
     """The inverse of :func:`to_model_frame`: (M, 3) model output -> the input's frame, float64."""

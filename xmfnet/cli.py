@@ -12,11 +12,11 @@ import click
 
 from . import pretrained
 from .capture import read_capture
-from .config import PRESETS, RECIPES, TrainConfig, default_of
+from .config import PRESETS, RECIPES, TrainConfig
 from .evaluate import EvalSpec, default_eval_dir
 from .modes import training_mode
 from .options import Categories, IntList, ModeChoice, field_option, field_values, option_names
-from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, SpecError
+from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, SpecError, ignored_options
 
 DEPTH_SCALE = inspect.signature(read_capture).parameters["depth_scale"].default
 CHECKPOINT_HELP = ("A checkpoint file (ours or the authors'), or the name of a bundled pretrained "
@@ -44,21 +44,6 @@ def data_options(fn):
 def warn(message: str) -> None:
     """One line on stderr for an option that is accepted but has no effect here."""
     click.echo(f"warning: {message}", err=True)
-
-
-def _warn_ignored(data: DataSpec, cameras_used: bool) -> None:
-    """Warn of data options that change nothing: --backgrounds-dir without backgrounds, calibration
-    and the silhouettes where no camera is used (no rendering loss). Unknown names: the run's error."""
-    names = {n.strip() for n in data.realism.split(",")}
-    if data.backgrounds_dir and not names & {"backgrounds", "all"}:
-        warn("--backgrounds-dir is ignored without backgrounds in --realism")
-    if "calibration" in names and not cameras_used:
-        warn("--realism calibration is ignored here: it perturbs the cameras of the weakly "
-             "supervised rendering loss, which this run does not use")
-    if data.sensor_noise != default_of(DataSpec, "sensor_noise") and data.sensor == "none":
-        warn("--sensor-noise is ignored without --sensor")
-    if data.silhouette_source != default_of(DataSpec, "silhouette_source") and not cameras_used:
-        warn("--silhouette-source is ignored in supervised mode (no rendering loss)")
 
 
 @contextlib.contextmanager
@@ -123,7 +108,8 @@ def train(ctx, **_):
     spec = RunSpec(data=DataSpec(**field_values(ctx, DataSpec)), model=ModelSpec(**field_values(ctx, ModelSpec)),
                    recipe=RecipeSpec(**field_values(ctx, RecipeSpec), options=field_values(ctx, TrainConfig)),
                    loop=LoopSpec(**field_values(ctx, LoopSpec)))
-    _warn_ignored(spec.data, cameras_used=training_mode(spec.recipe.mode).uses_cameras)
+    for message in ignored_options(spec.data, training_mode(spec.recipe.mode).uses_cameras):
+        warn(message)
     with _spec_errors(ctx.command):
         run = build(spec)
     trainer, m = run.trainer, spec.model
@@ -174,7 +160,8 @@ def evaluate(ctx, checkpoint, out, device, no_progress, **_):
 
     how = EvalSpec(**field_values(ctx, EvalSpec))
     data = DataSpec(**field_values(ctx, DataSpec), split=how.split)
-    _warn_ignored(data, cameras_used=False)
+    for message in ignored_options(data, cameras_used=False):
+        warn(message)
     try:
         ctx_dist = init_distributed(device)
     except ValueError as e:
@@ -291,10 +278,14 @@ def export_checkpoint(ours, out):
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Completed cloud (.ply, .xyz or .obj); a PNG of partial vs completion goes "
                    "beside it.")
+@click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="The ground truth, in the partial's frame (e.g. the tree's GT .dat of the same "
+                   "view), drawn beside the completion in the PNG.")
 @click.option("--device", default=None)
 def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
-             depth_scale, out, device):
-    """Complete one partial cloud guided by one image, or an RGB-D capture.
+             depth_scale, out, gt_path, device):
+    """Complete one partial cloud guided by one image, or an RGB-D capture, and draw it: three
+    views of the partial, the completion (the points the network added in orange) and --gt.
 
     The partial is normalised by its own centroid and largest norm (the GT used in training is
     unknown here), completed, and mapped back to the input's frame and scale. A capture
@@ -303,8 +294,8 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
     """
     from vipcdata.drawing import comparison_picture, write_sheet
 
-    from .capture import CaptureError, from_model_frame, read_input, to_model_frame
-    from .clouds import CLOUD_SUFFIXES, CloudError, write_cloud
+    from .capture import CaptureError, from_model_frame, into_model_frame, read_input, to_model_frame
+    from .clouds import CLOUD_SUFFIXES, CloudError, read_cloud, write_cloud
     from .inference import complete as run_complete
 
     if (partial is None) == (depth is None):
@@ -339,12 +330,17 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         raise click.BadParameter(str(e), param_hint=f"--{e.argument or 'camera'}") from None
     if multimodal and img is None:
         raise click.UsageError(f"this model uses images: pass {'--rgb' if depth else '--image'}")
+    try:
+        truth = None if gt_path is None else read_cloud(gt_path)
+    except CloudError as e:
+        raise click.BadParameter(str(e), param_hint="--gt") from None
     normalised, center, scale = to_model_frame(points, rotation)
     done = run_complete(model, normalised, img).numpy()
     result = from_model_frame(done, center, scale, rotation)
     write_cloud(out, result)
     png = out.with_suffix(".png")
-    write_sheet(png, comparison_picture(normalised, done))
+    write_sheet(png, comparison_picture(
+        normalised, done, None if truth is None else into_model_frame(truth, center, scale, rotation)))
     click.echo(f"wrote {out} ({len(result)} points) and {png}", err=True)
 
 

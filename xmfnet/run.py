@@ -421,3 +421,21 @@ def run_training(spec: RunSpec, batches: DataSource | None = None) -> Run:
     run = build(spec, batches)
     run.fit()
     return run
+
+
+def ignored_options(data: DataSpec, cameras_used: bool) -> list[str]:
+    """What the data options set but change nothing in this run: a background folder without
+    backgrounds, calibration and the silhouettes where no camera is used (no rendering loss),
+    sensor noise without a sensor. Unknown realism names are the run's error, not listed here."""
+    names = {n.strip() for n in data.realism.split(",")}
+    found = []
+    if data.backgrounds_dir and not names & {"backgrounds", "all"}:
+        found.append("--backgrounds-dir is ignored without backgrounds in --realism")
+    if "calibration" in names and not cameras_used:
+        found.append("--realism calibration is ignored here: it perturbs the cameras of the weakly "
+                     "supervised rendering loss, which this run does not use")
+    if data.sensor_noise != default_of(DataSpec, "sensor_noise") and data.sensor == "none":
+        found.append("--sensor-noise is ignored without --sensor")
+    if data.silhouette_source != default_of(DataSpec, "silhouette_source") and not cameras_used:
+        found.append("--silhouette-source is ignored in supervised mode (no rendering loss)")
+    return found

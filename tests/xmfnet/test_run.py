@@ -51,3 +51,17 @@ def test_build_refuses_with_the_field_at_fault(tmp_path):
     assert run.trainer.config.batch_size == RECIPES["paper"].train_config("supervised").batch_size
     run.fit(1)
     assert (run.trainer.epoch, run.trainer.step) == (1, 1)
+
+
+def test_ignored_options_name_each_option_that_changes_nothing():
+    from xmfnet.run import DataSpec, ignored_options
+
+    assert ignored_options(DataSpec(), cameras_used=False) == []
+    idle = DataSpec(backgrounds_dir="bg", realism="calibration", sensor_noise="per-epoch",
+                    silhouette_source="threshold")
+    found = ignored_options(idle, cameras_used=False)
+    assert [m.split()[0] for m in found] == ["--backgrounds-dir", "--realism", "--sensor-noise",
+                                             "--silhouette-source"]
+    # with the rendering loss, calibration and the silhouette source do change the run
+    assert [m.split()[0] for m in ignored_options(idle, cameras_used=True)] == \
+        ["--backgrounds-dir", "--sensor-noise"]
