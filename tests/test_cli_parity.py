@@ -27,7 +27,8 @@ SIBLINGS = [
                                    "--ray-address", "--ray-cpus-per-task"}),
     # Both read shards the same ways, with the same pairing and image perturbations.
     (xmf, ("train", "eval"), {"--shards", "--split", "--categories", "--pairing", "--batch-size",
-                              "--workers", "--seed", "--device", "--no-progress", "--realism",
+                              "--workers", "--seed", "--device", "--progress", "--no-progress",
+                              "--realism",
                               "--backgrounds-dir", "--on-corrupt", "--cache-dir", "--cache-size",
                               "--sensor"}),
 ]
@@ -35,7 +36,7 @@ SIBLINGS = [
 # noise, no training loss, the precision the network has).
 TRAIN_ONLY = {"--val-shards", "--val-split", "--mode", "--preset", "--unimodal", "--init-from",
               "--recipe", "--epochs", "--lr", "--milestones", "--dcd-weight", "--init",
-              "--steps-per-epoch", "--max-steps", "--resume", "--allow-changes", "--amp",
+              "--steps-per-epoch", "--max-steps", "--resume", "--no-resume", "--allow-changes", "--amp",
               "--image-weights", "--save-every", "--checkpoint-every", "--silhouette-source",
               "--sensor-noise"}
 

@@ -143,9 +143,9 @@ def train(ctx, **_):
 @field_option(EvalSpec, "seed")
 @data_options
 @field_option(LoopSpec, "device")
-@click.option("--no-progress", is_flag=True)
+@field_option(LoopSpec, "progress", "--progress/--no-progress", show_default=True)
 @click.pass_context
-def evaluate(ctx, checkpoint, out, device, no_progress, **_):
+def evaluate(ctx, checkpoint, out, device, progress, **_):
     """The field's protocol: CD x 10^3 on squared distances and F-score@0.001, per category,
     mean, and per view; a table, JSON and Markdown. --realism evaluates on perturbed images
     (seeded: the same perturbations for every model); --sensor on sensor partials (the
@@ -173,7 +173,7 @@ def evaluate(ctx, checkpoint, out, device, no_progress, **_):
                              stored_points=model.config.output_points)
     with _data_errors(data.on_corrupt):
         report = evaluate_model(model, loader, device=device,
-                                progress=ctx_dist.is_main and not no_progress, gt=how.gt)
+                                progress=ctx_dist.is_main and progress, gt=how.gt)
     if ctx_dist.distributed:
         report = EvalReport(gather_lists(report.samples, ctx_dist), report.threshold, gt=report.gt)
     if ctx_dist.is_main:
