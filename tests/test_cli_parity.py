@@ -12,7 +12,9 @@ from xmfnet.cli import main as xmf
 
 
 def options(cli, command: str) -> set[str]:
-    return {opt for p in cli.commands[command].params for opt in getattr(p, "opts", ())
+    # secondary_opts: the off side of a --x/--no-x switch
+    return {opt for p in cli.commands[command].params
+            for opt in (*getattr(p, "opts", ()), *getattr(p, "secondary_opts", ()))
             if opt.startswith("--")}
 
 
@@ -25,7 +27,8 @@ SIBLINGS = [
                                    "--ray-address", "--ray-cpus-per-task"}),
     # Both read shards the same ways, with the same pairing and image perturbations.
     (xmf, ("train", "eval"), {"--shards", "--split", "--categories", "--pairing", "--batch-size",
-                              "--workers", "--seed", "--device", "--no-progress", "--realism",
+                              "--workers", "--seed", "--device", "--progress", "--no-progress",
+                              "--realism",
                               "--backgrounds-dir", "--on-corrupt", "--cache-dir", "--cache-size",
                               "--sensor"}),
 ]
@@ -33,7 +36,7 @@ SIBLINGS = [
 # noise, no training loss, the precision the network has).
 TRAIN_ONLY = {"--val-shards", "--val-split", "--mode", "--preset", "--unimodal", "--init-from",
               "--recipe", "--epochs", "--lr", "--milestones", "--dcd-weight", "--init",
-              "--steps-per-epoch", "--max-steps", "--resume", "--allow-changes", "--amp",
+              "--steps-per-epoch", "--max-steps", "--resume", "--no-resume", "--allow-changes", "--amp",
               "--image-weights", "--save-every", "--checkpoint-every", "--silhouette-source",
               "--sensor-noise"}
 
