@@ -183,7 +183,7 @@ def test_image_weights_reach_the_image_encoder(shards, tmp_path):
     """A torchvision-style resnet18 file (layer4/fc included) loads into the paper preset's
     encoder; with an lr far below float32 resolution (0 is refused) one step leaves the loaded
     weights in the checkpoint unchanged."""
-    from xmfnet.nn import ResNetTrunk
+    from xmfnet.image_encoder import ResNetTrunk
 
     g = torch.Generator().manual_seed(0)
     state = {k: torch.randn(v.shape, generator=g) if v.is_floating_point() else v

@@ -30,8 +30,9 @@ from typing import Any
 import torch
 
 from .config import WEAK_FUSION, XMFnetConfig, get_config
+from .image_encoder import ResNetTrunk
 from .modes import MODES, canonical_mode
-from .nn import ResNetTrunk, XMFnet
+from .nn import XMFnet
 
 VARIANTS = tuple(MODES)  # the authors' two networks, named as the modes that train them
 _BN_ENTRIES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")

@@ -370,7 +370,7 @@ def build(spec: RunSpec, batches: DataSource | None = None) -> Run:
     """
     from .checkpoints import CheckpointError
     from .distributed import init_distributed
-    from .nn import load_resnet18_weights
+    from .image_encoder import load_resnet18_weights
 
     m, data, loop = spec.model, spec.data, spec.loop
     model_cfg, train_cfg = spec.model_config(), spec.train_config()

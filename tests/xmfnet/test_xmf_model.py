@@ -3,7 +3,9 @@ import torch
 
 from xmfnet import ops
 from xmfnet.config import PRESETS, TrainConfig, XMFnetConfig, get_config
-from xmfnet.nn import ImageEncoder, PointEncoder, ResNetTrunk, XMFnet, load_resnet18_weights
+from xmfnet.image_encoder import ImageEncoder, ResNetTrunk, load_resnet18_weights
+from xmfnet.nn import XMFnet
+from xmfnet.point_encoder import PointEncoder
 
 
 def torchvision_resnet18_shapes() -> dict[str, tuple[int, ...]]:

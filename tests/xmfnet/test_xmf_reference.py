@@ -23,7 +23,8 @@ from xmfnet.checkpoints import (
     to_reference,
 )
 from xmfnet.config import get_config
-from xmfnet.nn import BranchDecoder, EdgeConv, EdgePool, Fusion, XMFnet, reference_init_
+from xmfnet.nn import BranchDecoder, Fusion, XMFnet, reference_init_
+from xmfnet.point_encoder import EdgeConv, EdgePool
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 LISTINGS = {"supervised": ("paper", DATA / "xmfnet-supervised-state-dict.tsv"),
