@@ -30,7 +30,7 @@ class SourceError(ValueError):
         self.argument = argument
 
 
-def read_config(cache_dir: str | None = None, cache_gb: float = 50.0,
+def read_config(cache_dir: str | None = None, cache_gb: float = ReadConfig.cache_bytes / 1e9,
                 allow_foreign_shards: bool = ReadConfig.allow_foreign_shards) -> ReadConfig:
     """The :class:`ReadConfig` of a local cache of remote shards at ``cache_dir`` holding at most
     ``cache_gb`` gigabytes, and whether a manifest may name shards outside its folder
