@@ -16,9 +16,10 @@ from xmfnet.cli import main as xmf
 from xmfnet.config import TrainConfig, default_of, help_of
 from xmfnet.evaluate import EvalSpec
 from xmfnet.options import FieldOption, field_option
+from xmfnet.refine import RefineSpec
 from xmfnet.run import DataSpec, LoopSpec, ModelSpec, RecipeSpec
 
-XMF_CONFIGS = (DataSpec, ModelSpec, RecipeSpec, LoopSpec, TrainConfig, EvalSpec)
+XMF_CONFIGS = (DataSpec, ModelSpec, RecipeSpec, LoopSpec, TrainConfig, EvalSpec, RefineSpec)
 
 
 def _ranges(text: str) -> tuple[float, ...]:

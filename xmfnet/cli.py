@@ -9,6 +9,7 @@ import inspect
 from pathlib import Path
 
 import click
+import torch
 
 from . import pretrained
 from .capture import read_capture
@@ -16,6 +17,7 @@ from .config import PRESETS, RECIPES, TrainConfig, default_of
 from .evaluate import EvalSpec, default_eval_dir
 from .modes import training_mode
 from .options import Categories, IntList, ModeChoice, field_option, field_values, option_names
+from .refine import RefineSpec
 from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, SpecError
 
 DEPTH_SCALE = inspect.signature(read_capture).parameters["depth_scale"].default
@@ -39,6 +41,24 @@ def data_options(fn):
             field_option(DataSpec, "allow_foreign_shards", is_flag=True))):
         fn = option(fn)
     return fn
+
+
+def refine_options(fn):
+    """The ``RefineSpec`` options of eval and complete: --refine SNAP (0: off), its method and k."""
+    for option in reversed((
+            field_option(RefineSpec, "snap", "--refine", type=click.FloatRange(min=0)),
+            field_option(RefineSpec, "method", "--refine-method"),
+            field_option(RefineSpec, "neighbours", "--refine-k", type=click.IntRange(min=1)))):
+        fn = option(fn)
+    return fn
+
+
+def _refine_spec(ctx: click.Context) -> RefineSpec:
+    """The refinement the options ask for; a combination it refuses as a usage error."""
+    try:
+        return RefineSpec(**field_values(ctx, RefineSpec))
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--refine-k") from None
 
 
 def warn(message: str) -> None:
@@ -156,6 +176,7 @@ def train(ctx, **_):
 @field_option(EvalSpec, "batch_size", type=click.IntRange(min=1))
 @field_option(EvalSpec, "seed")
 @data_options
+@refine_options
 @field_option(LoopSpec, "device")
 @click.option("--no-progress", is_flag=True)
 @click.pass_context
@@ -167,12 +188,14 @@ def evaluate(ctx, checkpoint, out, device, no_progress, **_):
 
     Under `torchrun --nproc_per_node=N` every process scores its share of the pairs (each
     pair once) on its own device; rank 0 gathers them and alone writes and prints the table,
-    which equals a single process's."""
+    which equals a single process's. --refine SNAP scores the completions after moving their
+    points near the partial onto it (post-processing, not the network; off by default)."""
     from .distributed import gather_lists, init_distributed, shutdown_distributed
     from .evaluate import EvalReport, evaluate_model
     from .run import eval_loader
 
     how = EvalSpec(**field_values(ctx, EvalSpec))
+    refine = _refine_spec(ctx)
     data = DataSpec(**field_values(ctx, DataSpec), split=how.split)
     _warn_ignored(data, cameras_used=False)
     try:
@@ -186,9 +209,10 @@ def evaluate(ctx, checkpoint, out, device, no_progress, **_):
                              stored_points=model.config.output_points)
     with _data_errors(data.on_corrupt):
         report = evaluate_model(model, loader, device=device,
-                                progress=ctx_dist.is_main and not no_progress, gt=how.gt)
+                                progress=ctx_dist.is_main and not no_progress, gt=how.gt, refine=refine)
     if ctx_dist.distributed:
-        report = EvalReport(gather_lists(report.samples, ctx_dist), report.threshold, gt=report.gt)
+        report = EvalReport(gather_lists(report.samples, ctx_dist), report.threshold, gt=report.gt,
+                            refine=report.refine)
     if ctx_dist.is_main:
         out = out or default_eval_dir(checkpoint, how.split)
         paths = report.save(out)
@@ -291,15 +315,19 @@ def export_checkpoint(ours, out):
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Completed cloud (.ply, .xyz or .obj); a PNG of partial vs completion goes "
                    "beside it.")
+@refine_options
 @click.option("--device", default=None)
-def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
-             depth_scale, out, device):
+@click.pass_context
+def complete(ctx, checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
+             depth_scale, out, device, **_):
     """Complete one partial cloud guided by one image, or an RGB-D capture.
 
     The partial is normalised by its own centroid and largest norm (the GT used in training is
     unknown here), completed, and mapped back to the input's frame and scale. A capture
     (--depth, --rgb, --intrinsics) is back-projected inside --mask and completed in its
-    camera's frame (OpenCV axes, depth / --depth-scale units).
+    camera's frame (OpenCV axes, depth / --depth-scale units). --refine SNAP moves the
+    completion's points within SNAP of the partial (in the normalised frame) onto it:
+    post-processing, off by default.
     """
     from vipcdata.drawing import comparison_picture, write_sheet
 
@@ -316,6 +344,7 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         raise click.UsageError("--rgb, --intrinsics and --mask go with --depth")
     if depth is not None and intrinsics is None:
         raise click.UsageError("--depth needs --intrinsics")
+    refine = _refine_spec(ctx)
     if out.suffix.lower() not in CLOUD_SUFFIXES:
         raise click.BadParameter(f"{out}: a completed cloud is written as "
                                  f"{', '.join(CLOUD_SUFFIXES)}", param_hint="--out")
@@ -340,7 +369,8 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
     if multimodal and img is None:
         raise click.UsageError(f"this model uses images: pass {'--rgb' if depth else '--image'}")
     normalised, center, scale = to_model_frame(points, rotation)
-    done = run_complete(model, normalised, img).numpy()
+    done = run_complete(model, normalised, img)
+    done = refine.apply(torch.as_tensor(normalised, dtype=torch.float32)[None], done[None])[0].numpy()
     result = from_model_frame(done, center, scale, rotation)
     write_cloud(out, result)
     png = out.with_suffix(".png")

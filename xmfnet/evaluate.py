@@ -18,6 +18,7 @@ pairing's resampled partial) scored the same way, which a preset with a small in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -35,6 +36,7 @@ from vipcdata.layout import CATEGORY_NAMES
 from .config import default_of, knob
 from .metrics import FSCORE_THRESHOLD, PROTOCOL_POINTS, completion_metrics
 from .ops import sample_farthest_points
+from .refine import RefineSpec
 
 # What the completion is scored against: the protocol's GT (protocol_gt) or every stored point.
 GT_CHOICES = ("protocol", "stored")
@@ -66,11 +68,14 @@ class EvalReport:
         baselines also baseline_cd / baseline_fscore (the stored partial), baseline_points
         (its stored count) and input_cd / input_fscore (the network's input), input_points.
     gt: "protocol" or "stored", how the GT was chosen (:func:`protocol_gt`).
+    refine: the :class:`xmfnet.refine.RefineSpec` applied to the completions, as a dict; None
+        when they were scored as the network gave them.
     """
 
     samples: list[dict[str, Any]] = field(default_factory=list)
     threshold: float = FSCORE_THRESHOLD
     gt: str = "protocol"
+    refine: dict[str, Any] | None = None
 
     def sorted_samples(self) -> list[dict[str, Any]]:
         return sorted(self.samples, key=lambda s: (s["category"], s["model"], s["view_partial"], s["view_image"]))
@@ -90,7 +95,7 @@ class EvalReport:
                 (sorted)}; per_category empty and mean None when not scored,
             "gt": "protocol" | "stored", "gt_points" and "gt_stored_points": the GT point
                 counts scored and stored (sorted lists), "gt_selection": in words,
-            "threshold".
+            "refine": the refinement applied (``EvalReport.refine``), "threshold".
         """
         samples = self.sorted_samples()
         by_cat: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -135,6 +140,7 @@ class EvalReport:
             "gt_points": gt_points,
             "gt_stored_points": stored,
             "gt_selection": gt_selection(self.gt, stored),
+            "refine": self.refine,
             "threshold": self.threshold,
         }
 
@@ -144,6 +150,9 @@ class EvalReport:
         s = self.summary()
         lines = [f"Scored against {s['gt_selection']}; CD x 10^3 on squared distances, F-score with "
                  f"the threshold {self.threshold:g} on squared distances.", "",
+                 *([f"The completions are refined (post-processing, not the network): points within "
+                    f"{self.refine['snap']:g} of the network's input moved onto it by "
+                    f"{self.refine['method']} (k = {self.refine['neighbours']}).", ""] if self.refine else []),
                  f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | best view (CD) | worst view (CD) |",
                  "|---|---|---:|---:|---:|---:|---:|"]
         for cat, m in s["per_category"].items():
@@ -233,6 +242,7 @@ def evaluate_model(
     progress: bool = False,
     baseline: bool = True,
     gt: str = default_of(EvalSpec, "gt"),
+    refine: RefineSpec = RefineSpec(),
 ) -> EvalReport:
     """Run ``model`` over batches (the training batch contract) and score against "gt".
 
@@ -249,6 +259,8 @@ def evaluate_model(
             batches that carry it) and the network's input ("partial", FPS-reduced from index 0
             to the model's ``num_points`` when longer, as the network does; ``input_*``).
         gt: "protocol" (:func:`protocol_gt`) or "stored" (every stored GT point).
+        refine: applied to each completion, with the network's input partial ("partial"), before
+            it is scored (:mod:`xmfnet.refine`; off by default: the network's output as it is).
 
     Returns:
         :class:`EvalReport`.
@@ -259,13 +271,14 @@ def evaluate_model(
     was_training = model.training
     model.eval()
     unimodal = getattr(getattr(model, "config", None), "unimodal", False)
-    report = EvalReport(threshold=threshold, gt=gt)
+    report = EvalReport(threshold=threshold, gt=gt,
+                        refine=dataclasses.asdict(refine) if refine.snap > 0 else None)
     try:
         for batch in tqdm(data, desc="eval", disable=not progress, leave=False):
             image = None if unimodal else batch["image"].to(device)
             partial, stored_gt = batch["partial"].to(device), batch["gt"].to(device)
             target = protocol_gt(stored_gt) if gt == "protocol" else stored_gt
-            pred = model(partial, image)
+            pred = refine.apply(partial, model(partial, image))
             m = completion_metrics(pred, target, threshold)
             extra: dict[str, list] = {"cd": m["cd"].cpu().tolist(), "fscore": m["fscore"].cpu().tolist()}
             if baseline:
