@@ -67,7 +67,15 @@ def test_eval_is_deterministic_and_filters_categories(shards, tmp_path):
         assert result.exit_code == 0, result.output
         assert "CD x1e3" in result.output and "F-score" in result.output
         outs.append(json.loads((tmp_path / name / "metrics.json").read_text()))
-    assert outs[0] == outs[1]
+    assert outs[0] == outs[1] and outs[0]["refine"] is None
+    refined = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards", str(shards / "shards"),
+                                       "--split", "train", "--workers", "0", "--refine", "0.05",
+                                       "--out", str(tmp_path / "r")])
+    assert refined.exit_code == 0, refined.output
+    assert "refined (post-processing, not the network)" in refined.output
+    summary = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert summary["refine"] == {"snap": 0.05, "method": "plane", "neighbours": 8}
+    assert summary["baseline"] == outs[0]["baseline"] and summary["mean"] != outs[0]["mean"]
     result = CliRunner().invoke(xmf, ["eval", "--checkpoint", ckpt, "--shards",
                                       str(shards / "shards"), "--split", "train", "--workers",
                                       "0", "--categories", "chair", "--out", str(tmp_path / "c")])
@@ -122,6 +130,18 @@ def test_complete_from_npy_ply_and_pcd(shards, tmp_path):
     np.testing.assert_allclose(outputs[0], outputs[1], atol=1e-4)
     np.testing.assert_allclose(outputs[0], outputs[2], atol=1e-4)
     assert np.linalg.norm(outputs[0].mean(0) - partials[1].mean(0)) < 0.5
+    # --refine with a snap past the whole cloud and the nearest point: every output point is one
+    # of the partial's, in the input's frame.
+    out = tmp_path / "snapped.ply"
+    result = CliRunner().invoke(xmf, [
+        "complete", "--checkpoint", ckpt, "--partial", str(tmp_path / "p.npy"),
+        "--image", str(view_dir / "rendering" / "01.png"), "--camera", str(view_dir / "cameras.json"),
+        "--view", "1", "--refine", "10", "--refine-method", "nearest", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    snapped = np.asarray(trimesh.load(out).vertices)
+    assert snapped.shape == (512, 3)
+    gaps = np.linalg.norm(snapped[:, None] - partials[1][None], axis=-1).min(1)
+    assert gaps.max() < 1e-4
 
 
 def test_bad_inputs_get_one_clear_error(shards, tmp_path):

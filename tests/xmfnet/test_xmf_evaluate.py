@@ -17,6 +17,7 @@ from xmfnet import (
     load_model,
 )
 from xmfnet.evaluate import EvalReport
+from xmfnet.refine import RefineSpec, refine_to_partial
 from xmfnet.validation import validate
 
 
@@ -63,6 +64,27 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
     assert [s["cd"] for s in bare.samples] == [s["cd"] for s in report.samples]
     assert not bare.summary()["input_baseline"]["per_category"]
     assert "baseline" not in bare.to_markdown()
+
+
+def test_the_refinement_is_applied_before_the_metrics(model):
+    """With a RefineSpec on, each completion is refined against the network's input and then
+    scored; the do-nothing rows and the report say so; off, nothing changes."""
+    data = eval_data()
+    spec = RefineSpec(snap=0.1, method="mean", neighbours=4)
+    report = evaluate_model(model, data, refine=spec)
+    model.eval()
+    with torch.no_grad():
+        raw = model(data[0]["partial"], data[0]["image"])
+    model.train()
+    m = completion_metrics(refine_to_partial(data[0]["partial"], raw, 0.1, "mean", 4), data[0]["gt"])
+    first = [s for s in report.samples if s["model"].startswith("obj0_")]
+    assert [s["cd"] for s in first] == pytest.approx(m["cd"].tolist())
+    plain = evaluate_model(model, data)
+    assert [s["cd"] for s in report.samples] != [s["cd"] for s in plain.samples]
+    assert [s["input_cd"] for s in report.samples] == [s["input_cd"] for s in plain.samples]
+    assert report.summary()["refine"] == {"snap": 0.1, "method": "mean", "neighbours": 4}
+    assert plain.summary()["refine"] is None and "refined" not in plain.to_markdown()
+    assert "points within 0.1 of the network's input moved onto it by mean (k = 4)" in report.to_markdown()
 
 
 def test_partial_baseline_sizes():
