@@ -2,7 +2,6 @@
 decoder's points alone and of the partial's points it copies, on a test split.
 
 Usage: python tools/fscore_parts.py --checkpoint RUN/checkpoints/last.pt --shards SHARDS_DIR [--split test]
-       [--refine SNAP [--refine-method plane] [--refine-k 8]]   (the parts after xmfnet.refine)
 
 The copied points alone score what the network-input baseline row scores; the decoder's
 points must be both precise (near the surface) and spread over the missing part to add to it.
@@ -20,7 +19,6 @@ from vipcdata.streaming.source import open_stream
 from xmfnet.evaluate import protocol_gt
 from xmfnet.inference import load_model
 from xmfnet.metrics import completion_metrics
-from xmfnet.refine import METHODS, RefineSpec
 from xmfnet.run import pair_config
 
 
@@ -29,11 +27,7 @@ def main():
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--shards", required=True, help="folder with <split>.json")
     ap.add_argument("--split", default="test")
-    ap.add_argument("--refine", type=float, default=RefineSpec.snap, help="xmfnet eval's --refine")
-    ap.add_argument("--refine-method", default=RefineSpec.method, choices=METHODS)
-    ap.add_argument("--refine-k", type=int, default=RefineSpec.neighbours)
     args = ap.parse_args()
-    refine = RefineSpec(args.refine, args.refine_method, args.refine_k)
     model = load_model(args.checkpoint)
     cfg = model.config
     if cfg.keep_points == 0:
@@ -43,7 +37,7 @@ def main():
     sums: dict[str, dict[str, list[float]]] = {}
     with torch.no_grad():
         for batch in stream:
-            pred = refine.apply(batch["partial"], model(batch["partial"], None if cfg.unimodal else batch["image"]))
+            pred = model(batch["partial"], None if cfg.unimodal else batch["image"])
             made = pred.shape[1] - cfg.keep_points  # the decoder's points come first
             for part, pts in (("output", pred), ("decoder points", pred[:, :made]),
                               ("copied partial points", pred[:, made:])):
