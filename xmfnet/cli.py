@@ -1,64 +1,26 @@
 """`xmfnet`: train, evaluate and use the model. Parses options and prints; the work is done by
 xmfnet.run, xmfnet.evaluate, xmfnet.inference, xmfnet.capture and xmfnet.clouds. Options of config
-fields are made from them (xmfnet.options): defaults and help live in the dataclasses."""
+fields are made from them (xmfnet.options, grouped in xmfnet.cli_support): defaults and help
+live in the dataclasses."""
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 from pathlib import Path
 
 import click
+import torch
 
-from . import pretrained
 from .capture import read_capture
 from .config import PRESETS, RECIPES, TrainConfig
 from .evaluate import EvalSpec, default_eval_dir
 from .modes import training_mode
-from .options import Categories, IntList, ModeChoice, field_option, field_values, option_names
-from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, SpecError, ignored_options
+from .options import IntList, ModeChoice, field_option, field_values
+from .cli_support import (CHECKPOINT_HELP, data_errors, data_options, load_checkpoint, refine_options,
+                          refine_spec, spec_errors, warn)
+from .run import DataSpec, LoopSpec, ModelSpec, RecipeSpec, RunSpec, ignored_options
 
 DEPTH_SCALE = inspect.signature(read_capture).parameters["depth_scale"].default
-CHECKPOINT_HELP = ("A checkpoint file (ours or the authors'), or the name of a bundled pretrained "
-                   f"model: {', '.join(pretrained.names())} (xmfnet/pretrained).")
-
-
-def data_options(fn):
-    """The ``DataSpec`` options of train and eval: categories, pairing, realism, sensor, reading
-    (cache, corrupt and foreign shards)."""
-    for option in reversed((
-            field_option(DataSpec, "categories", type=Categories(), show_default=False),
-            field_option(DataSpec, "pairing"),
-            field_option(DataSpec, "workers", type=click.IntRange(min=0)),
-            field_option(DataSpec, "realism"),
-            field_option(DataSpec, "backgrounds_dir", type=click.Path(exists=True, file_okay=False)),
-            field_option(DataSpec, "sensor"),
-            field_option(DataSpec, "on_corrupt"),
-            field_option(DataSpec, "cache_dir", type=click.Path(file_okay=False)),
-            field_option(DataSpec, "cache_gb", "--cache-size"),
-            field_option(DataSpec, "allow_foreign_shards", is_flag=True))):
-        fn = option(fn)
-    return fn
-
-
-def warn(message: str) -> None:
-    """One line on stderr for an option that is accepted but has no effect here."""
-    click.echo(f"warning: {message}", err=True)
-
-
-@contextlib.contextmanager
-def _spec_errors(command: click.Command):
-    """A refused run (``SpecError``) as a usage error naming the options its fields came from."""
-    try:
-        yield
-    except SpecError as e:
-        if e.field == "resume":
-            raise click.UsageError(f"{e}. Or use another --out, or --no-resume to start over.") from None
-        options = option_names(command)
-        message, option = e.worded(lambda name: options.get(name, name)), options.get(e.field)
-        raise (click.BadParameter(message, param_hint=option) if option else click.UsageError(message)) from None
-
-
 @click.group()
 def main():
     """XMFnet: cross-modal point cloud completion."""
@@ -110,7 +72,7 @@ def train(ctx, **_):
                    loop=LoopSpec(**field_values(ctx, LoopSpec)))
     for message in ignored_options(spec.data, training_mode(spec.recipe.mode).uses_cameras):
         warn(message)
-    with _spec_errors(ctx.command):
+    with spec_errors(ctx.command):
         run = build(spec)
     trainer, m = run.trainer, spec.model
     if run.resumed_from is not None:
@@ -121,7 +83,7 @@ def train(ctx, **_):
     elif run.init_info is not None:
         click.echo(f"network {spec.preset}: weights from {m.init_from} ({run.init_info['source']} "
                    "checkpoint)", err=True)
-    with _data_errors(spec.data.on_corrupt):
+    with data_errors(spec.data.on_corrupt):
         run.fit()
     if trainer.ctx.is_main:
         out = spec.loop.out
@@ -142,6 +104,7 @@ def train(ctx, **_):
 @field_option(EvalSpec, "batch_size", type=click.IntRange(min=1))
 @field_option(EvalSpec, "seed")
 @data_options
+@refine_options
 @field_option(LoopSpec, "device")
 @field_option(LoopSpec, "progress", "--progress/--no-progress", show_default=True)
 @click.pass_context
@@ -153,12 +116,14 @@ def evaluate(ctx, checkpoint, out, device, progress, **_):
 
     Under `torchrun --nproc_per_node=N` every process scores its share of the pairs (each
     pair once) on its own device; rank 0 gathers them and alone writes and prints the table,
-    which equals a single process's."""
+    which equals a single process's. --refine SNAP scores the completions after moving their
+    points near the partial onto it (post-processing, not the network; off by default)."""
     from .distributed import gather_lists, init_distributed, shutdown_distributed
     from .evaluate import EvalReport, evaluate_model
     from .run import eval_loader
 
     how = EvalSpec(**field_values(ctx, EvalSpec))
+    refine = refine_spec(ctx)
     data = DataSpec(**field_values(ctx, DataSpec), split=how.split)
     for message in ignored_options(data, cameras_used=False):
         warn(message)
@@ -167,47 +132,22 @@ def evaluate(ctx, checkpoint, out, device, progress, **_):
     except ValueError as e:
         raise click.UsageError(str(e)) from None
     device = ctx_dist.device
-    model = _load_model(checkpoint, device)
-    with _spec_errors(ctx.command):
+    model = load_checkpoint(checkpoint, device)
+    with spec_errors(ctx.command):
         loader = eval_loader(data, model.config, batch_size=how.batch_size, seed=how.seed, device=device,
                              stored_points=model.config.output_points)
-    with _data_errors(data.on_corrupt):
+    with data_errors(data.on_corrupt):
         report = evaluate_model(model, loader, device=device,
-                                progress=ctx_dist.is_main and progress, gt=how.gt)
+                                progress=ctx_dist.is_main and progress, gt=how.gt, refine=refine)
     if ctx_dist.distributed:
-        report = EvalReport(gather_lists(report.samples, ctx_dist), report.threshold, gt=report.gt)
+        report = EvalReport(gather_lists(report.samples, ctx_dist), report.threshold, gt=report.gt,
+                            refine=report.refine)
     if ctx_dist.is_main:
         out = out or default_eval_dir(checkpoint, how.split)
         paths = report.save(out)
         click.echo(report.to_markdown())
         click.echo(f"saved: {paths['json']}, {paths['markdown']}", err=True)
     shutdown_distributed()
-
-
-@contextlib.contextmanager
-def _data_errors(on_corrupt: str):
-    """A shard or sample that cannot be used, met while streaming: one line, exit status 1
-    (the last checkpoint is the one written before; nothing is saved on the way out)."""
-    from vipcdata.storage.codec import SampleError
-    from vipcdata.storage.errors import ShardError
-
-    try:
-        yield
-    except (ShardError, SampleError) as e:
-        hint = " (--on-corrupt skip goes on without it)" if on_corrupt == "fail" and \
-            isinstance(e, ShardError) else ""
-        raise click.ClickException(f"{e}{hint}") from None
-
-
-def _load_model(checkpoint: str, device):
-    """load_model with a bad file reported as one error naming it."""
-    from .checkpoints import CheckpointError
-    from .inference import load_model
-
-    try:
-        return load_model(checkpoint, device)
-    except CheckpointError as e:
-        raise click.BadParameter(str(e), param_hint="--checkpoint") from None
 
 
 @main.command("import-checkpoint")
@@ -281,16 +221,20 @@ def export_checkpoint(ours, out):
 @click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="The ground truth, in the partial's frame (e.g. the tree's GT .dat of the same "
                    "view), drawn beside the completion in the PNG.")
+@refine_options
 @click.option("--device", default=None)
-def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
-             depth_scale, out, gt_path, device):
+@click.pass_context
+def complete(ctx, checkpoint, partial, image, camera, view, depth, rgb, intrinsics, mask,
+             depth_scale, out, gt_path, device, **_):
     """Complete one partial cloud guided by one image, or an RGB-D capture, and draw it: three
     views of the partial, the completion (the points the network added in orange) and --gt.
 
     The partial is normalised by its own centroid and largest norm (the GT used in training is
     unknown here), completed, and mapped back to the input's frame and scale. A capture
     (--depth, --rgb, --intrinsics) is back-projected inside --mask and completed in its
-    camera's frame (OpenCV axes, depth / --depth-scale units).
+    camera's frame (OpenCV axes, depth / --depth-scale units). --refine SNAP moves the
+    completion's points within SNAP of the partial (in the normalised frame) onto it:
+    post-processing, off by default.
     """
     from vipcdata.drawing import comparison_picture, write_sheet
 
@@ -307,6 +251,7 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         raise click.UsageError("--rgb, --intrinsics and --mask go with --depth")
     if depth is not None and intrinsics is None:
         raise click.UsageError("--depth needs --intrinsics")
+    refine = refine_spec(ctx)
     if out.suffix.lower() not in CLOUD_SUFFIXES:
         raise click.BadParameter(f"{out}: a completed cloud is written as "
                                  f"{', '.join(CLOUD_SUFFIXES)}", param_hint="--out")
@@ -314,7 +259,7 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
         warn("--view is ignored without --camera")
     if depth_scale is not None and depth is None:
         warn("--depth-scale is ignored without --depth")
-    model = _load_model(checkpoint, device or "cpu")
+    model = load_checkpoint(checkpoint, device or "cpu")
     multimodal = not model.config.unimodal
     if not multimodal and (image or rgb):
         warn(f"{'--image' if image else '--rgb'} is ignored: this checkpoint's network is "
@@ -335,7 +280,8 @@ def complete(checkpoint, partial, image, camera, view, depth, rgb, intrinsics, m
     except CloudError as e:
         raise click.BadParameter(str(e), param_hint="--gt") from None
     normalised, center, scale = to_model_frame(points, rotation)
-    done = run_complete(model, normalised, img).numpy()
+    done = run_complete(model, normalised, img)
+    done = refine.apply(torch.as_tensor(normalised, dtype=torch.float32)[None], done[None])[0].numpy()
     result = from_model_frame(done, center, scale, rotation)
     write_cloud(out, result)
     png = out.with_suffix(".png")
