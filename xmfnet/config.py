@@ -392,7 +392,7 @@ _SMALL = XMFnetConfig(
 _SMALL_2048 = _SMALL.replace(keep_points=512, decoder_points=384, encoder_points=(256, 64))
 # The small network at the protocol's sizes in and out, as the paper's network: the whole
 # 2048-point partial in, FPS(partial)'s 1024 points kept, 4 x 256 decoder points (the bundled
-# pretrained weights, tools/pretrain.py). Pooling to the same 256 / 64 points as small-2048 keeps
+# pretrained weights, tools/pretrain/pretrain.py). Pooling to the same 256 / 64 points as small-2048 keeps
 # its 64 tokens.
 _SMALL_2048IN = _SMALL_2048.replace(num_points=2048, keep_points=1024, decoder_points=256)
 
@@ -406,7 +406,7 @@ PRESETS: dict[str, XMFnetConfig] = {
     "small-2048-weak": _weak(_SMALL_2048, 2048),
     "small-2048in": _SMALL_2048IN,
     # The weak network makes all 2048 points with its decoder: the paper's layout of 8 branches
-    # of 256 points from 128 tokens (docs/RESULTS.md section 5: tools/fit_capacity.py).
+    # of 256 points from 128 tokens (docs/RESULTS.md section 5; the study tool is retired, at commit 4042a82).
     "small-2048in-weak": _weak(_SMALL_2048IN.replace(encoder_points=(512, 128), decoder_branches=8), 2048),
 }
 
