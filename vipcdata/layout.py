@@ -251,6 +251,15 @@ def read_rendering_metadata(path) -> list[tuple[float, ...]]:
     return rows
 
 
+def sha256_file(path, chunk: int = 1 << 22) -> str:
+    """The sha256 hex digest of a local file, read ``chunk`` bytes at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while data := f.read(chunk):
+            h.update(data)
+    return h.hexdigest()
+
+
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write to a temporary sibling then rename, so a reader never sees half a file."""
     path = Path(path)

@@ -41,7 +41,6 @@ seeds 0-7 and 1000; pretraining uses PRETRAIN_SEED and the untuned split UNTUNED
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os
@@ -52,6 +51,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from vipcdata.layout import sha256_file
 
 ROOT = Path(__file__).resolve().parents[2]
 PRETRAIN_SEED = 900_000
@@ -163,14 +164,6 @@ def make_open_data(out: Path, debs: Path | None, workers: int, env: dict[str, st
         run([cli("vipc"), "shard", "--src", str(tree), "--out", str(shards), "--split-lists", lists,
              "--maxcount", "32", "--workers", str(workers)], env, log)
     return shards
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def main() -> None:
@@ -401,7 +394,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         "note": "wall time on a 2-core VM shared with other work (load average 6-9 for most of it): "
                 "not the cost of a step; tools/pretrain/step_cost.py measures that",
         "eval": evals,
-        "sha256": sha256(weights),
+        "sha256": sha256_file(weights),
     }
     (dest / f"{spec.name}.json").write_text(json.dumps(card, indent=1) + "\n")
     shutil.copy(run_dir / "metrics.jsonl", dest / f"{spec.name}.metrics.jsonl")

@@ -7,12 +7,13 @@ unpacking of parts nobody uses.
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import subprocess
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+
+from ..layout import sha256_file
 
 
 class DebError(ValueError):
@@ -27,14 +28,6 @@ class DebFile:
     version: str
     path: Path
     sha256: str
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _version_from_name(path: Path) -> str:
@@ -61,7 +54,7 @@ def fetch_deb(package: str, folder: Path) -> DebFile:
             raise DebError(f"{package}: apt-get download failed ({last}); run 'apt-get update' "
                            f"first, or put the .deb in {folder}")
     path = found[-1]
-    return DebFile(package, _version_from_name(path), path, _sha256(path))
+    return DebFile(package, _version_from_name(path), path, sha256_file(path))
 
 
 def _ar_members(path: Path):

@@ -9,11 +9,11 @@ shards outside its folder are a problem unless ``allow_foreign_shards``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .. import layout
 from .codec import decode_sample
 from .errors import SampleError, ShardError
 from .locations import local_path, shard_location
@@ -69,15 +69,6 @@ def describe_sample(sample: ObjectSample) -> list[str]:
     return lines
 
 
-def sha256_file(path, chunk: int = 1 << 22) -> str:
-    """The sha256 hex digest of a local file, read ``chunk`` bytes at a time."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while data := f.read(chunk):
-            h.update(data)
-    return h.hexdigest()
-
-
 def _categories(table: dict) -> list[str]:
     return [f"    {syn} {c['name']:<11} {c['samples']:>7} samples {c['pairs']:>9} pairs"
             for syn, c in table.items()]
@@ -104,7 +95,7 @@ def _inspect_manifest(path: Path, report: Report, verify: bool, want: int,
             report.problems.append(f"{p}: missing")
         elif p.stat().st_size != rec["bytes"]:
             report.problems.append(f"{p}: {p.stat().st_size} bytes, manifest says {rec['bytes']}")
-        elif verify and sha256_file(p) != rec["sha256"]:
+        elif verify and layout.sha256_file(p) != rec["sha256"]:
             report.problems.append(f"{p}: sha256 differs from the manifest")
         else:
             continue
