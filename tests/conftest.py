@@ -8,7 +8,7 @@ import pytest
 
 # Test helper modules (naive references, data builders) import by bare name under
 # --import-mode=importlib, which does not touch sys.path by itself.
-for sub in ("vipcdata", "xmfnet"):
+for sub in ("", "vipcdata", "xmfnet"):
     sys.path.insert(0, str(Path(__file__).parent / sub))
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

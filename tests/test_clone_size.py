@@ -3,15 +3,14 @@ saved state of a pretraining run still going, and no file committed twice (issue
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import pytest
 
 from xmfnet import pretrained
+from tool_loader import load_tool
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 5 * 10**6  # bytes
@@ -19,11 +18,7 @@ COPY_MIN = 64 * 2**10  # smaller identical files (an empty __init__.py, a tiny f
 
 
 def _pretrain_tool():
-    spec = importlib.util.spec_from_file_location("pretrain_tool_size", ROOT / "tools" / "pretrain" / "pretrain.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("pretrain/pretrain.py")
 
 
 def runs_going(models: list[str], bundled: list[str]) -> set[str]:

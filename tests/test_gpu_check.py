@@ -15,16 +15,14 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from tool_loader import load_tool
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tools" / "gpu" / "check.sh"
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"gpu_{name}_tool", ROOT / "tools" / "gpu" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool(f"gpu/{name}.py")
 
 
 payload = _load("payload")

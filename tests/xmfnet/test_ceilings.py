@@ -1,9 +1,6 @@
 """tools/studies/completion_ceilings.py: the frames it moves clouds into, and its rows on a known case."""
 
-import importlib.util
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,17 +8,12 @@ import torch
 
 from vipcdata import layout
 from xmfnet.ops import nearest_neighbours
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "studies" / "completion_ceilings.py"
+from tool_loader import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("completion_ceilings_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("studies/completion_ceilings.py")
 
 
 def keys_of(tree):

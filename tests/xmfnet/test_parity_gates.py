@@ -4,22 +4,14 @@ The comparison itself needs the authors' checkout and torchvision; the decision 
 its printed numbers, tested here on rows shaped as ``compare`` and ``compare_losses`` return them.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "check" / "reference_parity.py"
+from tool_loader import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("check_reference_parity_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("check/reference_parity.py")
 
 
 def row(**changes):

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import importlib.util
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +21,14 @@ from xmfnet.checkpoints import CheckpointError, read_checkpoint
 from xmfnet.config import XMFnetConfig, get_config
 from xmfnet.inference import load_model
 from xmfnet.nn import XMFnet
+from tool_loader import load_tool
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = pretrained.names()
 
 
 def _pretrain_tool():
-    spec = importlib.util.spec_from_file_location("pretrain_tool", ROOT / "tools" / "pretrain" / "pretrain.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("pretrain/pretrain.py")
 
 
 def test_the_supervised_model_is_bundled():

@@ -1,27 +1,19 @@
 """tools/studies/reproduce.py --quick: data, every ablation at two seeds, tables, figures, resuming."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import cv2
 import pytest
+from tool_loader import load_tool
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "studies" / "reproduce.py"
 
-
-def load_tool():
-    spec = importlib.util.spec_from_file_location("reproduce_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the file runs
-    spec.loader.exec_module(mod)
-    return mod
+def reproduce_tool():
+    return load_tool("studies/reproduce.py")
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    tool = load_tool()
+    tool = reproduce_tool()
     out = tmp_path_factory.mktemp("study")
     assert tool.main(["--out", str(out), "--quick", "--threads", "1"]) == 0
     return tool, out
@@ -125,7 +117,7 @@ def test_paper_scale_dry_run_trains_the_authors_networks_per_category(study, tmp
 
 
 def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
-    tool = load_tool()
+    tool = reproduce_tool()
     with pytest.raises(SystemExit):
         tool.main(["--out", str(tmp_path), "--shards", str(tmp_path / "nowhere")])
     assert "train.json not found" in capsys.readouterr().err
@@ -142,7 +134,7 @@ def test_bad_arguments_give_one_clear_error(tmp_path, capsys):
 
 def test_direction_verdict_needs_the_stated_number_of_seed_deviations():
     """A difference of the right sign but within the seed spread is "unresolved", not "holds"."""
-    tool = load_tool()
+    tool = reproduce_tool()
     assert tool.VERDICT_STD == 2.0
     assert tool.verdict(+2.0, 1.0) == "holds"
     assert tool.verdict(+1.9, 1.0) == "unresolved"
