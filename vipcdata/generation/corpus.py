@@ -143,6 +143,7 @@ def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FI
                     excluded.append({"key": c.key, "name": c.name, "reason": reason})
                     bar.write(f"left out: {reason}")
                     shutil.rmtree(work / c.model_id)
+                    del seen[digest]  # a copy elsewhere may still convert
                     continue
                 _atomic_text(staging.parent / "source.json", json.dumps(record, indent=1) + "\n")
                 final.parent.parent.mkdir(parents=True, exist_ok=True)
