@@ -97,13 +97,18 @@ def to_rgb(img: np.ndarray) -> np.ndarray:
 KEPT, ADDED, TRUTH = (70, 110, 170), (235, 120, 20), (60, 150, 80)  # RGB of the picture's points
 
 
-def nearest_distances(a: np.ndarray, b: np.ndarray, chunk: int = 1024) -> np.ndarray:
+def nearest_distances(a: np.ndarray, b: np.ndarray, chunk: int = 1024,
+                      exclude_self: bool = False) -> np.ndarray:
     """(N,) float distance from each of the (N, 3) points ``a`` to its nearest of the (M, 3)
-    points ``b`` (exact; in chunks of ``chunk`` rows to bound memory)."""
+    points ``b`` (exact; in chunks of ``chunk`` rows to bound memory). ``exclude_self``: ``b``
+    is ``a``, and a point's own index does not count (its nearest other point)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     out = np.empty(len(a))
     for i in range(0, len(a), chunk):
         d2 = ((a[i:i + chunk, None, :] - b[None, :, :]) ** 2).sum(-1)
+        if exclude_self:
+            rows = np.arange(len(d2))
+            d2[rows, i + rows] = np.inf
         out[i:i + chunk] = np.sqrt(d2.min(axis=1))
     return out
 
@@ -111,10 +116,8 @@ def nearest_distances(a: np.ndarray, b: np.ndarray, chunk: int = 1024) -> np.nda
 def added_points(partial: np.ndarray, completed: np.ndarray) -> np.ndarray:
     """(M,) bool: the points of the (M, 3) ``completed`` cloud that are not on the (N, 3)
     ``partial``: farther from it than twice the partial's median point spacing."""
-    partial = np.asarray(partial, np.float64)
-    d2 = ((partial[:, None, :] - partial[None, :, :]) ** 2).sum(-1)
-    np.fill_diagonal(d2, np.inf)
-    spacing = float(np.median(np.sqrt(d2.min(axis=1)))) if len(partial) > 1 else 0.0
+    spacing = float(np.median(nearest_distances(partial, partial, exclude_self=True))) \
+        if len(partial) > 1 else 0.0
     return nearest_distances(completed, partial) > 2 * spacing
 
 

@@ -309,10 +309,11 @@ def evaluate_model(
 
 
 def default_eval_dir(checkpoint: str, split: str) -> Path:
-    """Where `xmfnet eval` writes without --out (``checkpoint``: a file or a bundled model's name): the run folder of a checkpoint that sits in
-    <run>/checkpoints/ (a training run's layout), else a folder beside the checkpoint named
-    after it, so a loose file never sends the results outside its own folder; for a bundled
-    model's name, eval-<name>-<split> in the working folder."""
+    """Where `xmfnet eval` writes without --out (``checkpoint``: a file or a bundled model's
+    name): the run folder of a checkpoint that sits in <run>/checkpoints/ (a training run's
+    layout), else a folder beside the checkpoint named after it, so a loose file never sends the
+    results outside its own folder; for a bundled model's name, eval-<name>-<split> in the
+    working folder."""
     if not Path(checkpoint).exists():
         return Path(f"eval-{checkpoint}-{split}")
     checkpoint = Path(checkpoint).resolve()

@@ -193,7 +193,7 @@ def test_build_corpus_layout_manifest_and_exclusions(tmp_path, fixture_debs):
     assert test == {models[k]["model"] for k in models if "BlendSwap" in k}
     assert {m["split"] for k, m in models.items() if "BlendSwap" not in k} <= {"train", "val"}
     assert len(layout.read_list(out / "splits" / "test_list.txt")) == 2 * len(test)
-    assert corpus.test_keys(out) == {layout.ObjectKey(m["synset"], m["model"])
+    assert corpus.split_keys(out, "test") == {layout.ObjectKey(m["synset"], m["model"])
                                      for m in models.values() if m["split"] == "test"}
 
 
@@ -361,7 +361,7 @@ def test_no_test_model_reaches_a_training_shard(tmp_path, fixture_debs):
     r = CliRunner().invoke(vipc, ["shard", "--src", str(tree), "--out", str(shards),
                                   "--split-lists", lists, "--no-progress"])
     assert r.exit_code == 0, r.output
-    test = {f"{k.synset}/{k.model}" for k in corpus.test_keys(out)}
+    test = {f"{k.synset}/{k.model}" for k in corpus.split_keys(out, "test")}
     seen = {}
     for split in ("train", "val", "test"):
         names = set()

@@ -18,6 +18,8 @@ def test_nearest_distances_matches_a_loop():
     a, b = rng.normal(size=(37, 3)), rng.normal(size=(53, 3))
     loop = [min(np.linalg.norm(p - q) for q in b) for p in a]
     assert np.allclose(nearest_distances(a, b, chunk=8), loop)
+    others = [min(np.linalg.norm(p - q) for j, q in enumerate(a) if j != i) for i, p in enumerate(a)]
+    assert np.allclose(nearest_distances(a, a, chunk=8, exclude_self=True), others)
 
 
 def test_added_points_are_the_ones_off_the_partial():

@@ -22,7 +22,7 @@ import numpy as np
 from .. import layout
 from ..layout import ObjectKey
 from .corpus_convert import source_bytes, write_ac_model, write_sh3f_model
-from .corpus_sources import COPYRIGHT, SOURCES, TEST_LIBRARIES, CorpusError, list_candidates
+from .corpus_sources import COPYRIGHT, SOURCES, TEST_LIBRARIES, Candidate, CorpusError, list_candidates
 from .debs import DebError, extract_data, fetch_deb
 
 SCHEMA_VERSION = 1
@@ -68,6 +68,24 @@ class CorpusSummary:
 
 def _atomic_text(path: Path, text: str) -> None:
     layout.atomic_write_bytes(path, text.encode())
+
+
+def _write_model(c: Candidate, root: Path, work: Path, folder: Path, record: dict) -> str | None:
+    """Convert ``c`` in ``work`` and move it to ``folder`` (``<out>/<synset>/<model>``) whole,
+    with its ``source.json``; the reason it cannot be converted, or None."""
+    staging = work / c.model_id
+    (staging / "models").mkdir(parents=True)
+    try:
+        (write_sh3f_model if c.member else write_ac_model)(c, root, staging / "models")
+    except Exception as e:  # noqa: BLE001 - third-party readers on untrusted files
+        shutil.rmtree(staging)
+        return str(e) if isinstance(e, CorpusError) else \
+            f"{c.file}: cannot convert it ({type(e).__name__}: {e})"
+    _atomic_text(staging / "source.json", json.dumps(record, indent=1) + "\n")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(folder, ignore_errors=True)
+    staging.rename(folder)
+    return None
 
 
 def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FILE,
@@ -123,34 +141,24 @@ def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FI
                 continue
             seen[digest] = c.key
             synset = layout.SYNSETS[category]
-            final = out / synset / c.model_id / "models"
             record = {"synset": synset, "model": c.model_id, "category": category,
                       "split": c.split, **{k: v for k, v in asdict(c).items()
                                            if k in ("key", "name", "package", "library",
                                                     "licence", "creator")},
-                      "source_file": c.file + (f"!{c.member}" if c.member else "")}
-            record.update(sha256=digest, converter=CONVERTER_VERSION)
-            existing = final.parent / "source.json"
-            previous = json.loads(existing.read_text()) if existing.is_file() else None
+                      "source_file": c.file + (f"!{c.member}" if c.member else ""),
+                      "sha256": digest, "converter": CONVERTER_VERSION}
+            folder = out / synset / c.model_id
+            previous = json.loads((folder / "source.json").read_text()) \
+                if (folder / "source.json").is_file() else None
             if previous is None or any(previous.get(k) != record[k] for k in ("sha256", "converter")):
-                staging = work / c.model_id / "models"
-                staging.mkdir(parents=True)
-                try:
-                    (write_sh3f_model if c.member else write_ac_model)(c, root, staging)
-                except Exception as e:  # noqa: BLE001 - third-party readers on untrusted files
-                    reason = str(e) if isinstance(e, CorpusError) else \
-                        f"{c.file}: cannot convert it ({type(e).__name__}: {e})"
+                reason = _write_model(c, root, work, folder, record)  # new, or a new version
+                if reason:
                     excluded.append({"key": c.key, "name": c.name, "reason": reason})
                     bar.write(f"left out: {reason}")
-                    shutil.rmtree(work / c.model_id)
                     del seen[digest]  # a copy elsewhere may still convert
                     continue
-                _atomic_text(staging.parent / "source.json", json.dumps(record, indent=1) + "\n")
-                final.parent.parent.mkdir(parents=True, exist_ok=True)
-                shutil.rmtree(final.parent, ignore_errors=True)
-                (work / c.model_id).rename(final.parent)
             elif previous != record:  # the same mesh; its name, licence or split changed
-                _atomic_text(existing, json.dumps(record, indent=1) + "\n")
+                _atomic_text(folder / "source.json", json.dumps(record, indent=1) + "\n")
             models.append(record)
         shutil.rmtree(work, ignore_errors=True)
     # Models an earlier build wrote that this one leaves out (a changed table) must go, or
@@ -174,10 +182,10 @@ def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FI
     return summary
 
 
-def test_keys(corpus: Path) -> set[ObjectKey]:
-    """The test split's objects of a built corpus (from its manifest)."""
+def split_keys(corpus: Path, split: str) -> set[ObjectKey]:
+    """The objects of one split of a built corpus (from its manifest)."""
     manifest = json.loads((Path(corpus) / "corpus.json").read_text())
-    return {ObjectKey(m["synset"], m["model"]) for m in manifest["models"] if m["split"] == "test"}
+    return {ObjectKey(m["synset"], m["model"]) for m in manifest["models"] if m["split"] == split}
 
 
 SHEET_CELL = 160  # tile size of the contact sheets, in pixels

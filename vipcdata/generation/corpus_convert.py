@@ -10,7 +10,8 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from .corpus_sources import Candidate, CorpusError
-from .meshes import MAX_TEXTURE, MESH_SUFFIXES
+from .meshes import MAX_TEXTURE, MESH_SUFFIXES, bounded_texture
+
 
 def _rotate_obj(text: str, rotation: tuple) -> str:
     """OBJ text with its vertex positions and normals turned by the row-major 3x3 ``rotation``
@@ -88,13 +89,9 @@ def _read_texture(path: Path):
     from PIL import Image
 
     try:
-        image = Image.open(path).convert("RGBA")
+        return bounded_texture(Image.open(path).convert("RGBA"), MAX_TEXTURE)
     except (OSError, ValueError):
         return None
-    if max(image.size) > MAX_TEXTURE:
-        f = MAX_TEXTURE / max(image.size)
-        image = image.resize((max(1, round(image.width * f)), max(1, round(image.height * f))))
-    return image
 
 
 def write_ac_model(c: Candidate, root: Path, dest: Path) -> None:

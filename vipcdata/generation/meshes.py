@@ -235,22 +235,29 @@ def _without_unmapped_texture(part: trimesh.Trimesh) -> trimesh.Trimesh:
     return part
 
 
+def bounded_texture(image, max_side: int = MAX_TEXTURE):
+    """A PIL ``image`` itself, or a copy shrunk so that its longer side is ``max_side`` pixels
+    (aspect kept)."""
+    if max(image.size) <= max_side:
+        return image
+    f = max_side / max(image.size)
+    return image.resize((max(1, round(image.width * f)), max(1, round(image.height * f))))
+
+
 def _fit_textures(parts: list[trimesh.Trimesh], max_side: int = MAX_TEXTURE) -> None:
-    """Shrink, in place, every texture larger than ``max_side`` pixels (aspect kept; one
-    shrunk copy per image, so parts that share an image still share it). The renderer uploads a
-    texture per part: dozens of parts with one 4096-pixel atlas took gigabytes and minutes per
-    object, for views of a few hundred pixels."""
-    shrunk = {}
+    """Bound, in place, every part's texture (:func:`bounded_texture`), one copy per image so
+    that parts sharing an image still share it. The renderer uploads a texture per part: dozens
+    of parts with one 4096-pixel atlas took gigabytes and minutes per object, for views of a few
+    hundred pixels."""
+    shrunk = {}  # id(image) -> (image, its bounded copy); holding the image keeps its id its own
     for part in parts:
         material = getattr(part.visual, "material", None)
         for attr in ("image", "baseColorTexture"):
             image = getattr(material, attr, None)
-            if image is None or max(image.size) <= max_side:
+            if image is None:
                 continue
             if id(image) not in shrunk:
-                f = max_side / max(image.size)
-                shrunk[id(image)] = (image, image.resize(
-                    (max(1, round(image.width * f)), max(1, round(image.height * f)))))
+                shrunk[id(image)] = (image, bounded_texture(image, max_side))
             setattr(material, attr, shrunk[id(image)][1])
 
 
