@@ -291,8 +291,9 @@ def curve_points(run_dir: Path) -> list[tuple[int, dict]]:
 
 
 def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
-    """Validation CD and F-score against training steps (log x) of every model, with the
-    partial's level (the stored partial scored as the completion) and a memoriser's."""
+    """Validation CD and F-score against training steps (log x) of every procedural model (the
+    open models validate on another split, so their curves are not drawn on this chart), with
+    the partial's level (the stored partial scored as the completion) and a memoriser's."""
     import cv2
     import numpy as np
 
@@ -301,7 +302,7 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
     panels = {"cd": {}, "fscore": {}}
     levels: dict[str, tuple[float, float]] = {}
     span = [math.inf, -math.inf]
-    for spec in MODELS.values():
+    for spec in (s for s in MODELS.values() if s.data == "procedural"):
         points = curve_points(out / spec.name)
         if not points:
             continue
