@@ -34,6 +34,8 @@ VIPC = {
         "distance_ratio": ("distance_ratio", _ranges), "fov": ("fov_deg", float),
         "sensor": ("sensor", sensor_model)}),
     "shard": ((ShardConfig, SplitSpec), {"maxsize": ("maxsize", parse_size)}),
+    # the corpus's split lists name as many views as `vipc generate` renders
+    "corpus": ((GenerateConfig,), {}),
 }
 
 

@@ -24,6 +24,7 @@ from ..layout import ObjectKey
 from .corpus_convert import source_bytes, write_ac_model, write_sh3f_model
 from .corpus_sources import COPYRIGHT, SOURCES, TEST_LIBRARIES, Candidate, CorpusError, list_candidates
 from .debs import DebError, extract_data, fetch_deb
+from .generate import GenerateConfig
 
 SCHEMA_VERSION = 1
 # Bumped whenever write_sh3f_model or write_ac_model writes other bytes, so a rebuild redoes
@@ -89,7 +90,8 @@ def _write_model(c: Candidate, root: Path, work: Path, folder: Path, record: dic
 
 
 def build_corpus(out: Path, debs: Path | None = None, mapping: Path = MAPPING_FILE,
-                 views: int = 24, progress: bool = True, log=print) -> CorpusSummary:
+                 views: int = GenerateConfig.views, progress: bool = True,
+                 log=print) -> CorpusSummary:
     """Fetch the packages, extract their models and write the corpus under ``out``.
 
     Writes, besides the model folders: ``corpus.json`` (the manifest: packages with version and
