@@ -100,7 +100,8 @@ class PretrainSpec:
 # and moved to 8 epochs with lr / 10 at 6 (supervised) and 7 with lr / 10 at 5 (weak) before
 # their first milestone. The supervised run then went on from its epoch-8 state (lr 1e-4) with
 # lr 1e-3 again until epoch 12 (a warm restart: its F-score had flattened at 1e-4), and 1e-4 for
-# epoch 13.
+# epoch 13. The open runs began with 40 epochs and lr / 10 at 30 and moved to 10 with lr / 10 at
+# 8 at step 856 (supervised) and 600 (weak), so that each ends within one session's two cores.
 MODELS = {
     # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
     "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=13,
@@ -111,11 +112,11 @@ MODELS = {
                          milestones="5", batch_size=16),
     # The same recipes on the open corpus's real meshes (train split), each starting from its
     # procedural model: the procedural data enters as pretraining (docs/RESULTS.md section 6).
-    "open-supervised": PretrainSpec("open-small-2048in", "small-2048in", "supervised", epochs=40,
-                                    milestones="30", batch_size=16, extra=("--dcd-weight", "2"),
+    "open-supervised": PretrainSpec("open-small-2048in", "small-2048in", "supervised", epochs=10,
+                                    milestones="8", batch_size=16, extra=("--dcd-weight", "2"),
                                     data="open", init_from="procedural-small-2048in"),
-    "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=40,
-                              milestones="30", batch_size=16, data="open",
+    "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=10,
+                              milestones="8", batch_size=16, data="open",
                               init_from="procedural-small-2048in-weak"),
 }
 
