@@ -53,6 +53,7 @@ def main():
 @field_option(DataSpec, "silhouette_source")
 @field_option(DataSpec, "sensor_noise")
 @field_option(LoopSpec, "max_steps", type=click.IntRange(min=0))
+@field_option(LoopSpec, "val_every", type=click.IntRange(min=1))
 @field_option(LoopSpec, "resume", "--resume/--no-resume", show_default=True)
 @field_option(LoopSpec, "allow_changes", is_flag=True)
 @field_option(LoopSpec, "device")

@@ -74,7 +74,7 @@ class DataSpec:
                               "extras); or shard URLs (a brace pattern; streamed in resampled mode, "
                               "training only).")
     split: str = knob("train", "The split of --shards.")
-    val_shards: str | None = knob(None, "Validation shards (same forms); evaluated every epoch.")
+    val_shards: str | None = knob(None, "Validation shards (same forms); evaluated every --val-every epochs.")
     val_split: str = knob(default_of(EvalSpec, "split"), "The split of --val-shards.")
     categories: tuple[str, ...] = knob((), "Keep only these categories (names or synset ids), e.g. "
                                        "airplane,chair (default: all).")
@@ -156,6 +156,8 @@ class LoopSpec:
 
     out: str | os.PathLike | None = knob(None, "Run folder: checkpoints/, metrics.jsonl, curves.png.")
     max_steps: int = knob(0, "Stop (with a checkpoint) after N optimizer steps (0: no limit).")
+    val_every: int = knob(1, "Epochs between validations on the validation shards (the last epoch "
+                          "is always validated).")
     device: str | None = knob(None, "cpu, cuda, cuda:1 (default: cuda when present, the local "
                               "rank's under torchrun).")
     resume: bool = knob(True, "Continue from OUT/checkpoints/last.pt when it exists (with the same "
@@ -327,7 +329,8 @@ class Run:
         every epoch when there is validation data. Returns the last epoch's mean losses."""
         val = self.val_loader
         return self.trainer.fit(self.epoch_data, epochs, max_steps=self.spec.loop.max_steps or None,
-                                val_data=(lambda epoch: val) if val is not None else None)
+                                val_data=(lambda epoch: val) if val is not None else None,
+                                eval_every=self.spec.loop.val_every)
 
 
 def _loaders(spec: RunSpec, model_cfg: XMFnetConfig, train_cfg: TrainConfig, pairs: PairConfig,

@@ -206,7 +206,8 @@ class Trainer(Checkpointing):
                 possibly mid-epoch; a later ``fit`` continues from the same batch. When the
                 stop falls on an epoch's last batch, that epoch is recorded first.
             val_data: optional evaluation data (``xmfnet.evaluate.evaluate_model`` on rank 0)
-                every ``eval_every`` epochs; its mean CD / F-score go to the metrics log.
+                every ``eval_every`` epochs and after the last; its mean CD / F-score go to the
+                metrics log.
 
         Returns:
             The last finished epoch's mean losses (empty if none finished).
@@ -223,8 +224,9 @@ class Trainer(Checkpointing):
                 self.pass_in_epoch += 1
                 self.batch_in_epoch = 0
             self.pass_in_epoch = 0
-            summary = self._finish_epoch(epochs, val_data if eval_every > 0 and (self.epoch + 1) % eval_every == 0
-                                         else None)
+            done = self.epoch + 1
+            validate_now = eval_every > 0 and (done % eval_every == 0 or done == epochs)
+            summary = self._finish_epoch(epochs, val_data if validate_now else None)
         return summary
 
     def _train_pass(self, data: DataSource, epochs: int, max_steps: int | None) -> bool:

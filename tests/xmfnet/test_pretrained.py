@@ -51,6 +51,14 @@ def test_card_matches_weights_and_network(name):
 
 
 @pytest.mark.parametrize("name", BUNDLED)
+def test_trained_on_names_the_split_its_card_was_scored_on(name):
+    # tools/demo/demo.sh evaluates each bundled model on the test split trained_on names
+    expected = {"open": "open-test", "procedural": "demo-test"}[pretrained.trained_on(name)]
+    assert expected in pretrained.card(name)["eval"]
+    assert name.startswith(pretrained.trained_on(name) + "-")
+
+
+@pytest.mark.parametrize("name", BUNDLED)
 def test_forward_on_the_probe_equals_the_stored_output(name):
     model = load_model(name)  # by name, as xmfnet eval / complete take it
     partial, image = pretrained.probe_input(model.config)

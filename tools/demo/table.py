@@ -1,6 +1,6 @@
 """One table of several ``xmfnet eval`` runs on the same split: the partial, then each model.
 
-Usage: python tools/demo/table.py NAME=EVAL_DIR [NAME=EVAL_DIR ...] [--out table.md]
+Usage: python tools/demo/table.py NAME=EVAL_DIR [NAME=EVAL_DIR ...] [--split NAME] [--out table.md]
 
 Each EVAL_DIR holds an ``xmfnet eval`` metrics.json. The runs must have scored the same pairs
 (the same pair count and the same partial-as-completion baseline, which is checked): the
@@ -20,6 +20,7 @@ from pathlib import Path
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", help="NAME=EVAL_DIR")
+    ap.add_argument("--split", default="test", help="what the pairs are, for the header")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     rows, baseline, pairs = [], None, None
@@ -38,7 +39,7 @@ def main():
             sys.exit(f"{path}: scored other pairs than the first run ({summary['overall']['n']} pairs, "
                      f"baseline {base} vs {baseline})")
         rows.append((name, summary["mean"]))
-    lines = [f"| completion ({pairs} test pairs) | CD x1e3 | F-score@0.001 |", "|---|---:|---:|",
+    lines = [f"| completion ({pairs} pairs: {args.split}) | CD x1e3 | F-score@0.001 |", "|---|---:|---:|",
              f"| the partial (all its points) | {baseline['cd']:.3f} | {baseline['fscore']:.3f} |"]
     lines += [f"| {name} | {m['cd']:.3f} | {m['fscore']:.3f} |" for name, m in rows]
     text = "\n".join(lines)

@@ -27,6 +27,12 @@ def card(name: str) -> dict[str, Any]:
     return json.loads((HERE / f"{name}.json").read_text())
 
 
+def trained_on(name: str) -> str:
+    """``"open"`` for a model trained on the open corpus (docs/CORPUS.md; its card's data names
+    the corpus), else ``"procedural"``: which test split its model card's numbers are on."""
+    return "open" if "corpus" in card(name)["data"] else "procedural"
+
+
 def weights_path(name: str) -> Path:
     """The bundled weights file of a model (a :func:`xmfnet.checkpoints.save_model_file` file)."""
     return HERE / f"{name}.pt"
