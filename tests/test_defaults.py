@@ -2,12 +2,14 @@
 gives that field's default, so no default is declared twice with two values."""
 
 import dataclasses
+import inspect
 
 import click
 import pytest
 
 from vipcdata.cameras import CameraSampling
 from vipcdata.cli import main as vipc
+from vipcdata.generation.corpus import build_corpus
 from vipcdata.generation.generate import GenerateConfig
 from vipcdata.sensors import sensor_model
 from vipcdata.storage.shards import ShardConfig, parse_size
@@ -98,6 +100,23 @@ def test_vipc_options_give_their_fields_defaults(command, param):
     default = convert(default) if convert is not None else default
     assert default == expected, (f"vipc {command} {param.opts[0]}: default {default!r}, "
                                  f"{cls.__name__}.{name} has {expected!r}")
+
+
+def test_vipc_corpus_options_give_build_corpus_defaults():
+    """`vipc corpus` is a thin layer over build_corpus: an option named as one of its parameters
+    gives that parameter's default."""
+    params = inspect.signature(build_corpus).parameters
+    checked = set()
+    for command, param in _options(vipc):
+        if command != "corpus" or param.name not in params or \
+                params[param.name].default is inspect.Parameter.empty:
+            continue
+        default = _default(vipc, command, param)
+        assert default == params[param.name].default, (
+            f"vipc corpus {param.opts[0]}: default {default!r}, build_corpus has "
+            f"{params[param.name].default!r}")
+        checked.add(param.name)
+    assert {"views", "test_only", "debs"} <= checked
 
 
 def test_a_field_option_refuses_a_default_of_its_own():

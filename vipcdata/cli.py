@@ -343,8 +343,11 @@ def inspect_cmd(path, sheet, samples, no_verify, allow_foreign_shards):
                    "download when absent).")
 @click.option("--views", default=24, show_default=True, type=int,
               help="Views per object in the split lists (as vipc generate --views).")
+@click.option("--test-only", is_flag=True,
+              help="Only the test split, from the one package that holds it: the same bytes as "
+                   "a full build's test split, without fetching the other packages.")
 @click.option("--no-progress", is_flag=True)
-def corpus(out, debs, views, no_progress):
+def corpus(out, debs, views, test_only, no_progress):
     """Build the open real-mesh corpus: openly licensed models from Debian packages, in the
     ShapeNetCore v2 layout, with a fixed test split (docs/CORPUS.md).
 
@@ -354,7 +357,7 @@ def corpus(out, debs, views, no_progress):
     from .generation.corpus import CorpusError, build_corpus
 
     try:
-        build_corpus(out, debs, views=views, progress=not no_progress,
+        build_corpus(out, debs, views=views, test_only=test_only, progress=not no_progress,
                      log=lambda m: click.echo(m, err=True))
     except CorpusError as e:
         raise click.ClickException(str(e)) from None

@@ -4,6 +4,7 @@ Debian archives holding a Sweet Home 3D library and AC3D models, like the real o
 import hashlib
 import io
 import json
+import shutil
 import tarfile
 import zipfile
 from pathlib import Path
@@ -15,7 +16,7 @@ from click.testing import CliRunner
 
 from vipcdata import layout
 from vipcdata.cli import main as vipc
-from vipcdata.generation import corpus, corpus_convert, corpus_sources
+from vipcdata.generation import corpus, corpus_convert, corpus_sources, debs as debs_module
 from vipcdata.generation.debs import DebError, extract_data, fetch_deb
 
 SH3D = "usr/share/sweethome3d/furniture/"
@@ -115,6 +116,15 @@ def sh3f(items: list[dict], licence: str, extra: dict[str, bytes] = {}) -> bytes
     return buf.getvalue()
 
 
+@pytest.fixture(autouse=True)
+def no_apt(monkeypatch):
+    """fetch_deb runs `apt-get download` for a package its folder lacks: here that fails the
+    test instead of reaching the network."""
+    def refuse(cmd, *args, **kwargs):
+        raise AssertionError(f"tried to run {cmd}")
+    monkeypatch.setattr(debs_module.subprocess, "run", refuse)
+
+
 @pytest.fixture
 def fixture_debs(tmp_path):
     """Four packages named like the corpus's sources, with a few models each, and their table."""
@@ -131,6 +141,9 @@ def fixture_debs(tmp_path):
             {"id": "copy1", "name": "Armchair copy", "obj": twin}], "CC-BY 3.0"),
         SH3D + "BlendSwap-CC-0.sh3f": sh3f([{"id": "arm1", "name": "Armchair", "obj": twin},
                                            {"id": "sofa1", "name": "Sofa"}], "CC0"),
+        # the same file in the other test library: which copy is kept depends on the order
+        SH3D + "BlendSwap-CC-BY.sh3f": sh3f([{"id": "arm2", "name": "Armchair again", "obj": twin},
+                                            {"id": "plant2", "name": "Plant"}], "CC-BY 3.0"),
     })
     write_deb(debs, "torcs-data", "1.3.7+dfsg-5", {
         TORCS + "car1/car1.acc": AC_MIXED.encode(),
@@ -152,6 +165,7 @@ def fixture_debs(tmp_path):
                      "sweethome3d-furniture/Contributions/copy1\tchair\t\n"
                      "sweethome3d-furniture/BlendSwap-CC-0/arm1\tchair\t\n"
                      "sweethome3d-furniture/BlendSwap-CC-0/sofa1\tsofa\t\n"
+                     "sweethome3d-furniture/BlendSwap-CC-BY/arm2\tchair\t\n"
                      "torcs-data/car1/car1\tcar\t\n"
                      "torcs-data/wire/wire\tcar\t\n")
     return debs, table
@@ -188,6 +202,7 @@ def test_build_corpus_layout_manifest_and_exclusions(tmp_path, fixture_debs):
     assert "door1" not in " ".join(reasons)  # doors and windows are not objects at all
     listed = (out / "exclusions.tsv").read_text().splitlines()
     assert len(listed) == 1 + len(summary.excluded)
+    assert ".extract-" not in "".join(listed)  # no random folder name: rebuilds are the same bytes
     # the fixed test split: every BlendSwap model, and only those
     test = {k.model for k, _ in layout.read_list(out / "splits" / "test_list.txt")}
     assert test == {models[k]["model"] for k in models if "BlendSwap" in k}
@@ -195,6 +210,90 @@ def test_build_corpus_layout_manifest_and_exclusions(tmp_path, fixture_debs):
     assert len(layout.read_list(out / "splits" / "test_list.txt")) == 2 * len(test)
     assert corpus.split_keys(out, "test") == {layout.ObjectKey(m["synset"], m["model"])
                                      for m in models.values() if m["split"] == "test"}
+
+
+def quiet(message):
+    pass
+
+
+def only_test_debs(debs: Path, tmp_path: Path) -> Path:
+    """A folder holding copies of only the test sources' packages from ``debs``."""
+    folder = tmp_path / "test-debs"
+    folder.mkdir()
+    for source in corpus_sources.TEST_SOURCES:
+        for deb in debs.glob(f"{source.package}_*.deb"):
+            shutil.copy(deb, folder)
+    return folder
+
+
+def tree_files(root: Path) -> dict[Path, bytes]:
+    return {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def model_files(root: Path) -> dict[Path, bytes]:
+    """Every file of every model folder (``<synset>/<model>/``), source.json included."""
+    return {p.relative_to(root): p.read_bytes() for record in root.glob("*/*/source.json")
+            for p in record.parent.rglob("*") if p.is_file()}
+
+
+def test_test_only_build_is_the_full_builds_test_split(tmp_path, fixture_debs):
+    debs, table = fixture_debs
+    full, test = tmp_path / "full", tmp_path / "test"
+    full_summary = corpus.build_corpus(full, debs, table, views=2, progress=False, log=quiet)
+    only = only_test_debs(debs, tmp_path)
+    assert [p.name for p in only.iterdir()] == ["sweethome3d-furniture_1.8-1_all.deb"]
+    summary = corpus.build_corpus(test, only, table, views=2, test_only=True, progress=False,
+                                  log=quiet)
+    full_manifest = json.loads((full / "corpus.json").read_text())
+    manifest = json.loads((test / "corpus.json").read_text())
+    wanted = [m for m in full_manifest["models"] if m["split"] == "test"]
+    # the same test models with the same records, in the same order (the dedup depends on it)
+    assert manifest["models"] == summary.models == wanted and len(wanted) == 2
+    assert (full_manifest["splits"], manifest["splits"]) == (list(corpus.SPLITS), ["test"])
+    assert manifest["packages"] == full_manifest["packages"][:1]
+    assert [p["package"] for p in manifest["packages"]] == ["sweethome3d-furniture"]
+    # every file of every test model folder, byte for byte, and no other model folder
+    test_models = {m["model"] for m in wanted}
+    assert model_files(test) == {k: v for k, v in model_files(full).items()
+                                 if k.parts[1] in test_models}
+    assert (test / "splits" / "test_list.txt").read_bytes() == \
+        (full / "splits" / "test_list.txt").read_bytes()
+    assert sorted(p.name for p in (test / "splits").iterdir()) == ["test_list.txt"]
+    # the test candidates left out, for the same reasons, in the same order; a copy of a test
+    # model in the other test library is left out in both
+    in_test = [e for e in full_summary.excluded
+               if e["key"].split("/")[1] in corpus_sources.TEST_LIBRARIES]
+    assert summary.excluded == in_test
+    assert {e["key"]: e["reason"] for e in in_test} == {
+        "sweethome3d-furniture/BlendSwap-CC-BY/arm2":
+            "the same mesh file as sweethome3d-furniture/BlendSwap-CC-0/arm1",
+        "sweethome3d-furniture/BlendSwap-CC-BY/plant2": "not one of the ViPC categories"}
+    assert summary.line().startswith("2 models (2 test); 2 left out")
+
+
+def test_test_only_refuses_a_full_build_and_a_full_build_completes_a_test_only_one(
+        tmp_path, fixture_debs, monkeypatch):
+    debs, table = fixture_debs
+    shipped = corpus.read_mapping
+    monkeypatch.setattr(corpus, "read_mapping", lambda path: shipped(table))  # for the CLI
+    full = tmp_path / "full"
+    corpus.build_corpus(full, debs, table, views=2, progress=False, log=quiet)
+    before = tree_files(full)
+    only = only_test_debs(debs, tmp_path)
+    r = CliRunner().invoke(vipc, ["corpus", "--out", str(full), "--debs", str(only),
+                                  "--test-only", "--views", "2", "--no-progress"])
+    assert r.exit_code == 1
+    assert r.output.startswith(f"Error: {full}: holds a full build (train/val models such as ")
+    assert r.output.count("\n") == 1 and "would delete" in r.output
+    assert tree_files(full) == before  # nothing touched
+    grown = tmp_path / "grown"
+    r = CliRunner().invoke(vipc, ["corpus", "--out", str(grown), "--debs", str(only),
+                                  "--test-only", "--views", "2", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "2 models (2 test)" in r.output
+    assert json.loads((grown / "corpus.json").read_text())["splits"] == ["test"]
+    corpus.build_corpus(grown, debs, table, views=2, progress=False, log=quiet)
+    assert tree_files(grown) == before  # exactly a full build
 
 
 def test_rerun_skips_written_models_and_leaves_no_staging(tmp_path, fixture_debs):

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 # Every model of these two Sweet Home 3D libraries is the test split, whatever its category.
+# (The source that holds them says so: Source.test_libraries.)
 TEST_LIBRARIES = ("BlendSwap-CC-0", "BlendSwap-CC-BY")
 VAL_FRACTION = 0.1
 COPYRIGHT = "usr/share/doc/{package}/copyright"
@@ -37,6 +38,7 @@ class Source:
             catalog.
         upstream: the path that ``prefix`` has in the copyright file's ``Files:`` patterns
             (the upstream source tree), where it differs.
+        test_libraries: the libraries of this package whose models are the test split.
     """
 
     package: str
@@ -46,11 +48,13 @@ class Source:
     short: str
     licence: str
     upstream: str = ""
+    test_libraries: tuple[str, ...] = ()
 
 
 SOURCES = (
     Source("sweethome3d-furniture", "sh3f", "usr/share/sweethome3d/furniture/",
-           "usr/share/sweethome3d/furniture/*.sh3f", "sh3d", "stated by each library"),
+           "usr/share/sweethome3d/furniture/*.sh3f", "sh3d", "stated by each library",
+           test_libraries=TEST_LIBRARIES),
     Source("flightgear-data-ai", "ac", "usr/share/games/flightgear/AI/Aircraft/",
            "usr/share/games/flightgear/AI/Aircraft/*/Models/*.ac", "fgai", "GPL-2+"),
     Source("flightgear-data-models", "ac", "usr/share/games/flightgear/Models/Maritime/",
@@ -59,6 +63,8 @@ SOURCES = (
            "usr/share/games/torcs/cars/*/*.acc", "torcs", "GPL-2+ or Free Art License",
            upstream="data/cars/models/"),
 )
+# What a test-only build fetches: the packages that hold the test libraries.
+TEST_SOURCES = tuple(s for s in SOURCES if s.test_libraries)
 
 
 @dataclass(frozen=True)
@@ -93,7 +99,8 @@ class Candidate:
     def split(self) -> str:
         """``test`` for the fixed test libraries; otherwise ``val`` for a seeded tenth of the
         rest (by a hash of the key, so adding models never moves others) or ``train``."""
-        if self.package == "sweethome3d-furniture" and self.library in TEST_LIBRARIES:
+        if any(self.package == s.package and self.library in s.test_libraries
+               for s in TEST_SOURCES):
             return "test"
         h = int.from_bytes(hashlib.sha256(f"val/{self.key}".encode()).digest()[:8], "little")
         return "val" if h / 2.0**64 < VAL_FRACTION else "train"
@@ -193,10 +200,11 @@ def ac_candidates(source: Source, root: Path, copyright_text: str = "") -> list[
     return out
 
 
-def list_candidates(root: Path) -> list[Candidate]:
-    """Every model of every source extracted under ``root/<package>/``."""
+def list_candidates(root: Path, sources: tuple[Source, ...] = SOURCES) -> list[Candidate]:
+    """Every model of each of ``sources``, extracted under ``root/<package>/``, in the order of
+    ``sources`` (then by file, then as each catalog lists them)."""
     out = []
-    for source in SOURCES:
+    for source in sources:
         base = root / source.package
         if source.kind == "sh3f":
             for path in sorted(base.glob(source.pattern)):
