@@ -154,7 +154,9 @@ def make_open_data(out: Path, debs: Path | None, workers: int, env: dict[str, st
     """The open corpus, its generated tree and its shards (train, val, test from the corpus's
     fixed lists); each step resumes. Returns the shards' folder."""
     corpus, tree, shards = out / "corpus", out / "open-data", out / "open-shards"
-    if not (corpus / "corpus.json").is_file():
+    manifest = corpus / "corpus.json"
+    # a test-only build (the demo's) lacks the train and val splits: a full build completes it
+    if not manifest.is_file() or json.loads(manifest.read_text()).get("splits") == ["test"]:
         run([cli("vipc"), "corpus", "--out", str(corpus), *(["--debs", str(debs)] if debs else []),
              "--no-progress"], env, log)
     run([cli("vipc"), "generate", "--meshes", str(corpus), "--train-fraction", "1", "--out", str(tree),
