@@ -6,11 +6,15 @@
   silhouettes, 137x137 RGBA images, partials of varying sizes, clouds at 3D-R2N2 scale, fov 25 in
   the metadata (as in the release), ``/``-separated lists without a final newline, split over
   (object, view) pairs like the reference lists.
+
+Each is sharded in the planar image layout (``ours_shards``, ``release_shards``) and, on demand,
+in the other layouts (``layout_shards``).
 """
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +29,12 @@ OURS_CFG = GenerateConfig(views=4, size=64, points=256)
 OURS_SPEC = [("airplane", 4), ("chair", 3), ("car", 2)]
 RELEASE_CFG = GenerateConfig(views=4, size=137, points=256)
 OURS_SHARDS = ShardConfig(formats=("webdataset", "hdf5"), maxcount=1, image_size=0)
+RELEASE_SPLIT = SplitSpec(lists=(("train", "train_list2.txt"), ("test", "test_list2.txt")))
+RELEASE_SHARDS = ShardConfig(formats=("webdataset", "hdf5"), maxcount=2, split=RELEASE_SPLIT)
+# The image layouts but planar (the default): the options that select them. Raw images are for
+# WebDataset shards only (HDF5 keeps PNG).
+LAYOUT_OPTIONS = {"raw": dict(formats=("webdataset",), image_format="raw"),
+                  "standard": dict(image_layout="standard")}
 
 _cache: dict[str, Path] = {}
 
@@ -109,13 +119,32 @@ def release_tree(tmp_path_factory) -> Path:
                   lambda root: make_release(root / "tree", root))
 
 
-RELEASE_SPLIT = SplitSpec(lists=(("train", "train_list2.txt"), ("test", "test_list2.txt")))
-
-
 @pytest.fixture(scope="session")
 def release_shards(tmp_path_factory, release_tree) -> Path:
     def build(out):
-        shard(release_tree, out, ShardConfig(formats=("webdataset", "hdf5"), maxcount=2,
-                                             split=RELEASE_SPLIT))
+        shard(release_tree, out, RELEASE_SHARDS)
         return out
     return cached("release_shards", tmp_path_factory, build)
+
+
+def layout_config(layout: str, data: str = "ours") -> ShardConfig:
+    """The shard options of ``data`` ("ours" | "release") in an image layout (LAYOUT_OPTIONS)."""
+    return replace(OURS_SHARDS if data == "ours" else RELEASE_SHARDS, **LAYOUT_OPTIONS[layout])
+
+
+@pytest.fixture
+def layout_shards(request, tmp_path_factory):
+    """``layout_shards(layout, data="ours")``: the shards of the ``data`` tree ("ours" |
+    "release") in an image layout ("planar": ours_shards / release_shards), each made once per
+    session when first asked for. A module that takes it imports the tree and shard fixtures
+    too: they are looked up by name in it."""
+    def get(layout: str, data: str = "ours") -> Path:
+        if layout == "planar":
+            return request.getfixturevalue(f"{data}_shards")
+        tree = request.getfixturevalue(f"{data}_tree")
+
+        def build(out):
+            shard(tree, out, layout_config(layout, data))
+            return out
+        return cached(f"{layout}_{data}", tmp_path_factory, build)
+    return get

@@ -16,9 +16,8 @@ import wids
 
 sys.path.insert(0, str(Path(__file__).parent))  # helper modules by bare name
 
-from _shards_data import RELEASE_SPLIT, ours_shards, ours_tree, release_shards, release_tree, shard  # noqa: F401
-from test_image_layouts import standard_ours, standard_release  # noqa: F401
-from test_raw_images import assert_same, raw_ours  # noqa: F401
+from _shards_data import layout_shards, ours_shards, ours_tree, release_shards, release_tree, shard  # noqa: F401
+from test_image_layouts import assert_same
 
 from vipcdata import layout
 from vipcdata import wds as vwds
@@ -82,9 +81,9 @@ def assert_same_arrays(a: dict, b: dict) -> None:
             assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
 
 
-@pytest.fixture(scope="module")
-def layouts(ours_shards, raw_ours, standard_ours):  # noqa: F811
-    return {"planar": ours_shards, "raw": raw_ours, "standard": standard_ours}
+@pytest.fixture
+def layouts(layout_shards):  # noqa: F811
+    return {name: layout_shards(name) for name in ("planar", "raw", "standard")}
 
 
 def test_webdataset_decode_sample_is_the_stream_on_every_layout(layouts, ours_tree):  # noqa: F811
@@ -114,9 +113,9 @@ def test_webdataset_decode_sample_is_the_stream_on_every_layout(layouts, ours_tr
                                   layout.read_dat(layout.partial_path(ours_tree, key, v)))
 
 
-def test_decode_sample_on_release_shards(release_shards, standard_release):  # noqa: F811
+def test_decode_sample_on_release_shards(layout_shards):  # noqa: F811
     """No silhouettes, no cameras.json: the cameras are derived as the loaders derive them."""
-    for root in (release_shards, standard_release):
+    for root in (layout_shards("planar", "release"), layout_shards("standard", "release")):
         got = list(webdataset.WebDataset(urls(root), shardshuffle=False).map(vwds.decode_sample))
         objs = stream_objects(root)
         assert got and len(got) == len(objs)
