@@ -8,12 +8,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-demo}
-EPOCHS=${EPOCHS:-8}
-MILESTONES=${MILESTONES:-7}
+EPOCHS=${EPOCHS:-4}
+MILESTONES=${MILESTONES:-3}
 VAL_EVERY=${VAL_EVERY:-2}
 # The first OPEN_VIEWS of each test object's 24 views (all 83 objects): a subset of the pairs
 # of the bundled open models' cards (docs/CORPUS.md), which score all 24.
-OPEN_VIEWS=${OPEN_VIEWS:-4}
+OPEN_VIEWS=${OPEN_VIEWS:-2}
 export PATH="$PWD/.venv/bin:$PATH"
 # Idle OpenMP threads spin briefly, then sleep. Spinning long (the default) made training 7x
 # slower next to one busy process; sleeping at once (OMP_WAIT_POLICY=PASSIVE) costs 1.35x on a
