@@ -59,6 +59,7 @@ PRETRAIN_SEED = 900_000
 UNTUNED_SEED = 31_337
 OBJECTS = 64  # per category, 8 categories: 512 objects, 12,288 pairs a epoch
 DEMO_SEED, DEMO_OBJECTS = 0, 8
+OPEN_REFINE = 0.12  # xmfnet eval --refine of the open models' extra rows
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,8 @@ def main() -> None:
                          "see above.")
     ap.add_argument("--memoriser", help="CD,F of a memoriser on the validation split, drawn as a level "
                                         "(tools/studies/completion_ceilings.py).")
-    ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png")
+    ap.add_argument("--png", type=Path, default=ROOT / "docs" / "results" / "pretrain_curves.png",
+                    help="the procedural models' chart; the open models' goes beside it as <stem>_open.png")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the training process.")
     ap.add_argument("--workers", type=int, default=1, help="loader and generation processes.")
     ap.add_argument("--debs", type=Path, help="open models: folder of the corpus's Debian packages "
@@ -190,6 +192,7 @@ def main() -> None:
     if args.stage == "curves":
         memoriser = tuple(float(v) for v in args.memoriser.split(",")) if args.memoriser else None
         print(f"wrote {curves(args.out, args.png, memoriser)}")
+        print(f"wrote {curves(args.out, args.png.with_name(args.png.stem + '_open.png'), None, 'open')}")
         return
     if args.model is None:
         ap.error("--model is required for this stage")
@@ -225,9 +228,13 @@ def main() -> None:
             make_tree(untuned, UNTUNED_SEED, 4, 0.0, args.workers, env, log)
             make_shards(untuned, out / "untuned-shards", "test", args.workers, env, log)
         for split_name, (shards, split) in evals.items():
-            run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split", split,
-                 "--workers", str(args.workers), "--out", str(run_dir / f"eval-{split_name}")],
-                env, log)
+            # on the open splits, also the completions after --refine at the setting chosen on the
+            # val split with the procedural model before these runs (docs/RESULTS.md section 5)
+            for suffix, extra in (("", []), *((("-refine", ["--refine", str(OPEN_REFINE)]),)
+                                              if spec.data == "open" else ())):
+                run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split",
+                     split, "--workers", str(args.workers), *extra,
+                     "--out", str(run_dir / f"eval-{split_name}{suffix}")], env, log)
         # the same evaluation as the curve's: a point at last.pt's step when training stopped between two
         point = run_dir / "curve" / f"step-{_step(last):06d}"
         if not point.exists():
@@ -293,10 +300,15 @@ def curve_points(run_dir: Path) -> list[tuple[int, dict]]:
     return []
 
 
-def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
-    """Validation CD and F-score against training steps (log x) of every procedural model (the
-    open models validate on another split, so their curves are not drawn on this chart), with
-    the partial's level (the stored partial scored as the completion) and a memoriser's."""
+CHART_TITLES = {"procedural": "validation CD x1e3 (demo test split)",
+                "open": "validation CD x1e3 (open corpus val split)"}
+
+
+def curves(out: Path, png: Path, memoriser: tuple[float, float] | None, data: str = "procedural") -> Path:
+    """Validation CD and F-score against training steps (log x) of every model trained on
+    ``data`` (``"procedural"`` or ``"open"``: each family validates on its own split, so each
+    has its chart), with the partial's level (the stored partial scored as the completion)
+    and a memoriser's (procedural only)."""
     import cv2
     import numpy as np
 
@@ -305,7 +317,7 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
     panels = {"cd": {}, "fscore": {}}
     levels: dict[str, tuple[float, float]] = {}
     span = [math.inf, -math.inf]
-    for spec in (s for s in MODELS.values() if s.data == "procedural"):
+    for spec in (s for s in MODELS.values() if s.data == data):
         points = curve_points(out / spec.name)
         if not points:
             continue
@@ -315,12 +327,12 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None) -> Path:
             panels[k][spec.name.removeprefix("procedural-")] = (x, np.array([m["mean"][k] for _, m in points]))
         base = points[-1][1]["baseline"]["mean"]
         levels["partial"] = (base["cd"], base["fscore"])
-    if memoriser:
+    if memoriser and data == "procedural":
         levels["memoriser"] = memoriser
     for name, (cd, f) in levels.items():
         panels["cd"][name] = (np.array(span), np.array([cd, cd]))
         panels["fscore"][name] = (np.array(span), np.array([f, f]))
-    img = np.concatenate([line_chart(panels["cd"], "validation CD x1e3 (demo test split)", "log10 step", (480, 560)),
+    img = np.concatenate([line_chart(panels["cd"], CHART_TITLES[data], "log10 step", (480, 560)),
                           line_chart(panels["fscore"], "validation F-score@0.001", "log10 step", (480, 560))], axis=1)
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), img)
@@ -371,12 +383,14 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
     walls = [json.loads(line) for line in (run_dir / "wall_time.jsonl").read_text().splitlines()]
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     evals = {}
-    for split_name in ("demo-test", "untuned-test", "open-val", "open-test"):
+    for split_name in ("demo-test", "untuned-test", "open-val", "open-test", "open-val-refine",
+                       "open-test-refine"):
         path = run_dir / f"eval-{split_name}" / "metrics.json"
         if path.is_file():
             summary = json.loads(path.read_text())
             evals[split_name] = {k: summary[k] for k in ("mean", "overall", "baseline", "input_baseline",
-                                                         "per_category", "gt_selection") if k in summary}
+                                                         "per_category", "gt_selection", "refine")
+                                 if k in summary}
     card = {
         "name": spec.name, "preset": spec.preset, "mode": spec.mode,
         "data": open_data_card(run_dir.parent / "corpus", spec) if spec.data == "open" else {
