@@ -34,7 +34,7 @@ SIBLINGS = [
 ]
 # Options of training alone, by design: evaluation scores fixed data (the generation's sensor
 # noise, no training loss, the precision the network has).
-TRAIN_ONLY = {"--val-shards", "--val-split", "--mode", "--preset", "--unimodal", "--init-from",
+TRAIN_ONLY = {"--val-shards", "--val-split", "--val-every", "--mode", "--preset", "--unimodal", "--init-from",
               "--recipe", "--epochs", "--lr", "--milestones", "--dcd-weight", "--init",
               "--steps-per-epoch", "--max-steps", "--resume", "--no-resume", "--allow-changes", "--amp",
               "--image-weights", "--save-every", "--checkpoint-every", "--silhouette-source",
