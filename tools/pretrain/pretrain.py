@@ -102,7 +102,8 @@ class PretrainSpec:
 # their first milestone. The supervised run then went on from its epoch-8 state (lr 1e-4) with
 # lr 1e-3 again until epoch 12 (a warm restart: its F-score had flattened at 1e-4), and 1e-4 for
 # epoch 13. The open runs began with 40 epochs and lr / 10 at 30 and moved to 10 with lr / 10 at
-# 8 at step 856 (supervised) and 600 (weak), so that each ends within one session's two cores.
+# 8 at step 800 (supervised) and 600 (weak), so that each ends within one session's two cores;
+# the weak run, whose steps cost more, then to 8 with lr / 10 at 6 at step 1100.
 MODELS = {
     # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
     "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=13,
@@ -116,8 +117,8 @@ MODELS = {
     "open-supervised": PretrainSpec("open-small-2048in", "small-2048in", "supervised", epochs=10,
                                     milestones="8", batch_size=16, extra=("--dcd-weight", "2"),
                                     data="open", init_from="procedural-small-2048in"),
-    "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=10,
-                              milestones="8", batch_size=16, data="open",
+    "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=8,
+                              milestones="6", batch_size=16, data="open",
                               init_from="procedural-small-2048in-weak"),
 }
 
