@@ -8,12 +8,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-demo}
-EPOCHS=${EPOCHS:-4}
-MILESTONES=${MILESTONES:-3}
+EPOCHS=${EPOCHS:-3}
+MILESTONES=${MILESTONES:-2}
 VAL_EVERY=${VAL_EVERY:-2}
 # The first OPEN_VIEWS of each test object's 24 views (all 83 objects): a subset of the pairs
-# of the bundled open models' cards (docs/CORPUS.md), which score all 24.
-OPEN_VIEWS=${OPEN_VIEWS:-2}
+# of the bundled open models' cards (docs/CORPUS.md), which score all 24. Epochs and views are
+# what keeps the demo within 10 minutes on a 2-core VM without AVX-512 (docs/RESULTS.md).
+OPEN_VIEWS=${OPEN_VIEWS:-1}
 export PATH="$PWD/.venv/bin:$PATH"
 # Idle OpenMP threads spin briefly, then sleep. Spinning long (the default) made training 7x
 # slower next to one busy process; sleeping at once (OMP_WAIT_POLICY=PASSIVE) costs 1.35x on a
@@ -57,7 +58,7 @@ open_corpus() {  # the open models on the open corpus's test split (docs/CORPUS.
     rows+=("$name (bundled)=$OUT/eval-$name")
   done
   step "open table" python tools/demo/table.py "${rows[@]}" \
-    --split "the open corpus's test split, views 0-$((OPEN_VIEWS - 1))" --out "$OUT/open_table.md" &&
+    --split "the open corpus's test split, $OPEN_VIEWS of 24 views per object" --out "$OUT/open_table.md" &&
   step "open figures" python tools/demo/figures.py $(for name in $OPEN; do echo --checkpoint "$name"; done) \
     --shards "$OUT/open-shards" --out "$OUT/open_completions.png"
 }
