@@ -290,8 +290,14 @@ def evaluate_model(
                 if batch.get("partial_stored") is not None:
                     counts = batch.get("partial_stored_points")
                     rows.insert(0, ("baseline", batch["partial_stored"].to(device), counts))
+                scored: list[tuple[torch.Tensor, dict]] = []
                 for prefix, cloud, count in rows:
-                    b = completion_metrics(partial_baseline(cloud, pred.shape[1]), target, threshold)
+                    # the network's input is often the stored partial itself (2,048 points in):
+                    # the same cloud, the same scores, one nearest-neighbour sweep
+                    b = next((m for c, m in scored if c.shape == cloud.shape and torch.equal(c, cloud)), None)
+                    if b is None:
+                        b = completion_metrics(partial_baseline(cloud, pred.shape[1]), target, threshold)
+                        scored.append((cloud, b))
                     extra[f"{prefix}_cd"], extra[f"{prefix}_fscore"] = b["cd"].cpu().tolist(), b["fscore"].cpu().tolist()
                     extra[f"{prefix}_points"] = (count.tolist() if isinstance(count, torch.Tensor)
                                                  else [count if count is not None else cloud.shape[1]] * len(pred))
