@@ -231,8 +231,10 @@ def main() -> None:
         for split_name, (shards, split) in evals.items():
             # on the open splits, also the completions after --refine at the setting chosen on the
             # val split with the procedural model before these runs (docs/RESULTS.md section 5)
-            for suffix, extra in (("", []), *((("-refine", ["--refine", str(OPEN_REFINE)]),)
-                                              if spec.data == "open" else ())):
+            variants = {"": []}
+            if spec.data == "open":
+                variants["-refine"] = ["--refine", str(OPEN_REFINE)]
+            for suffix, extra in variants.items():
                 run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split",
                      split, "--workers", str(args.workers), *extra,
                      "--out", str(run_dir / f"eval-{split_name}{suffix}")], env, log)
