@@ -74,7 +74,8 @@ class DataSpec:
                               "extras); or shard URLs (a brace pattern; streamed in resampled mode, "
                               "training only).")
     split: str = knob("train", "The split of --shards.")
-    val_shards: str | None = knob(None, "Validation shards (same forms); evaluated every --val-every epochs.")
+    val_shards: str | None = knob(None, "Validation shards (same forms); evaluated every "
+                                  "--val-every epochs.")
     val_split: str = knob(default_of(EvalSpec, "split"), "The split of --val-shards.")
     categories: tuple[str, ...] = knob((), "Keep only these categories (names or synset ids), e.g. "
                                        "airplane,chair (default: all).")
@@ -326,11 +327,12 @@ class Run:
 
     def fit(self, epochs: int | None = None) -> dict[str, float]:
         """Train to ``epochs`` (default: the config's) or the loop's ``max_steps``, validating
-        every epoch when there is validation data. Returns the last epoch's mean losses."""
+        every ``val_every`` epochs and after the last when there is validation data. Returns the
+        last epoch's mean losses."""
         val = self.val_loader
         return self.trainer.fit(self.epoch_data, epochs, max_steps=self.spec.loop.max_steps or None,
                                 val_data=(lambda epoch: val) if val is not None else None,
-                                eval_every=self.spec.loop.val_every)
+                                val_every=self.spec.loop.val_every)
 
 
 def _loaders(spec: RunSpec, model_cfg: XMFnetConfig, train_cfg: TrainConfig, pairs: PairConfig,

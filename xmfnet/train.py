@@ -194,7 +194,7 @@ class Trainer(Checkpointing):
         *,
         max_steps: int | None = None,
         val_data: DataSource | None = None,
-        eval_every: int = 1,
+        val_every: int = 1,
     ) -> dict[str, float]:
         """Train until ``epochs`` epochs are complete (default ``config.epochs``).
 
@@ -206,7 +206,7 @@ class Trainer(Checkpointing):
                 possibly mid-epoch; a later ``fit`` continues from the same batch. When the
                 stop falls on an epoch's last batch, that epoch is recorded first.
             val_data: optional evaluation data (``xmfnet.evaluate.evaluate_model`` on rank 0)
-                every ``eval_every`` epochs and after the last; its mean CD / F-score go to the
+                every ``val_every`` epochs and after the last; its mean CD / F-score go to the
                 metrics log.
 
         Returns:
@@ -225,7 +225,7 @@ class Trainer(Checkpointing):
                 self.batch_in_epoch = 0
             self.pass_in_epoch = 0
             done = self.epoch + 1
-            validate_now = eval_every > 0 and (done % eval_every == 0 or done == epochs)
+            validate_now = val_every > 0 and (done % val_every == 0 or done == epochs)
             summary = self._finish_epoch(epochs, val_data if validate_now else None)
         return summary
 

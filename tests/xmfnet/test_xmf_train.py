@@ -172,7 +172,7 @@ def test_a_stop_at_an_epochs_last_step_records_the_epoch_first(tmp_path):
     assert_same_epoch_means(read_jsonl(tmp_path / "a" / "metrics.jsonl"), recs)
 
 
-def test_eval_every_validates_on_its_epochs_and_the_last_and_changes_no_step(tmp_path):
+def test_val_every_validates_on_its_epochs_and_the_last_and_changes_no_step(tmp_path):
     """Validation every 2 of 5 epochs: epochs 2, 4 and 5 carry val metrics, and the training steps
     are those of a run that validates every epoch (validation draws no training randomness)."""
     data = [make_batch(2, seed=s, image_size=64) for s in range(2)]
@@ -180,7 +180,7 @@ def test_eval_every_validates_on_its_epochs_and_the_last_and_changes_no_step(tmp
     cfg = TrainConfig(epochs=5, seed=3)
     runs = {}
     for every in (1, 2):
-        Trainer(SMALL, cfg, tmp_path / str(every), progress=False).fit(data, val_data=val, eval_every=every)
+        Trainer(SMALL, cfg, tmp_path / str(every), progress=False).fit(data, val_data=val, val_every=every)
         runs[every] = read_jsonl(tmp_path / str(every) / "metrics.jsonl")
     validated = {every: [r["epoch"] for r in recs if r["kind"] == "epoch" and "val_cd" in r]
                  for every, recs in runs.items()}
