@@ -410,8 +410,10 @@ def test_resume_refuses_changed_options_unless_allowed(shards, tmp_path):
     assert "--allow-changes" in result.output
     result = CliRunner().invoke(xmf, [*args[:5], "--preset", "paper", *args[7:]])  # another network
     assert result.exit_code == 2 and "another network" in result.output and "token_dim: 64 -> 256" in result.output
-    result = CliRunner().invoke(xmf, args + ["--allow-changes", "--max-steps", "3"], catch_exceptions=False)
-    assert result.exit_code == 0, result.output
+    # the first resume stops before a step (its --max-steps reached), the second goes on
+    for stop in ("2", "3"):
+        result = CliRunner().invoke(xmf, args + ["--allow-changes", "--max-steps", stop], catch_exceptions=False)
+        assert result.exit_code == 0, result.output
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     override = [r for r in records if r["kind"] == "override"]
     assert len(override) == 1 and override[0]["step"] == 2 and "lr: 0.001 -> 0.0005" in override[0]["changes"]

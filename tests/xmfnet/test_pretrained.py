@@ -160,3 +160,39 @@ def test_eval_and_complete_take_a_bundled_name(name, tiny_shards, tmp_path):
                                       "--image", str(image), "--out", str(tmp_path / "done.ply")])
     assert result.exit_code == 0, result.output
     assert len(trimesh.load(tmp_path / "done.ply").vertices) == 2048
+
+
+def test_mixed_tree_links_both_trees_and_shards_only_the_listed_objects(tmp_path):
+    """The "open-mix" data: one tree of hard links over two trees, sharded from one train list."""
+    from vipcdata.generation.generate import GenerateConfig, generate
+    from vipcdata.storage.shards import ShardConfig, shard_tree
+    from vipcdata.storage.tree import SplitSpec
+
+    tool = _pretrain_tool()
+    cfg = GenerateConfig(views=2, size=32, points=256)
+    for seed, tree in ((5, "a"), (6, "b")):
+        generate(procedural_tasks([("chair", 2)], seed=seed), tmp_path / tree, cfg, progress=False,
+                 log=lambda m: None)
+    tool.link_trees(tmp_path / "mix", [tmp_path / "a", tmp_path / "b"])
+    tool.link_trees(tmp_path / "mix", [tmp_path / "a"])  # a rerun links nothing twice
+    a_lines = (tmp_path / "a" / "train_list.txt").read_text().splitlines()
+    a_lines += (tmp_path / "a" / "test_list.txt").read_text().splitlines()
+    b_lines = (tmp_path / "b" / "train_list.txt").read_text().splitlines()
+    listed = [a_lines[0]] + b_lines  # one of a's objects and b's train objects
+    (tmp_path / "mix" / "train_list.txt").write_text("\n".join(listed) + "\n")
+    shard_tree(tmp_path / "mix", tmp_path / "shards", ShardConfig(
+        image_size=0, split=SplitSpec(lists=(("train", str(tmp_path / "mix" / "train_list.txt")),))),
+        progress=False, log=lambda m: None)
+    manifest = json.loads((tmp_path / "shards" / "train.json").read_text())
+    objects = {tuple(line.split(";")[:2]) for line in listed}
+    assert manifest["samples"] == len(objects) and manifest["pairs"] == len(listed)
+    for file in (tmp_path / "a").rglob("*"):
+        if file.is_file() and "ShapeNetViPC" in str(file):  # the same bytes, not copies
+            assert (tmp_path / "mix" / file.relative_to(tmp_path / "a")).samefile(file)
+    # an object both trees hold with other bytes is refused, naming it
+    clash = next((tmp_path / "b").glob("ShapeNetViPC-GT/*/*/*"))
+    twin = tmp_path / "c" / clash.relative_to(tmp_path / "b")
+    twin.parent.mkdir(parents=True)
+    twin.write_bytes(b"other bytes")
+    with pytest.raises(SystemExit, match=clash.parent.name):
+        tool.link_trees(tmp_path / "mix", [tmp_path / "c"])

@@ -60,6 +60,7 @@ UNTUNED_SEED = 31_337
 OBJECTS = 64  # per category, 8 categories: 512 objects, 12,288 pairs a epoch
 DEMO_SEED, DEMO_OBJECTS = 0, 8
 OPEN_REFINE = 0.12  # xmfnet eval --refine of the open models' extra rows
+MIX_OBJECTS = 8  # per category: the procedural pairs the "open-mix" runs add to the corpus's train split
 
 
 @dataclass(frozen=True)
@@ -73,15 +74,21 @@ class PretrainSpec:
     milestones: str
     batch_size: int
     extra: tuple[str, ...] = ()
-    # "procedural" (the procedural pretraining tree) or "open" (the open corpus's train split;
-    # docs/CORPUS.md), validated on the demo's test split or on the corpus's val split.
+    # "procedural" (the procedural pretraining tree), "open" (the open corpus's train split;
+    # docs/CORPUS.md) or "open-mix" (that split and MIX_OBJECTS procedural objects a category of
+    # the pretraining tree's seed, in one set of shards); validated on the demo's test split
+    # (procedural) or on the corpus's val split (open, open-mix).
     data: str = "procedural"
     # A bundled model to start from (xmfnet train --init-from), or "".
     init_from: str = ""
 
     @property
+    def is_open(self) -> bool:
+        return self.data in ("open", "open-mix")
+
+    @property
     def val_split(self) -> str:
-        return "val" if self.data == "open" else "test"
+        return "val" if self.is_open else "test"
 
     def train_args(self, shards: Path, val: Path, out: Path, workers: int,
                    allow_changes: bool = False) -> list[str]:
@@ -103,7 +110,10 @@ class PretrainSpec:
 # lr 1e-3 again until epoch 12 (a warm restart: its F-score had flattened at 1e-4), and 1e-4 for
 # epoch 13. The open runs began with 40 epochs and lr / 10 at 30 and moved to 10 with lr / 10 at
 # 8 at step 800 (supervised) and 600 (weak), so that each ends within one session's two cores;
-# the weak run, whose steps cost more, then to 8 with lr / 10 at 6 at step 1100.
+# the weak run, whose steps cost more, then to 8 with lr / 10 at 6 at step 1100. The two
+# continuations began with 5 and 4 epochs (lr / 10 at 4 and 3), moved to 10 and 8 (lr / 10 at 8
+# and 6) at step 200 and to 7 and 5 (lr / 10 at 6 and 4) at step 400, before any of their
+# validations was read: what one session's two cores finish, at the step cost they showed.
 MODELS = {
     # The demo's loss (L1 Chamfer + 2 x DCD), the whole 2048-point partial in.
     "supervised": PretrainSpec("procedural-small-2048in", "small-2048in", "supervised", epochs=13,
@@ -120,6 +130,18 @@ MODELS = {
     "open-weak": PretrainSpec("open-small-2048in-weak", "small-2048in", "weak", epochs=8,
                               milestones="6", batch_size=16, data="open",
                               init_from="procedural-small-2048in-weak"),
+    # Two continuations of the bundled supervised open model, side by side at about the same steps
+    # and learning rates (set after the test split had been scored once; chosen between on val):
+    # more steps on the real train split alone, and the same with procedural pairs mixed in, so
+    # that the shapes real training lacks (cabinets) are rehearsed (docs/RESULTS.md section 6).
+    "open-supervised-long": PretrainSpec("open-small-2048in-long", "small-2048in", "supervised",
+                                         epochs=7, milestones="6", batch_size=16,
+                                         extra=("--dcd-weight", "2", "--lr", "3e-4"), data="open",
+                                         init_from="open-small-2048in"),
+    "open-supervised-mix": PretrainSpec("open-small-2048in-mix", "small-2048in", "supervised",
+                                        epochs=5, milestones="4", batch_size=16,
+                                        extra=("--dcd-weight", "2", "--lr", "3e-4"), data="open-mix",
+                                        init_from="open-small-2048in"),
 }
 
 
@@ -171,6 +193,38 @@ def make_open_data(out: Path, debs: Path | None, workers: int, env: dict[str, st
     return shards
 
 
+def link_trees(dest: Path, sources: list[Path]) -> None:
+    """``dest``: one ShapeNet-ViPC tree of the object folders of ``sources``, their files hard
+    links (no bytes copied; ``vipc shard`` refuses symbolic links that leave its tree). Model ids
+    must differ between the sources: a procedural id holds its seed, a corpus id its package."""
+    for src in sources:
+        for modality in sorted(p for p in src.iterdir() if p.is_dir()):
+            for file in sorted(f for f in modality.rglob("*") if f.is_file()):
+                link = dest / modality.name / file.relative_to(modality)
+                if link.exists():
+                    if not link.samefile(file):
+                        sys.exit(f"{link}: two trees hold {file.relative_to(modality)}")
+                    continue
+                link.parent.mkdir(parents=True, exist_ok=True)
+                os.link(file, link)
+
+
+def make_mix_data(out: Path, workers: int, env: dict[str, str], log: Path) -> Path:
+    """Shards of the open corpus's train split and MIX_OBJECTS procedural objects a category
+    (``vipc generate --procedural all:MIX_OBJECTS --seed PRETRAIN_SEED``: the first objects of
+    the pretraining tree), shuffled together; needs :func:`make_open_data`'s tree. Returns the
+    shards' folder (its train split only)."""
+    procedural, mixed, shards = out / "mix-procedural", out / "mix-data", out / "mix-shards"
+    make_tree(procedural, PRETRAIN_SEED, MIX_OBJECTS, 1.0, workers, env, log)
+    if not (shards / "train.json").is_file():
+        link_trees(mixed, [out / "open-data", procedural])
+        lists = [out / "corpus" / "splits" / "train_list.txt", procedural / "train_list.txt"]
+        (mixed / "train_list.txt").write_text("".join(p.read_text() for p in lists))
+        run([cli("vipc"), "shard", "--src", str(mixed), "--out", str(shards), "--split-lists",
+             f"train={mixed / 'train_list.txt'}", "--maxcount", "32", "--workers", str(workers)], env, log)
+    return shards
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", choices=sorted(MODELS))
@@ -202,10 +256,12 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     log = out / f"{args.model}.log"
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "GOMP_SPINCOUNT": "10000"}
-    if spec.data == "open":
+    if spec.is_open:
         train_shards = val_shards = make_open_data(out, args.debs, args.workers, env, log)
+        if spec.data == "open-mix":
+            train_shards = make_mix_data(out, args.workers, env, log)
         # the test split is scored here only, once training is over (docs/CORPUS.md)
-        evals = {"open-test": (train_shards, "test"), "open-val": (val_shards, "val")}
+        evals = {"open-test": (val_shards, "test"), "open-val": (val_shards, "val")}
     else:
         data, demo, untuned = out / "data", out / "demo-data", out / "untuned-data"
         make_tree(data, PRETRAIN_SEED, OBJECTS, 1.0, args.workers, env, log)
@@ -232,7 +288,7 @@ def main() -> None:
             # on the open splits, also the completions after --refine at the setting chosen on the
             # val split with the procedural model before these runs (docs/RESULTS.md section 5)
             variants = {"": []}
-            if spec.data == "open":
+            if spec.is_open:
                 variants["-refine"] = ["--refine", str(OPEN_REFINE)]
             for suffix, extra in variants.items():
                 run([cli("xmfnet"), "eval", "--checkpoint", str(last), "--shards", str(shards), "--split",
@@ -241,7 +297,7 @@ def main() -> None:
         # the same evaluation as the curve's: a point at last.pt's step when training stopped between two
         point = run_dir / "curve" / f"step-{_step(last):06d}"
         if not point.exists():
-            shutil.copytree(run_dir / ("eval-open-val" if spec.data == "open" else "eval-demo-test"), point)
+            shutil.copytree(run_dir / ("eval-open-val" if spec.is_open else "eval-demo-test"), point)
         return
     bundle(spec, run_dir, last)
 
@@ -320,7 +376,7 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None, data: st
     panels = {"cd": {}, "fscore": {}}
     levels: dict[str, tuple[float, float]] = {}
     span = [math.inf, -math.inf]
-    for spec in (s for s in MODELS.values() if s.data == data):
+    for spec in (s for s in MODELS.values() if s.is_open == (data == "open")):
         points = curve_points(out / spec.name)
         if not points:
             continue
@@ -362,7 +418,10 @@ def open_data_card(corpus: Path, spec: PretrainSpec) -> dict:
             "models": counts, "train_licences": [f"{p}: {lic}" for p, lic in licences],
             "generate": "vipc generate --meshes CORPUS --train-fraction 1 (defaults otherwise)",
             "shards": "vipc shard --split-lists train=,val=,test= the corpus's splits/*_list.txt",
-            "validation": "the corpus's val split", "init_from": spec.init_from}
+            "validation": "the corpus's val split", "init_from": spec.init_from,
+            **({"procedural_mix": f"vipc generate --procedural all:{MIX_OBJECTS} --seed {PRETRAIN_SEED} "
+                                  "--train-fraction 1, shuffled into the same shards"}
+               if spec.data == "open-mix" else {})}
 
 
 def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
@@ -396,7 +455,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
                                  if k in summary}
     card = {
         "name": spec.name, "preset": spec.preset, "mode": spec.mode,
-        "data": open_data_card(run_dir.parent / "corpus", spec) if spec.data == "open" else {
+        "data": open_data_card(run_dir.parent / "corpus", spec) if spec.is_open else {
             "pretrain": f"vipc generate --procedural all:{OBJECTS} --seed {PRETRAIN_SEED} --train-fraction 1.0",
             "validation": f"vipc generate --procedural all:{DEMO_OBJECTS} --seed {DEMO_SEED} (test split)",
             "untuned_test": f"vipc generate --procedural all:4 --seed {UNTUNED_SEED} --train-fraction 0.0",
