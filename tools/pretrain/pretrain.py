@@ -376,11 +376,15 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None, data: st
     panels = {"cd": {}, "fscore": {}}
     levels: dict[str, tuple[float, float]] = {}
     span = [math.inf, -math.inf]
-    for spec in (s for s in MODELS.values() if s.is_open == (data == "open")):
+    family = [s for s in MODELS.values() if s.is_open == (data == "open")]
+    names = {s.name for s in family}
+    for spec in family:
         points = curve_points(out / spec.name)
         if not points:
             continue
-        x = np.log10([s for s, _ in points])
+        # a run that continues another of the chart's runs is drawn from where that one ended
+        start = curve_points(out / spec.init_from)[-1:] if spec.init_from in names else []
+        x = np.log10([s + sum(s0 for s0, _ in start) for s, _ in points])
         span = [min(span[0], x[0]), max(span[1], x[-1])]
         for k in panels:
             panels[k][spec.name.removeprefix("procedural-")] = (x, np.array([m["mean"][k] for _, m in points]))
@@ -422,6 +426,18 @@ def open_data_card(corpus: Path, spec: PretrainSpec) -> dict:
             **({"procedural_mix": f"vipc generate --procedural all:{MIX_OBJECTS} --seed {PRETRAIN_SEED} "
                                   "--train-fraction 1, shuffled into the same shards"}
                if spec.data == "open-mix" else {})}
+
+
+def option_changes(records: list[dict]) -> list[dict]:
+    """The ``kind="override"`` records of a run's log as (step, changes), each once (a resume
+    that stopped before its first step logged its changes again before ``xmfnet train`` kept
+    them to one record)."""
+    changes: list[dict] = []
+    for r in (r for r in records if r["kind"] == "override"):
+        change = {"step": r["step"], "changes": r["changes"]}
+        if change not in changes:
+            changes.append(change)
+    return changes
 
 
 def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
@@ -467,8 +483,7 @@ def bundle(spec: PretrainSpec, run_dir: Path, last: Path) -> None:
         # train_args are the last segment's; the options a resume changed, and the step from
         # which each applied (the epochs a run was extended to are not compared, so not listed:
         # docs/RESULTS.md section 5 has the whole schedule history)
-        "option_changes": [{"step": r["step"], "changes": r["changes"]} for r in records
-                           if r["kind"] == "override"],
+        "option_changes": option_changes(records),
         "wall_seconds": round(sum(w["seconds"] for w in walls), 1), "wall_sessions": walls,
         "cpu": cpu_name(), "torch": torch.__version__,
         "note": "wall time on a 2-core VM shared with other work (load average 6-9 for most of it): "
