@@ -16,6 +16,8 @@ Stages, each skipped when its output is complete, so the command resumes where i
   own tree (``--procedural all:8 --seed 0``), whose test split validates and scores the card;
 * data of the open models: ``vipc corpus``, ``vipc generate --meshes`` of it, shards of its
   fixed train / val / test lists; val validates, test is scored only by the eval stage;
+* data of the open-mix model: also a procedural tree (``MIX_OBJECTS`` a category), hard-linked
+  with the corpus's tree into one and sharded with one train list (the corpus's and its own);
 * shards: ``vipc shard`` of the trees;
 * train: ``xmfnet train`` with the model's settings (``MODELS``); a rerun resumes exactly from
   ``last.pt`` (the run's config is frozen in its checkpoints);
@@ -134,6 +136,7 @@ MODELS = {
     # and learning rates (set after the test split had been scored once; chosen between on val):
     # more steps on the real train split alone, and the same with procedural pairs mixed in, so
     # that the shapes real training lacks (cabinets) are rehearsed (docs/RESULTS.md section 6).
+    # Mix won on val and is bundled; long is kept to rerun the comparison, not bundled.
     "open-supervised-long": PretrainSpec("open-small-2048in-long", "small-2048in", "supervised",
                                          epochs=7, milestones="6", batch_size=16,
                                          extra=("--dcd-weight", "2", "--lr", "3e-4"), data="open",
