@@ -259,16 +259,15 @@ class Checkpointing:
         random.setstate(rng["python"])
         if self.ctx.rank < len(rng["augment"]):
             self.generator.set_state(rng["augment"][self.ctx.rank])
-        kept: list[dict] = []
+        kept: list[str] = []
         if self.ctx.is_main and self.metrics_path is not None and self.metrics_path.exists():
-            records = [(ln, json.loads(ln)) for ln in self.metrics_path.read_text().splitlines() if ln.strip()]
-            records = [(ln, r) for ln, r in records if r.get("step", 0) <= self.step]
-            self.metrics_path.write_text("".join(ln + "\n" for ln, _ in records))
-            kept = [r for _, r in records]
+            lines = self.metrics_path.read_text().splitlines()
+            kept = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= self.step]
+            self.metrics_path.write_text("".join(ln + "\n" for ln in kept))
         override = {"kind": "override", "epoch": self.epoch, "step": self.step, "changes": options}
         # a resume that stopped before its first step saved nothing: the next one finds the same
-        # checkpoint and the same changes, recorded once
-        if options and override not in kept:
+        # checkpoint and the same changes, recorded once (``log`` writes json.dumps lines)
+        if options and json.dumps(override) not in kept:
             self.log(override)
         barrier(self.ctx)
         return options

@@ -386,8 +386,9 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None, data: st
         if not points:
             continue
         # a run that continues another of the chart's runs is drawn from where that one ended
-        start = curve_points(out / spec.init_from)[-1:] if spec.init_from in names else []
-        x = np.log10([s + sum(s0 for s0, _ in start) for s, _ in points])
+        start = curve_points(out / spec.init_from) if spec.init_from in names else []
+        offset = start[-1][0] if start else 0
+        x = np.log10([s + offset for s, _ in points])
         span = [min(span[0], x[0]), max(span[1], x[-1])]
         for k in panels:
             panels[k][spec.name.removeprefix("procedural-")] = (x, np.array([m["mean"][k] for _, m in points]))
