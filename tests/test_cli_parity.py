@@ -35,7 +35,8 @@ SIBLINGS = [
 # Options of training alone, by design: evaluation scores fixed data (the generation's sensor
 # noise, no training loss, the precision the network has).
 TRAIN_ONLY = {"--val-shards", "--val-split", "--val-every", "--mode", "--preset", "--unimodal", "--init-from",
-              "--recipe", "--epochs", "--lr", "--milestones", "--dcd-weight", "--init",
+              "--recipe", "--epochs", "--lr", "--milestones", "--dcd-weight", "--fscore-weight",
+              "--fscore-softness", "--init",
               "--steps-per-epoch", "--max-steps", "--resume", "--no-resume", "--allow-changes", "--amp",
               "--image-weights", "--save-every", "--checkpoint-every", "--silhouette-source",
               "--sensor-noise"}

@@ -43,6 +43,8 @@ def main():
 @field_option(TrainConfig, "lr")
 @field_option(TrainConfig, "milestones", type=IntList(), extra_help="E.g. 25,125 ('' for none).")
 @field_option(TrainConfig, "supervised_dcd", "--dcd-weight")
+@field_option(TrainConfig, "supervised_fscore", "--fscore-weight")
+@field_option(TrainConfig, "fscore_softness")
 @field_option(TrainConfig, "init")
 @field_option(TrainConfig, "amp")
 @field_option(TrainConfig, "seed")

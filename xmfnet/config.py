@@ -175,6 +175,12 @@ class TrainConfig(_DictMixin):
                                  "CPU demo uses 2: the DCD's terms saturate beyond ~1 / alpha, so it "
                                  "rewards points within the F-score's reach of the surface, "
                                  "docs/RESULTS.md).")
+    supervised_fscore: float = knob(0.0, "Supervised mode: add this weight x (1 - a soft "
+                                    "F-score@0.001) to the loss (xmfnet.losses.soft_fscore_loss: "
+                                    "it pulls the points just outside the F-score's radius; 0: "
+                                    "off, the paper's loss).")
+    fscore_softness: float = knob(0.25, "Width of the soft F-score's sigmoid, a fraction of its "
+                                  "threshold.")
     epochs: int = knob(200, "Epochs to train to, counting those done before a resume.")
     batch_size: int = knob(128, "Per process (GPU) batch; a resumed run keeps it unless changes "
                            "are allowed.")
@@ -280,6 +286,11 @@ class TrainConfig(_DictMixin):
         if self.supervised_dcd < 0 or (self.supervised_dcd and not self.training_mode.supervised):
             raise ValueError(f"supervised_dcd must be >= 0, and 0 outside the supervised mode; got "
                              f"{self.supervised_dcd} ({self.mode})")
+        if self.supervised_fscore < 0 or (self.supervised_fscore and not self.training_mode.supervised):
+            raise ValueError(f"supervised_fscore must be >= 0, and 0 outside the supervised mode; got "
+                             f"{self.supervised_fscore} ({self.mode})")
+        if not self.fscore_softness > 0:
+            raise ValueError(f"fscore_softness must be > 0, got {self.fscore_softness}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
         if self.render_error not in ("l1", "mse"):

@@ -59,14 +59,26 @@ def _mean(values: Iterable[float]) -> float:
     return math.fsum(values) / len(values) if values else float("nan")
 
 
+SCORES = ("cd", "fscore", "precision", "recall")
+
+
+def _scores(rows: list[dict[str, Any]], prefix: str = "") -> dict[str, float]:
+    """Means of the scores of ``rows`` (keys ``prefix + score``): CD and F-score, and the F-score's
+    precision and recall where every row has them (reports written before they were kept lack them)."""
+    return {k: _mean(r[prefix + k] for r in rows) for k in SCORES
+            if k in ("cd", "fscore") or all(prefix + k in r for r in rows)}
+
+
 @dataclass
 class EvalReport:
     """Per-sample results; summaries are computed on demand.
 
     samples: one dict per evaluated pair with keys category, model, view_partial,
-        view_image, cd (x 10^3), fscore, gt_points (scored), gt_stored_points; with the
-        baselines also baseline_cd / baseline_fscore (the stored partial), baseline_points
-        (its stored count) and input_cd / input_fscore (the network's input), input_points.
+        view_image, cd (x 10^3), fscore, precision, recall (the F-score's: the fractions of
+        completion points near the GT and of GT points near the completion), gt_points (scored),
+        gt_stored_points; with the baselines also baseline_cd / _fscore / _precision / _recall (the
+        stored partial), baseline_points (its stored count) and the same input_* keys (the
+        network's input), input_points.
     gt: "protocol" or "stored", how the GT was chosen (:func:`protocol_gt`).
     refine: the :class:`xmfnet.refine.RefineSpec` applied to the completions, as a dict; None
         when they were scored as the network gave them.
@@ -84,14 +96,15 @@ class EvalReport:
         """Aggregates as plain JSON-able data.
 
         Returns a dict with
-            "per_category": {synset: {"name", "n", "cd", "fscore"}},
-            "mean": {"cd", "fscore"} over categories, "overall": {"cd", "fscore", "n"} over samples,
+            "per_category": {synset: {"name", "n", "cd", "fscore", "precision", "recall"}},
+            "mean": {"cd", "fscore", "precision", "recall"} over categories, "overall": the same
+                and "n" over samples (precision and recall where the samples have them),
             "per_view": {synset: {"views": {view: {"n", "cd", "fscore"}}, "mean_cd",
                 "best_view", "best_cd", "worst_view", "worst_cd"}} grouped by the partial's view
                 index (mean_cd: mean over views of the per-view means),
             "baseline" (the stored partial as completion) and "input_baseline" (the network's
-                input as completion): {"per_category": {synset: {"cd", "fscore"}}, "mean"
-                ({"cd", "fscore"} over categories), "points": stored / input point counts seen
+                input as completion): {"per_category": {synset: scores}, "mean" (the scores over
+                categories), "points": stored / input point counts seen
                 (sorted)}; per_category empty and mean None when not scored,
             "gt": "protocol" | "stored", "gt_points" and "gt_stored_points": the GT point
                 counts scored and stored (sorted lists), "gt_selection": in words,
@@ -103,8 +116,7 @@ class EvalReport:
             by_cat[s["category"]].append(s)
         per_category, per_view = {}, {}
         for cat, rows in by_cat.items():
-            per_category[cat] = {"name": CATEGORY_NAMES.get(cat, cat), "n": len(rows),
-                                 "cd": _mean(r["cd"] for r in rows), "fscore": _mean(r["fscore"] for r in rows)}
+            per_category[cat] = {"name": CATEGORY_NAMES.get(cat, cat), "n": len(rows), **_scores(rows)}
             views: dict[int, list[dict[str, Any]]] = defaultdict(list)
             for r in rows:
                 views[int(r["view_partial"])].append(r)
@@ -117,24 +129,20 @@ class EvalReport:
                              "best_view": best, "best_cd": table[best]["cd"],
                              "worst_view": worst, "worst_cd": table[worst]["cd"]}
         def row(prefix: str) -> dict[str, Any]:
-            cats = {cat: {"cd": _mean(r[f"{prefix}_cd"] for r in rows),
-                          "fscore": _mean(r[f"{prefix}_fscore"] for r in rows)}
+            cats = {cat: _scores(rows, f"{prefix}_")
                     for cat, rows in by_cat.items() if all(f"{prefix}_cd" in r for r in rows)}
             return {"per_category": cats,
-                    "mean": {"cd": _mean(c["cd"] for c in cats.values()),
-                             "fscore": _mean(c["fscore"] for c in cats.values())} if cats else None,
+                    "mean": _scores(list(cats.values())) if cats else None,
                     "points": sorted({int(r[f"{prefix}_points"]) for r in samples if f"{prefix}_points" in r})}
 
         gt_points = sorted({int(s["gt_points"]) for s in samples if "gt_points" in s})
         stored = sorted({int(s["gt_stored_points"]) for s in samples if "gt_stored_points" in s})
         return {
             "per_category": per_category,
-            "mean": {"cd": _mean(c["cd"] for c in per_category.values()),
-                     "fscore": _mean(c["fscore"] for c in per_category.values())},
+            "mean": _scores(list(per_category.values())),
             "baseline": row("baseline"),
             "input_baseline": row("input"),
-            "overall": {"n": len(samples), "cd": _mean(s["cd"] for s in samples),
-                        "fscore": _mean(s["fscore"] for s in samples)},
+            "overall": {"n": len(samples), **_scores(samples)},
             "per_view": per_view,
             "gt": self.gt,
             "gt_points": gt_points,
@@ -146,28 +154,38 @@ class EvalReport:
 
     def to_markdown(self) -> str:
         """A line saying what the completions were scored against, then a table per category
-        (CD x 10^3, F-score, best / worst view), the means and the do-nothing rows."""
+        (CD x 10^3, F-score and its precision and recall, best / worst view), the means and the
+        do-nothing rows."""
         s = self.summary()
+
+        def pr(m: dict[str, float]) -> str:
+            return " | ".join(f"{m[k]:.3f}" if k in m else "" for k in ("precision", "recall"))
+
+        def scores(m: dict[str, float]) -> str:
+            return f"{m['cd']:.3f} | {m['fscore']:.3f} | {pr(m)}"
+
         lines = [f"Scored against {s['gt_selection']}; CD x 10^3 on squared distances, F-score with "
-                 f"the threshold {self.threshold:g} on squared distances.", "",
+                 f"the threshold {self.threshold:g} on squared distances (precision: the fraction "
+                 f"of completion points within it of the GT; recall: of GT points within it of "
+                 f"the completion).", "",
                  *([f"The completions are refined (post-processing, not the network): points within "
                     f"{self.refine['snap']:g} of the network's input moved onto it by "
                     f"{self.refine['method']} (k = {self.refine['neighbours']}).", ""] if self.refine else []),
-                 f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | best view (CD) | worst view (CD) |",
-                 "|---|---|---:|---:|---:|---:|---:|"]
+                 f"| category | synset | n | CD x1e3 | F-score@{self.threshold:g} | precision | recall | "
+                 f"best view (CD) | worst view (CD) |",
+                 "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for cat, m in s["per_category"].items():
             v = s["per_view"][cat]
-            lines.append(f"| {m['name']} | {cat} | {m['n']} | {m['cd']:.3f} | {m['fscore']:.3f} | "
+            lines.append(f"| {m['name']} | {cat} | {m['n']} | {scores(m)} | "
                          f"{v['best_view']:02d} ({v['best_cd']:.3f}) | {v['worst_view']:02d} ({v['worst_cd']:.3f}) |")
-        lines.append(f"| **mean (over categories)** | | {s['overall']['n']} | **{s['mean']['cd']:.3f}** | "
-                     f"**{s['mean']['fscore']:.3f}** | | |")
-        lines.append(f"| mean (over samples) | | {s['overall']['n']} | {s['overall']['cd']:.3f} | "
-                     f"{s['overall']['fscore']:.3f} | | |")
+        mean = s["mean"]
+        lines.append(f"| **mean (over categories)** | | {s['overall']['n']} | **{mean['cd']:.3f}** | "
+                     f"**{mean['fscore']:.3f}** | {pr(mean)} | | |")
+        lines.append(f"| mean (over samples) | | {s['overall']['n']} | {scores(s['overall'])} | | |")
         for key, name in (("baseline", BASELINE_ROW), ("input_baseline", INPUT_ROW)):
             if s[key]["per_category"]:
-                b = s[key]["mean"]
                 lines.append(f"| {name} ({_counts(s[key]['points'])} points; mean over categories) | | "
-                             f"{s['overall']['n']} | {b['cd']:.3f} | {b['fscore']:.3f} | | |")
+                             f"{s['overall']['n']} | {scores(s[key]['mean'])} | | |")
         return "\n".join(lines) + "\n"
 
     def save(self, out_dir: str | os.PathLike) -> dict[str, Path]:
@@ -280,7 +298,7 @@ def evaluate_model(
             target = protocol_gt(stored_gt) if gt == "protocol" else stored_gt
             pred = refine.apply(partial, model(partial, image))
             m = completion_metrics(pred, target, threshold)
-            extra: dict[str, list] = {"cd": m["cd"].cpu().tolist(), "fscore": m["fscore"].cpu().tolist()}
+            extra: dict[str, list] = {k: m[k].cpu().tolist() for k in SCORES}
             if baseline:
                 # What the network reads: it FPS-reduces a longer partial (the reference pairing's
                 # 3,500 padded points) to its num_points from index 0.
@@ -298,7 +316,7 @@ def evaluate_model(
                     if b is None:
                         b = completion_metrics(partial_baseline(cloud, pred.shape[1]), target, threshold)
                         scored.append((cloud, b))
-                    extra[f"{prefix}_cd"], extra[f"{prefix}_fscore"] = b["cd"].cpu().tolist(), b["fscore"].cpu().tolist()
+                    extra.update({f"{prefix}_{k}": b[k].cpu().tolist() for k in SCORES})
                     extra[f"{prefix}_points"] = (count.tolist() if isinstance(count, torch.Tensor)
                                                  else [count if count is not None else cloud.shape[1]] * len(pred))
             # one read of each per-sample tensor per batch, not one sync per sample

@@ -95,6 +95,33 @@ def density_aware_chamfer(
     return ((1.0 - target_weight) * term_p + target_weight * term_t).mean()
 
 
+def soft_fscore_loss(pred: torch.Tensor, target: torch.Tensor, threshold: float = 1e-3,
+                     softness: float = 0.25, nn: NearestNeighbours | None = None) -> torch.Tensor:
+    """1 - a differentiable F-score: the metric's counts of points within the threshold, each
+    indicator [d^2 < tau] replaced by a sigmoid of (tau - d^2) / (softness tau).
+
+        P~ = 1/|P| sum_p s(d(p, T)^2),  R~ = 1/|T| sum_t s(d(t, P)^2),  F~ = 2 P~ R~ / (P~ + R~)
+
+    The Chamfer terms pull every point by its distance; this one pulls hardest on the points
+    just outside the F-score's radius, the ones a small move turns into hits
+    (``xmfnet.metrics.completion_metrics`` computes the hard counts; softness -> 0 gives them).
+
+    Args:
+        pred: (B, N, 3) float, target: (B, M, 3) float.
+        threshold: tau, on squared distances (the protocol's 0.001).
+        softness: the sigmoid's width as a fraction of tau.
+        nn: ``nearest_neighbours(pred, target)`` when already computed.
+    Returns:
+        () float, in [0, 1].
+    """
+    nn = nearest_neighbours(pred, target) if nn is None else nn
+    scale = softness * threshold
+    precision = torch.sigmoid((threshold - nn.dist_xy) / scale).mean(1)
+    recall = torch.sigmoid((threshold - nn.dist_yx) / scale).mean(1)
+    fscore = 2 * precision * recall / (precision + recall).clamp_min(1e-12)
+    return (1.0 - fscore).mean()
+
+
 def _query_counts(idx: torch.Tensor, size: int) -> torch.Tensor:
     """How often each of ``size`` points is someone's nearest neighbour.
 

@@ -29,8 +29,10 @@ from .losses import (
     density_aware_chamfer,
     rendering_loss,
     rendering_loss_mse,
+    soft_fscore_loss,
     weighted_chamfer,
 )
+from .metrics import FSCORE_THRESHOLD
 from .ops import nearest_neighbours
 from .render import render_silhouette
 
@@ -75,18 +77,21 @@ class Objectives:
 
     def supervised(self, batch: Batch) -> Terms:
         """L1 Chamfer of the prediction to the GT, plus ``supervised_dcd`` x the density-aware
-        Chamfer when that weight is set."""
+        Chamfer and ``supervised_fscore`` x the soft F-score loss when those weights are set."""
         pred = self.predict(batch["partial"], batch.get("image"))
         gt = self.to_device(batch["gt"])
         cfg = self.config
         nn = nearest_neighbours(pred, gt)  # one sweep for every term
         cd = chamfer_l1(pred, gt, nn=nn)
-        if not cfg.supervised_dcd:
-            return cd, {"cd_l1": cd.detach()}
-        dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
-                                    cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
-        loss = cd + cfg.supervised_dcd * dcd
-        return loss, {"cd_l1": cd.detach(), "dcd": dcd.detach()}
+        loss, terms = cd, {"cd_l1": cd.detach()}
+        if cfg.supervised_dcd:
+            dcd = density_aware_chamfer(pred, gt, cfg.dcd_alpha, cfg.dcd_squared, cfg.dcd_count_power,
+                                        cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
+            loss, terms["dcd"] = loss + cfg.supervised_dcd * dcd, dcd.detach()
+        if cfg.supervised_fscore:
+            soft_f = soft_fscore_loss(pred, gt, FSCORE_THRESHOLD, cfg.fscore_softness, nn=nn)
+            loss, terms["soft_f"] = loss + cfg.supervised_fscore * soft_f, soft_f.detach()
+        return loss, terms
 
     def weak_inputs(self, batch: Batch, resample: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
         """Network inputs, pseudo-GTs and images of a weak-mode step, and where the original

@@ -31,6 +31,15 @@ def eval_data():
     return [make_batch(3, seed=s, categories=("02691156", "04530566"), views=(s, s + 1, s + 2)) for s in range(3)]
 
 
+def test_a_report_without_precision_and_recall_still_summarises():
+    # rows as a report written before precision and recall were kept (tools/check/reference_eval.py)
+    rows = [{"category": "02691156", "model": f"m{i}", "view_partial": 0, "view_image": 1,
+             "cd": float(i), "fscore": 0.5} for i in range(2)]
+    report = EvalReport(rows)
+    assert report.summary()["mean"] == {"cd": 0.5, "fscore": 0.5}
+    assert "| 0.500 | 0.500 |  |  |" in report.to_markdown()
+
+
 def test_evaluate_matches_metrics_and_is_order_independent(model):
     data = eval_data()
     report = evaluate_model(model, data)
@@ -44,6 +53,14 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
     first = [s for s in report.samples if s["model"].startswith("obj0_")]
     assert [s["cd"] for s in first] == pytest.approx(m["cd"].tolist())
     assert [s["fscore"] for s in first] == pytest.approx(m["fscore"].tolist())
+    for k in ("precision", "recall"):
+        assert [s[k] for s in first] == pytest.approx(m[k].tolist())
+    # the F-score of the means' precision and recall is not the mean F, but each mean is its rows'
+    cats = report.summary()["per_category"]
+    for cat, c in cats.items():
+        rows = [s for s in report.samples if s["category"] == cat]
+        assert c["recall"] == pytest.approx(np.mean([s["recall"] for s in rows]))
+    assert report.summary()["mean"]["precision"] == pytest.approx(np.mean([c["precision"] for c in cats.values()]))
 
     again = evaluate_model(model, list(reversed(data)))
     assert again.summary() == report.summary()
@@ -51,6 +68,7 @@ def test_evaluate_matches_metrics_and_is_order_independent(model):
     # scored as the completion. These batches carry no stored partial: no stored-partial row.
     b = completion_metrics(data[0]["partial"], data[0]["gt"])
     assert [s["input_cd"] for s in first] == pytest.approx(b["cd"].tolist())
+    assert [s["input_precision"] for s in first] == pytest.approx(b["precision"].tolist())
     summary = report.summary()
     per_cat = summary["input_baseline"]["per_category"]
     assert set(per_cat) == set(summary["per_category"])

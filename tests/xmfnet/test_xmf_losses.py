@@ -11,6 +11,7 @@ from xmfnet.losses import (
     rendering_loss_mse,
     sampled_log_kernel,
     silhouette_edge_band,
+    soft_fscore_loss,
     weighted_chamfer,
 )
 from xmfnet.metrics import completion_metrics
@@ -58,6 +59,41 @@ def test_reference_code_loss_forms_hand_values():
     got = density_aware_chamfer(pred, target, alpha=a, squared=True, count_power=0.5, target_weight=0.75,
                                 size_factor=True, count_eps=1e-6).item()
     assert got == pytest.approx(0.25 * term_p + 0.75 * term_t, rel=1e-6)
+
+
+def _brute_soft_fscore(pred, target, tau, softness):
+    """Per-cloud soft F from the full distance matrix, point by point."""
+    out = []
+    for p, t in zip(pred, target):
+        d = ((p[:, None, :] - t[None, :, :]) ** 2).sum(-1)
+        s = lambda v: 1 / (1 + math.exp(-(tau - v) / (softness * tau)))
+        prec = sum(s(v.item()) for v in d.min(1).values) / len(p)
+        rec = sum(s(v.item()) for v in d.min(0).values) / len(t)
+        out.append(2 * prec * rec / (prec + rec))
+    return out
+
+
+def test_soft_fscore_loss_matches_brute_force_and_tends_to_the_metric():
+    g = torch.Generator().manual_seed(3)
+    pred = torch.rand(2, 40, 3, generator=g) * 0.3
+    target = torch.rand(2, 50, 3, generator=g) * 0.3
+    tau = 2e-3
+    expected = 1 - sum(_brute_soft_fscore(pred, target, tau, 0.25)) / 2
+    assert soft_fscore_loss(pred, target, tau, 0.25).item() == pytest.approx(expected, rel=1e-5)
+    hard = completion_metrics(pred, target, threshold=tau)["fscore"].mean().item()
+    assert 0.05 < hard < 0.95  # the counts are neither empty nor full: the comparison means something
+    assert soft_fscore_loss(pred, target, tau, 1e-4).item() == pytest.approx(1 - hard, abs=1e-3)
+
+
+def test_soft_fscore_loss_pulls_a_point_just_outside_the_radius_inward():
+    target = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    outside = (1e-3 * 1.3) ** 0.5  # squared distance 1.3 tau
+    pred = torch.tensor([[[outside, 0.0, 0.0], [1.0, 0.0, 0.0]]], requires_grad=True)
+    soft_fscore_loss(pred, target, 1e-3, 0.25).backward()
+    assert pred.grad[0, 0, 0] > 0  # descending moves it toward its neighbour at the origin
+    far = torch.tensor([[[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]], requires_grad=True)
+    soft_fscore_loss(far, target, 1e-3, 0.25).backward()
+    assert far.grad[0, 0].abs().max() < 1e-6 * pred.grad[0, 0, 0]  # saturated far away: Chamfer's job
 
 
 def test_sampled_log_kernel_values():

@@ -461,6 +461,26 @@ def test_supervised_dcd_term_is_added_to_the_chamfer(monkeypatch):
             TrainConfig(**bad)
 
 
+def test_supervised_soft_fscore_term_is_added_to_the_loss(monkeypatch):
+    from xmfnet.losses import chamfer_l1, density_aware_chamfer, soft_fscore_loss
+
+    batch = make_batch(4, seed=6)
+    seen = []
+    real_predict = Trainer._predict
+    monkeypatch.setattr(Trainer, "_predict", lambda self, *a: seen.append(real_predict(self, *a)) or seen[-1])
+    cfg = TrainConfig(epochs=1, supervised_dcd=2.0, supervised_fscore=3.0, fscore_softness=0.5)
+    log = Trainer(SMALL, cfg, progress=False).train_step(batch)
+    pred, gt = seen[-1].detach(), batch["gt"]
+    assert log["soft_f"] == pytest.approx(soft_fscore_loss(pred, gt, 1e-3, 0.5).item(), rel=1e-5)
+    expected = chamfer_l1(pred, gt).item() + 2.0 * density_aware_chamfer(pred, gt).item() + 3.0 * log["soft_f"]
+    assert log["loss"] == pytest.approx(expected, rel=1e-5)
+    for bad, field in ((dict(supervised_fscore=-1.0), "supervised_fscore"),
+                       (dict(mode="weak", supervised_fscore=1.0), "supervised_fscore"),
+                       (dict(fscore_softness=0.0), "fscore_softness")):
+        with pytest.raises(ValueError, match=field):
+            TrainConfig(**bad)
+
+
 @pytest.mark.parametrize("field, value", [("epochs", 0), ("batch_size", 0), ("save_every", 0),
                                           ("log_every", 0), ("lr", 0.0), ("lr", -1e-3)])
 def test_train_config_refuses_values_that_would_train_nothing(field, value):

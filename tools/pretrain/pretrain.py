@@ -145,6 +145,19 @@ MODELS = {
                                         epochs=5, milestones="4", batch_size=16,
                                         extra=("--dcd-weight", "2", "--lr", "3e-4"), data="open-mix",
                                         init_from="open-small-2048in"),
+    # The mix model fine-tuned with the soft F-score term beside its loss (xmfnet.losses.
+    # soft_fscore_loss; issue 34's "objective that rewards landing within the radius") at two
+    # weights, side by side (the term's gradient norm was 1.3-1.6x the loss's at the start).
+    # Set after the test split had been scored twice. The rule, written before either run's
+    # validation was read: the one with the higher val F at its last step is bundled, and only
+    # if that F is above the mix model's 0.690. Neither was (0.686, 0.685; docs/RESULTS.md
+    # section 6): kept to rerun the comparison, not bundled.
+    **{f"open-supervised-softf{w}": PretrainSpec(f"open-small-2048in-softf{w}", "small-2048in", "supervised",
+                                                 epochs=3, milestones="2", batch_size=16,
+                                                 extra=("--dcd-weight", "2", "--fscore-weight", str(w),
+                                                        "--lr", "1e-4"),
+                                                 data="open-mix", init_from="open-small-2048in-mix")
+       for w in (1, 4)},
 }
 
 
@@ -380,14 +393,20 @@ def curves(out: Path, png: Path, memoriser: tuple[float, float] | None, data: st
     levels: dict[str, tuple[float, float]] = {}
     span = [math.inf, -math.inf]
     family = [s for s in MODELS.values() if s.is_open == (data == "open")]
-    names = {s.name for s in family}
+    by_name = {s.name: s for s in family}
+
+    def start_step(spec: PretrainSpec) -> int:
+        """Where a continuation of the chart's runs begins: the steps of the runs it continues."""
+        if spec.init_from not in by_name:
+            return 0
+        start = curve_points(out / spec.init_from)
+        return (start[-1][0] if start else 0) + start_step(by_name[spec.init_from])
+
     for spec in family:
         points = curve_points(out / spec.name)
         if not points:
             continue
-        # a run that continues another of the chart's runs is drawn from where that one ended
-        start = curve_points(out / spec.init_from) if spec.init_from in names else []
-        offset = start[-1][0] if start else 0
+        offset = start_step(spec)
         x = np.log10([s + offset for s, _ in points])
         span = [min(span[0], x[0]), max(span[1], x[-1])]
         for k in panels:
