@@ -12,6 +12,7 @@ import math
 import torch
 import torch.nn.functional as F
 
+from .metrics import FSCORE_THRESHOLD
 from .ops import NearestNeighbours, nearest_neighbours, safe_sqrt
 
 
@@ -95,7 +96,7 @@ def density_aware_chamfer(
     return ((1.0 - target_weight) * term_p + target_weight * term_t).mean()
 
 
-def soft_fscore_loss(pred: torch.Tensor, target: torch.Tensor, threshold: float = 1e-3,
+def soft_fscore_loss(pred: torch.Tensor, target: torch.Tensor, threshold: float = FSCORE_THRESHOLD,
                      softness: float = 0.25, nn: NearestNeighbours | None = None) -> torch.Tensor:
     """1 - a differentiable F-score: the metric's counts of points within the threshold, each
     indicator [d^2 < tau] replaced by a sigmoid of (tau - d^2) / (softness tau).
@@ -108,7 +109,7 @@ def soft_fscore_loss(pred: torch.Tensor, target: torch.Tensor, threshold: float 
 
     Args:
         pred: (B, N, 3) float, target: (B, M, 3) float.
-        threshold: tau, on squared distances (the protocol's 0.001).
+        threshold: tau, on squared distances (default: the protocol's, 0.001).
         softness: the sigmoid's width as a fraction of tau.
         nn: ``nearest_neighbours(pred, target)`` when already computed.
     Returns:

@@ -32,7 +32,6 @@ from .losses import (
     soft_fscore_loss,
     weighted_chamfer,
 )
-from .metrics import FSCORE_THRESHOLD
 from .ops import nearest_neighbours
 from .render import render_silhouette
 
@@ -89,7 +88,7 @@ class Objectives:
                                         cfg.dcd_target_weight, cfg.dcd_size_factor, cfg.dcd_count_eps, nn=nn)
             loss, terms["dcd"] = loss + cfg.supervised_dcd * dcd, dcd.detach()
         if cfg.supervised_fscore:
-            soft_f = soft_fscore_loss(pred, gt, FSCORE_THRESHOLD, cfg.fscore_softness, nn=nn)
+            soft_f = soft_fscore_loss(pred, gt, softness=cfg.fscore_softness, nn=nn)
             loss, terms["soft_f"] = loss + cfg.supervised_fscore * soft_f, soft_f.detach()
         return loss, terms
 
